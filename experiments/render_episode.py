@@ -1,0 +1,224 @@
+"""Draw one PNG of a logged episode: query points per stage, energies, outcome, depth images.
+
+    python -m experiments.render_episode PATH.mcap [--out PNG] [--recover]
+    python -m experiments.render_episode --demo [--out PNG]   # writes, draws a synthetic episode
+
+Per stage (grasp, place) one row: a 3D scatter of the object cloud (grey), the initial query points
+of every start (small, faint), the final query points of every start (coloured by start), the best
+start (red, larger) and the demonstration target (green crosses); next to it the energy curves of
+the starts over iterations (or a bar chart of final energies when no trajectory was logged), best
+start in red. A bottom row gives the outcome and the depth images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import tempfile
+
+import numpy as np
+
+from envs.episode_log import Episode, QueryRecord, read_episode, write_synthetic_episode
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """What to draw.
+
+    Attributes:
+      path: the episode `.mcap`; ignored with `demo`.
+      out: PNG path; default: next to the episode, `<stem>.png`.
+      demo: write a synthetic episode (to a temporary folder) and draw it.
+      recover: read a damaged file's intact part instead of failing.
+    """
+
+    path: str = ""
+    out: str = ""
+    demo: bool = False
+    recover: bool = False
+
+
+def _start_colors(n: int):
+    """One colour per start; red is left out because it marks the best start."""
+    import matplotlib
+
+    tab10 = matplotlib.colormaps["tab10"]
+    no_red = [tab10(i) for i in (0, 1, 2, 4, 5, 6, 7, 8, 9)] + [(0.1, 0.1, 0.1, 1.0)]
+    if n <= len(no_red):
+        return no_red[:n]
+    cmap = matplotlib.colormaps["viridis"]
+    return [cmap(i / max(n - 1, 1)) for i in range(n)]
+
+
+def _set_equal_3d(ax, pts: np.ndarray) -> None:
+    lo, hi = pts.min(0), pts.max(0)
+    mid, half = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) + 1e-3
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+
+
+def _draw_points(ax, ep: Episode, stage: str, q: QueryRecord) -> None:
+    everything = []
+    if ep.cloud is not None and len(ep.cloud):
+        ax.scatter(*ep.cloud.T, s=2, c="0.55", alpha=0.5, label="object cloud", depthshade=False)
+        everything.append(ep.cloud)
+    best = q.best_index
+    if q.starts_final is not None:
+        colors = _start_colors(q.starts_final.shape[0])
+        if q.starts_init is not None:
+            for m, pts in enumerate(q.starts_init):
+                ax.scatter(*pts.T, s=1, color=colors[m], alpha=0.15, depthshade=False,
+                           label="starts (initial)" if m == 0 else None)
+            everything.append(q.starts_init.reshape(-1, 3))
+        for m, pts in enumerate(q.starts_final):
+            if m != best:
+                ax.scatter(*pts.T, s=3, color=colors[m], alpha=0.45, depthshade=False,
+                           label="starts (final)" if m == (1 if best == 0 else 0) else None)
+        if best is not None:
+            ax.scatter(*q.starts_final[best].T, s=9, color="red", depthshade=False,
+                       label=f"best start #{best}")
+        everything.append(q.starts_final.reshape(-1, 3))
+    if q.target is not None:
+        ax.scatter(*q.target.T, s=14, marker="x", color="darkgreen", depthshade=False,
+                   label="demo target")
+        everything.append(q.target)
+    if stage in ep.poses:
+        T = ep.poses[stage]
+        for axis, color in enumerate(("r", "g", "b")):
+            ax.quiver(*T[:3, 3], *(0.05 * T[:3, axis]), color=color, linewidth=2)
+    if everything:
+        _set_equal_3d(ax, np.concatenate(everything))
+    ax.set_xlabel("x [m]", fontsize=8)
+    ax.set_ylabel("y [m]", fontsize=8)
+    ax.set_zlabel("z [m]", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.set_title(f"{stage}: query points, world frame (colour = start, as in the curves)",
+                 fontsize=10)
+    ax.legend(loc="upper left", fontsize=7, markerscale=2, framealpha=0.8)
+
+
+def _draw_energies(ax, stage: str, q: QueryRecord) -> None:
+    best = q.best_index
+    if q.energy_traj is not None:
+        colors = _start_colors(q.energy_traj.shape[0])
+        for m, curve in enumerate(q.energy_traj):
+            is_best = m == best
+            ax.plot(curve, color="red" if is_best else colors[m], linewidth=2.2 if is_best else 1,
+                    alpha=1.0 if is_best else 0.6, label=f"best #{m}" if is_best else None,
+                    zorder=3 if is_best else 2)
+        ax.set_xlabel("iteration")
+        ax.set_title(f"{stage}: energy of each start over iterations", fontsize=10)
+        ax.legend(fontsize=8)
+    elif q.energies is not None:
+        colors = ["red" if m == best else c
+                  for m, c in enumerate(_start_colors(len(q.energies)))]
+        ax.bar(np.arange(len(q.energies)), q.energies, color=colors)
+        ax.set_xlabel("start")
+        ax.set_title(f"{stage}: final energy per start (best in red)", fontsize=10)
+    else:
+        ax.text(0.5, 0.5, "no energies logged", ha="center", va="center", transform=ax.transAxes)
+    ax.set_ylabel("energy")
+    ax.grid(alpha=0.3)
+
+
+def _flag(v) -> str:
+    return {True: "yes", False: "NO", None: "not evaluated"}[v]
+
+
+def _outcome_text(ep: Episode) -> str:
+    meta = ep.metadata
+    lines = [f"task: {meta.get('task', '?')}   seed: {meta.get('seed', '?')}   "
+             f"object: {meta.get('object_category', '?')}"]
+    o = ep.outcome
+    if o is None:
+        lines.append("outcome: not logged")
+    else:
+        lines += [f"grasp success: {_flag(o.get('grasp_success'))}",
+                  f"place success (teleport): {_flag(o.get('place_success_teleport'))}",
+                  f"place success (physical): {_flag(o.get('place_success_physical'))}",
+                  f"failure reason: {o.get('failure_reason') or '-'}"]
+        timings = o.get("timings") or {}
+        if timings:
+            lines.append("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()
+                                                 if v is not None))
+    if ep.joint_t.size:
+        lines.append(f"trajectory: {ep.joint_t.size} joint states, "
+                     f"{ep.joint_t[0]:.2f}-{ep.joint_t[-1]:.2f} s sim time")
+    for stage, q in ep.queries.items():
+        if q.energies is not None and q.best_index is not None:
+            lines.append(f"{stage}: best start #{q.best_index} of {len(q.energies)}, "
+                         f"energy {q.energies[q.best_index]:.4g}")
+    if ep.error:
+        lines.append(f"EPISODE FAILED: {ep.error.get('type')}: {ep.error.get('message')}")
+    if ep.truncated:
+        lines.append("FILE DAMAGED: only the intact part was read")
+    return "\n".join(lines)
+
+
+def render(ep: Episode, out: str | pathlib.Path) -> pathlib.Path:
+    """Draws `ep` into the PNG `out` and returns its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stages = [s for s in ("grasp", "place") if s in ep.queries] or ["grasp"]
+    n_cams = len(ep.cameras)
+    n_rows = len(stages) + 1
+    fig = plt.figure(figsize=(15, 5.2 * len(stages) + 3.6), constrained_layout=True)
+    grid = fig.add_gridspec(n_rows, 2, height_ratios=[5.2] * len(stages) + [3.6],
+                            width_ratios=[1.15, 1])
+    for row, stage in enumerate(stages):
+        q = ep.queries.get(stage, QueryRecord())
+        _draw_points(fig.add_subplot(grid[row, 0], projection="3d"), ep, stage, q)
+        _draw_energies(fig.add_subplot(grid[row, 1]), stage, q)
+    ax_text = fig.add_subplot(grid[-1, 0])
+    ax_text.axis("off")
+    ax_text.text(0.0, 1.0, _outcome_text(ep), va="top", ha="left", family="monospace",
+                 fontsize=10, transform=ax_text.transAxes)
+    if n_cams:
+        sub = grid[-1, 1].subgridspec(1, n_cams)
+        for i, (name, cam) in enumerate(sorted(ep.cameras.items())):
+            ax = fig.add_subplot(sub[0, i])
+            depth = np.where(np.isfinite(cam.depth_m), cam.depth_m, np.nan)
+            near = depth[depth < 0.99 * np.nanmax(depth)] if np.isfinite(depth).any() else depth
+            vmax = float(np.nanmax(near)) if near.size else None
+            ax.imshow(depth, cmap="viridis", vmax=vmax)
+            ax.set_title(f"{name} depth [m]", fontsize=8)
+            ax.axis("off")
+    fig.suptitle(f"episode {pathlib.Path(ep.path).name}", fontsize=12)
+    out = pathlib.Path(out)
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out
+
+
+def main(config: RenderConfig) -> pathlib.Path:
+    if config.demo:
+        folder = pathlib.Path(tempfile.mkdtemp(prefix="ndfjax_demo_episode_"))
+        path = write_synthetic_episode(folder / "demo_episode.mcap", seed=0,
+                                       image_wh=(160, 120), n_cloud=1000, n_starts=10,
+                                       n_query=100, n_iters=200, record_every=20,
+                                       duration_s=2.0)
+        print(f"wrote synthetic episode {path}")
+    elif not config.path:
+        raise ValueError("give an episode PATH.mcap, or --demo")
+    else:
+        path = pathlib.Path(config.path)
+    ep = read_episode(path, recover=config.recover)
+    out = pathlib.Path(config.out) if config.out else path.with_suffix(".png")
+    render(ep, out)
+    print(f"wrote {out}")
+    return out
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("path", nargs="?", default="", help="episode .mcap file")
+    parser.add_argument("--out", default="", help="output PNG (default: <episode>.png)")
+    parser.add_argument("--demo", action="store_true", help="draw a synthetic episode")
+    parser.add_argument("--recover", action="store_true", help="read a damaged file's intact part")
+    args = parser.parse_args()
+    main(RenderConfig(path=args.path, out=args.out, demo=args.demo, recover=args.recover))

@@ -1,0 +1,171 @@
+"""Train the VN occupancy network: `python -m experiments.train_occnet --out runs/occnet`.
+
+Every TrainConfig field is a flag: top-level fields as `--lr`, `--batch-size`, ...; the network's
+as `--net-<field>`, the sample generator's as `--sample-<field>` and its cloud's as
+`--sample-cloud-<field>` (dashes for underscores;
+tuples comma-separated; booleans true/false). `--preset tiny|reference` picks the base config
+that the flags override. See docs/TRAINING.md.
+
+    python -m experiments.train_occnet --preset reference --out runs/occnet --time-budget-s 3300
+    python -m experiments.train_occnet --out runs/occnet --resume            # continue
+    python -m experiments.train_occnet --preset reference --benchmark-steps 50
+    python -m experiments.train_occnet --out runs/occnet --export-weights ndfjax/weights/occnet
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import typing
+
+
+def _field_types(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _parse_value(text: str, hint):
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        args = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        elem = args[0] if args else str
+        return tuple(_parse_value(t.strip(), elem) for t in text.split(",") if t.strip())
+    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if text.lower() == "none":
+            return None
+        return _parse_value(text, args[0])
+    if hint is bool:
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+    if hint in (int, float, str):
+        return hint(text)
+    raise argparse.ArgumentTypeError(f"cannot parse a flag of type {hint}")
+
+
+def _add_flags(group, cls, prefix: str, dest_prefix: str) -> None:
+    """One flag per leaf field of the (nested) dataclass cls."""
+    hints = _field_types(cls)
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            _add_flags(group, hint, f"{prefix}{f.name}-", f"{dest_prefix}{f.name}__")
+            continue
+        group.add_argument(
+            f"--{prefix}{f.name}".replace("_", "-"),
+            dest=f"{dest_prefix}{f.name}",
+            type=lambda t, h=hint: _parse_value(t, h),
+            default=None,
+            help=f"{cls.__name__}.{f.name}",
+        )
+
+
+def _config_flags(parser: argparse.ArgumentParser) -> None:
+    from ndfjax import train
+
+    group = parser.add_argument_group("TrainConfig (override the preset)")
+    _add_flags(group, train.TrainConfig, "", "cfg__")
+
+
+def _apply(cfg, overrides: dict):
+    """dataclasses.replace, recursing into nested dataclass fields."""
+    top = {}
+    for name, value in overrides.items():
+        top[name] = _apply(getattr(cfg, name), value) if isinstance(value, dict) else value
+    return dataclasses.replace(cfg, **top)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.train_occnet", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=("tiny", "reference"), default="reference")
+    p.add_argument("--out", default="runs/occnet", help="run folder (ckpt/, log, curves)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt if present")
+    p.add_argument("--max-steps", type=int, default=None, help="steps in this invocation")
+    p.add_argument("--time-budget-s", type=float, default=None,
+                   help="stop cleanly, with a checkpoint, before this many seconds")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-final-eval", action="store_true", help="skip the evaluation at the end")
+    p.add_argument("--benchmark-steps", type=int, default=None,
+                   help="time this many steps after compilation, print steps/s, exit")
+    p.add_argument("--export-weights", default=None, metavar="DIR",
+                   help="export OUT/ckpt as a shipped-weights folder DIR, exit")
+    p.add_argument("--coordinator-address", default=None, help="HOST:PORT (multi-host)")
+    p.add_argument("--num-processes", type=int, default=None)
+    p.add_argument("--process-id", type=int, default=None)
+    _config_flags(p)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace):
+    """The preset TrainConfig with every given flag applied."""
+    from ndfjax import train
+
+    cfg = train.TrainConfig.tiny() if args.preset == "tiny" else train.TrainConfig()
+    overrides: dict = {}
+    for dest, value in vars(args).items():
+        if not dest.startswith("cfg__") or value is None:
+            continue
+        *parents, leaf = dest.split("__")[1:]
+        node = overrides
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = value
+    return _apply(cfg, overrides)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.coordinator_address or args.num_processes is not None:
+        import jax
+
+        # Must run before any other JAX call so that every process sees the global devices.
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator_address,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
+    from pathlib import Path
+
+    from ndfjax import pretrained, train
+
+    cfg = config_from_args(args)
+    out = Path(args.out)
+    if args.resume and args.cfg__steps is None and (out / "ckpt" / "state.json").is_file():
+        # Resuming takes the checkpoint's config; keep its step target unless --steps is given.
+        record = train.read_checkpoint_record(out / "ckpt")
+        cfg = dataclasses.replace(cfg, steps=int(record["config"]["steps"]))
+    if args.export_weights:
+        folder = pretrained.export_weights(out / "ckpt", args.export_weights)
+        print(f"exported {out / 'ckpt'} -> {folder}")
+        return 0
+    if args.benchmark_steps:
+        result = train.benchmark(cfg, args.benchmark_steps)
+        print(json.dumps(result, indent=1))
+        return 0
+    opts = train.RunOptions(
+        resume=args.resume,
+        max_steps=args.max_steps,
+        time_budget_s=args.time_budget_s,
+        progress=not args.no_progress,
+        eval_at_end=not args.no_final_eval,
+    )
+    state, cfg, last_eval = train.train(cfg, out, opts)
+    import jax
+
+    if jax.process_index() == 0:
+        print(json.dumps({"step": int(train._host(state.step)), "eval": last_eval,
+                          "out": str(out)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Shipped occupancy-network weights: export from a training checkpoint, and load.
+
+Folder layout (default `ndfjax/weights/occnet/` in the repository):
+
+    params.npz        the network parameters, flat, keyed by '/'-joined pytree paths
+    config.json       {"net": OccNetConfig fields, "train": the full TrainConfig, "step": int}
+    SHA256SUMS        "<sha256>  <file>" per line, for every other file (sha256sum -c format)
+    train_log.jsonl   the training log (JSON lines)
+    curves.png        loss and IoU curves
+
+`load_pretrained` verifies every listed checksum before reading anything, so a truncated or
+corrupted download fails loudly, naming the file and how to retrain.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import jax
+
+from ndfjax import occnet, train
+
+DEFAULT_DIR = Path(__file__).resolve().parent / "weights" / "occnet"
+CHECKSUM_FILE = "SHA256SUMS"
+REQUIRED = ("params.npz", "config.json")
+
+RETRAIN_HINT = (
+    "Retrain and export with: python -m experiments.train_occnet --preset reference "
+    "--out runs/occnet && python -m experiments.train_occnet --out runs/occnet "
+    "--export-weights ndfjax/weights/occnet (see docs/TRAINING.md)."
+)
+
+
+def _read_checksums(folder: Path) -> dict[str, str]:
+    path = folder / CHECKSUM_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"pretrained weights: {path} is missing. {RETRAIN_HINT}")
+    sums = {}
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 2 or len(parts[0]) != 64:
+            raise ValueError(f"pretrained weights: {path} has a malformed line {line!r}. "
+                             f"{RETRAIN_HINT}")
+        sums[parts[1].lstrip("*")] = parts[0]
+    return sums
+
+
+def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNetConfig, dict]:
+    """Loads shipped VN-OccNet weights after verifying their checksums.
+
+    Args:
+      path: the weights folder (None: ndfjax/weights/occnet/ in the repository).
+
+    Returns:
+      (OccNetConfig, params) ready for occnet.encode / occupancy_logit / point_descriptor.
+
+    Raises:
+      FileNotFoundError: naming the missing folder or file, with the command to retrain.
+      ValueError: naming the file whose checksum, structure or content is wrong.
+    """
+    folder = Path(path) if path is not None else DEFAULT_DIR
+    if not folder.is_dir():
+        raise FileNotFoundError(f"pretrained weights folder {folder} does not exist. {RETRAIN_HINT}")
+    sums = _read_checksums(folder)
+    for name in REQUIRED:
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"pretrained weights: {folder / name} is missing. {RETRAIN_HINT}")
+        if name not in sums:
+            raise ValueError(f"pretrained weights: {folder / CHECKSUM_FILE} lists no checksum for "
+                             f"{name}. {RETRAIN_HINT}")
+    for name, expected in sums.items():
+        f = folder / name
+        if not f.is_file():
+            raise FileNotFoundError(f"pretrained weights: {f} is missing. {RETRAIN_HINT}")
+        got = train.sha256_file(f)
+        if got != expected:
+            raise ValueError(
+                f"pretrained weights: {f} is corrupted or truncated (SHA-256 {got[:16]}... "
+                f"differs from {expected[:16]}... in {CHECKSUM_FILE}). {RETRAIN_HINT}"
+            )
+    try:
+        meta = json.loads((folder / "config.json").read_text())
+        net_cfg = train.dataclass_from_dict(occnet.OccNetConfig, meta["net"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"pretrained weights: {folder / 'config.json'} is invalid: {e}. "
+                         f"{RETRAIN_HINT}") from e
+    template = jax.eval_shape(lambda: occnet.init(jax.random.key(0), net_cfg))
+    try:
+        flat = train.load_npz_verified(folder / "params.npz", None)
+        params = train.unflatten_like(template, flat, source=str(folder / "params.npz"))
+    except ValueError as e:
+        raise ValueError(f"{e} {RETRAIN_HINT}") from e
+    return net_cfg, params
+
+
+def export_weights(ckpt_dir: str | os.PathLike, out_dir: str | os.PathLike) -> Path:
+    """Writes the shipped-weights folder from a training checkpoint.
+
+    The training log and curves are taken from the checkpoint's run folder (the parent of
+    ckpt_dir) when present; curves.png is regenerated from the log.
+
+    Args:
+      ckpt_dir: a checkpoint folder written by train.save_checkpoint (e.g. runs/occnet/ckpt).
+      out_dir: the weights folder to (re)write.
+
+    Returns:
+      out_dir as a Path.
+    """
+    ckpt_dir, out_dir = Path(ckpt_dir), Path(out_dir)
+    state, cfg = train.load_checkpoint(ckpt_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    train.atomic_write_bytes(out_dir / "params.npz",
+                             train.npz_bytes(train.flatten_tree(state.params)))
+    meta = {
+        "net": train._to_jsonable(cfg.to_dict()["net"]),
+        "train": cfg.to_dict(),
+        "step": int(state.step),
+        "n_params": int(sum(a.size for a in train.flatten_tree(state.params).values())),
+    }
+    train.atomic_write_bytes(out_dir / "config.json", json.dumps(meta, indent=1).encode())
+    files = ["params.npz", "config.json"]
+    log = ckpt_dir.parent / "train_log.jsonl"
+    if log.is_file():
+        shutil.copyfile(log, out_dir / "train_log.jsonl")
+        train.plot_curves(out_dir / "train_log.jsonl", out_dir / "curves.png")
+        files += ["train_log.jsonl", "curves.png"]
+    lines = [f"{train.sha256_file(out_dir / f)}  {f}" for f in files]
+    train.atomic_write_bytes(out_dir / CHECKSUM_FILE, ("\n".join(lines) + "\n").encode())
+    return out_dir
