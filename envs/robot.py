@@ -23,13 +23,16 @@ Each phase has a bounded number of physics steps and a named failure reason.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any, NamedTuple
 
 import mink
 import mujoco
 import numpy as np
+
+from envs import scene as scene_lib
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 ARM_ACTUATORS = tuple(f"panda_act{i}" for i in range(1, 8))
@@ -340,6 +343,7 @@ class _IKProblem:
         frozen = sorted(set(range(model.nv)) - {int(d) for d in self.idx.arm_dof})
         self.constraints = [mink.DofFreezingTask(model, frozen)] if frozen else []
         self.tasks = [self.frame_task, self.posture_task]
+        self.check_data = mujoco.MjData(model)  # scratch data for collision checks
 
 
 _PROBLEM_CACHE: dict[tuple[int, IKConfig], tuple[mujoco.MjModel, _IKProblem]] = {}
@@ -382,8 +386,6 @@ def _attempt(
     q_full[idx.arm_qpos] = np.clip(q0, idx.arm_lower, idx.arm_upper)
     q_full[idx.finger_qpos] = finger_m
     conf.update(q_full)
-    # A start already touching (e.g. fingers opened against a wall) may stay as deep, no deeper.
-    d_start = _min_collision_distance(prob) if prob.collision_pairs else np.inf
     prob.posture_task.set_cost(prob.posture_cost)
     posture_on = True
     best = (np.inf, None, np.inf, np.inf)  # (score, q, pos, rot)
@@ -402,7 +404,7 @@ def _attempt(
             best = (score, conf.data.qpos[idx.arm_qpos].copy(), pos_err, rot_err)
         if score <= 1.0:
             # The limit is linearised: verify the converged pose really is clear of collisions.
-            if prob.collision_pairs and _min_collision_distance(prob) < min(0.0, d_start) - 1e-3:
+            if prob.collision_pairs and _penetrates_more(prob, q_full):
                 reason = "in_collision"
                 best = (1e6 + score, conf.data.qpos[idx.arm_qpos].copy(), pos_err, rot_err)
             else:
@@ -441,14 +443,28 @@ def _attempt(
     return q_best, pos_best, rot_best, it, reason, score_best
 
 
-def _min_collision_distance(prob: _IKProblem) -> float:
-    """Smallest distance (m) between the collision-avoidance geom pairs at the current q."""
-    data = prob.configuration.data
+def _min_collision_distance(model: mujoco.MjModel, data: mujoco.MjData, pairs) -> float:
+    """Smallest distance (m) between the geom pairs in data (capped at 0.05 m)."""
     fromto = np.zeros(6)
-    dmin = np.inf
-    for g1, g2 in prob.collision_pairs:
-        dmin = min(dmin, mujoco.mj_geomDistance(prob.model, data, g1, g2, 0.05, fromto))
+    dmin = 0.05
+    for g1, g2 in pairs:
+        dmin = min(dmin, mujoco.mj_geomDistance(model, data, g1, g2, 0.05, fromto))
     return float(dmin)
+
+
+def _penetrates_more(prob: _IKProblem, q_full_start: np.ndarray, tol_m: float = 1e-3) -> bool:
+    """Whether the current IK pose penetrates the environment deeper than the start did.
+
+    A start already touching (e.g. fingers opened against a shelf wall) may stay as deep, no deeper.
+    """
+    d_now = _min_collision_distance(prob.model, prob.configuration.data, prob.collision_pairs)
+    if d_now >= -tol_m:
+        return False
+    data = prob.check_data
+    data.qpos[:] = q_full_start
+    mujoco.mj_kinematics(prob.model, data)
+    d_start = _min_collision_distance(prob.model, data, prob.collision_pairs)
+    return d_now < min(0.0, d_start) - tol_m
 
 
 def _restart_seeds(prob: _IKProblem, T_target: np.ndarray, cfg: IKConfig) -> list[np.ndarray]:
@@ -530,29 +546,26 @@ def solve_ik(
     return IKResult(q, success, pos_err, rot_err, total_iters, reason, attempts)
 
 
-def ik_candidates(
+def iter_ik_solutions(
     model: mujoco.MjModel,
     T_world_tcp_target: np.ndarray,
     q_init: np.ndarray,
     cfg: IKConfig,
-    max_candidates: int = 4,
     finger_opening_m: float | None = None,
     distinct_rad: float = 0.3,
-) -> list[np.ndarray]:
-    """Distinct converged IK solutions: from q_init first, then from the restart seeds.
+) -> Iterator[np.ndarray]:
+    """Yields distinct converged IK solutions lazily: from q_init first, then the restart seeds.
 
     Used where the first solution is not enough, e.g. a pre-grasp pose from which the straight
-    approach and lift must also be feasible.
+    approach and lift must also be feasible; the caller stops consuming when satisfied.
 
     Args:
         model, T_world_tcp_target, q_init, cfg, finger_opening_m: as in `solve_ik`.
-        max_candidates: stop after this many solutions.
-        distinct_rad: solutions closer than this (max abs joint difference) to a kept one are
-            dropped.
+        distinct_rad: solutions closer than this (max abs joint difference) to an earlier one are
+            skipped.
 
-    Returns:
-        Up to max_candidates (7,) arm configurations (rad), in the order found; empty when none
-        converged.
+    Yields:
+        (7,) arm configurations (rad), within the joint limits.
     """
     T_target = _check_pose(T_world_tcp_target, "T_world_tcp_target")
     q_init = np.asarray(q_init, dtype=np.float64)
@@ -560,15 +573,27 @@ def ik_candidates(
         raise ValueError(f"q_init must be a finite (7,) arm configuration, got {q_init.shape}")
     finger_m = cfg.finger_opening_m if finger_opening_m is None else float(finger_opening_m)
     prob = _get_problem(model, cfg)
-    prob.frame_task.set_target(mink.SE3.from_matrix(T_target))
-    out: list[np.ndarray] = []
+    found: list[np.ndarray] = []
     for seed in [q_init, *_restart_seeds(prob, T_target, cfg)]:
+        # Set the target every time: the caller may have solved other targets in between.
+        prob.frame_task.set_target(mink.SE3.from_matrix(T_target))
         q, _, _, _, reason, _ = _attempt(prob, T_target, seed, cfg, finger_m)
-        if reason == "converged" and all(np.max(np.abs(q - k)) > distinct_rad for k in out):
-            out.append(q)
-            if len(out) >= max_candidates:
-                break
-    return out
+        if reason == "converged" and all(np.max(np.abs(q - k)) > distinct_rad for k in found):
+            found.append(q)
+            yield q
+
+
+def ik_candidates(
+    model: mujoco.MjModel,
+    T_world_tcp_target: np.ndarray,
+    q_init: np.ndarray,
+    cfg: IKConfig,
+    max_candidates: int = 4,
+    finger_opening_m: float | None = None,
+) -> list[np.ndarray]:
+    """Up to max_candidates distinct IK solutions (see `iter_ik_solutions`); empty if none."""
+    it = iter_ik_solutions(model, T_world_tcp_target, q_init, cfg, finger_opening_m)
+    return list(itertools.islice(it, max_candidates))
 
 
 def ik_config_for_scene(scene: Any, **overrides: Any) -> IKConfig:
@@ -848,25 +873,9 @@ def trajectory_samples(log: dict[str, np.ndarray]) -> list[tuple]:
 
 
 def _object_pose(scene: Any) -> np.ndarray:
-    from envs import scene as scene_mod
-
-    fn = getattr(scene_mod, "get_object_pose", None)
-    try:
-        if fn is not None:
-            return np.asarray(fn(scene), dtype=np.float64)
-        return np.asarray(scene.get_object_pose(), dtype=np.float64)
-    except Exception:  # a scene without an object
+    if not getattr(scene, "has_object", True):
         return np.full((4, 4), np.nan)
-
-
-def _hold_object(scene: Any, on: bool) -> None:
-    from envs import scene as scene_mod
-
-    fn = getattr(scene_mod, "hold_object", None)
-    if fn is not None:
-        fn(scene, on)
-    else:
-        scene.hold_object(on)
+    return scene_lib.get_object_pose(scene)
 
 
 class Executor:
@@ -880,7 +889,9 @@ class Executor:
         self.log = log if log is not None else TrajectoryLog(cfg.log_hz)
         self.gripper_ctrl = float(scene.data.ctrl[self.idx.gripper_ctrl])
         self.ik_s = 0.0
+        self.ik_cpu_s = 0.0
         self.physics_s = 0.0
+        self.physics_cpu_s = 0.0
         self.physics_steps = 0
         self.ik_iters = 0
 
@@ -897,14 +908,15 @@ class Executor:
 
     # -- primitives -----------------------------------------------------------------------------
     def ik(self, T: np.ndarray, q_init: np.ndarray, cfg: IKConfig | None = None) -> IKResult:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = solve_ik(self.scene.model, T, q_init, cfg or self.cfg.ik, self.finger_opening())
         self.ik_s += time.perf_counter() - t0
+        self.ik_cpu_s += time.process_time() - c0
         self.ik_iters += res.iters
         return res
 
     def line(self, T_goal: np.ndarray) -> CartesianPath:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         # Start the line from the commanded pose of the current joint state.
         q0 = self.q_arm()
         f = self.finger_opening()
@@ -917,6 +929,7 @@ class Executor:
             finger_opening_m=f,
         )
         self.ik_s += time.perf_counter() - t0
+        self.ik_cpu_s += time.process_time() - c0
         self.ik_iters += path.iters
         return path
 
@@ -930,10 +943,11 @@ class Executor:
             plans of the chosen start; n_ok the number of lines that succeeded for the best start
             (== len(T_line_goals) on success).
         """
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         m = self.scene.model
-        cands = ik_candidates(
-            m, T_start, self.q_arm(), self.cfg.ik, self.cfg.n_entry_candidates, finger_m
+        cands = itertools.islice(
+            iter_ik_solutions(m, T_start, self.q_arm(), self.cfg.ik, finger_m),
+            self.cfg.n_entry_candidates,
         )
         best: tuple[np.ndarray | None, list[CartesianPath], int] = (None, [], -1)
         for q_start in cands:
@@ -951,15 +965,17 @@ class Executor:
             if len(paths) == len(T_line_goals):
                 break
         self.ik_s += time.perf_counter() - t0
+        self.ik_cpu_s += time.process_time() - c0
         return best
 
     def _step(self, q_cmd: np.ndarray) -> None:
         d = self.scene.data
         d.ctrl[self.idx.arm_ctrl] = q_cmd
         d.ctrl[self.idx.gripper_ctrl] = self.gripper_ctrl
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         mujoco.mj_step(self.scene.model, d)
         self.physics_s += time.perf_counter() - t0
+        self.physics_cpu_s += time.process_time() - c0
         self.physics_steps += 1
         self.log.maybe_record(self.scene, self.idx)
 
@@ -1081,7 +1097,7 @@ def grasp(ex: Executor, T_world_tcp_grasp: np.ndarray) -> PhaseResult:
     q_f = ex.gripper(0.0)
     if np.max(q_f) < ex.cfg.empty_close_m:
         return PhaseResult(False, "grasp_empty")
-    _hold_object(ex.scene, False)
+    scene_lib.hold_object(ex.scene, False)
     return _OK
 
 
@@ -1147,8 +1163,9 @@ class MotionResult(NamedTuple):
         reason: "" on success, else the failing phase's reason.
         phase: the last phase attempted ("grasp", "lift", "place", "done").
         log: trajectory log arrays (see `TrajectoryLog.arrays`).
-        timing: seconds spent in IK ("ik_s") and physics ("physics_s"), "wall_s", "physics_steps",
-            "ik_iters", "sim_s".
+        timing: wall seconds spent in IK ("ik_s") and physics ("physics_s"), the same in process
+            CPU time ("ik_cpu_s", "physics_cpu_s"), "wall_s", "physics_steps", "ik_iters" (IK
+            steps of the straight lines), "sim_s".
     """
 
     success: bool
@@ -1196,6 +1213,8 @@ def execute_pick_place(
     timing = {
         "ik_s": ex.ik_s,
         "physics_s": ex.physics_s,
+        "ik_cpu_s": ex.ik_cpu_s,
+        "physics_cpu_s": ex.physics_cpu_s,
         "physics_steps": float(ex.physics_steps),
         "ik_iters": float(ex.ik_iters),
         "sim_s": float(scene.data.time) - sim_t0,

@@ -132,6 +132,7 @@ def bench_pick_place(n: int) -> list[dict]:
             reason=res.reason,
             log_rows=int(res.log["t"].shape[0]),
             other_s=res.timing["wall_s"] - res.timing["ik_s"] - res.timing["physics_s"],
+            other_cpu_s=row["cpu_s"] - res.timing["ik_cpu_s"] - res.timing["physics_cpu_s"],
             us_per_physics_step=1e6
             * res.timing["physics_s"]
             / max(1.0, res.timing["physics_steps"]),
@@ -158,16 +159,16 @@ def _markdown(result: dict) -> str:
     if result["pick_place"]:
         lines += [
             "",
-            "| trial | success | wall s | CPU s | IK s | physics s | other s | physics steps "
-            "| sim s |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| trial | success | wall s | IK s | physics s | other s | CPU s | IK CPU s "
+            "| physics CPU s | other CPU s | physics steps | sim s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in result["pick_place"]:
             lines.append(
                 f"| {r['trial']} | {r['success']} {r['reason']} | {r['wall_s']:.3f} | "
-                f"{r['cpu_s']:.3f} | "
                 f"{r['ik_s']:.3f} | {r['physics_s']:.3f} | {r['other_s']:.3f} | "
-                f"{int(r['physics_steps'])} | {r['sim_s']:.2f} |"
+                f"{r['cpu_s']:.3f} | {r['ik_cpu_s']:.3f} | {r['physics_cpu_s']:.3f} | "
+                f"{r['other_cpu_s']:.3f} | {int(r['physics_steps'])} | {r['sim_s']:.2f} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -121,8 +121,31 @@ def pose_energy(
             f"target must have shape (Q, D) = ({query_pts_q.shape[0]}, {d}) for layers="
             f"{layers!r}, got {tuple(target.shape)}."
         )
-    desc = pose_descriptor(params, cfg, latent, T_world_q, query_pts_q, layers)
-    return descriptor_distance(desc, target, metric)
+    _check_pose(T_world_q)
+    _check_query(query_pts_q)
+    R_world_q, t_world_q = T_world_q[:3, :3], T_world_q[:3, 3]
+    query_pts_world = query_pts_q @ R_world_q.T + t_world_q  # (Q, 3)
+
+    def point_term(x_world, target_row):
+        # Same value as descriptor_distance(pose_descriptor(...), target), but normalising and
+        # comparing layer by layer: the concatenated (Q, D) descriptor and difference are never
+        # built, which matters when this is vmapped over thousands of poses.
+        pieces = occnet.descriptor_pieces(params, cfg, latent, x_world, layers)
+        sq = sum(jnp.sum(a * a) for a in pieces)
+        is_zero = sq <= 0.0
+        # Double where: 1/sqrt(sq) and its gradient are infinite at sq = 0 (as vn.safe_normalize).
+        inv_norm = jnp.where(is_zero, 0.0, jax.lax.rsqrt(jnp.where(is_zero, 1.0, sq)))
+        total, start = 0.0, 0
+        for a in pieces:
+            diff = a * inv_norm - target_row[start : start + a.shape[0]]
+            total = total + (jnp.sum(jnp.abs(diff)) if metric == "l1" else jnp.sum(diff * diff))
+            start += a.shape[0]
+        return total
+
+    per_point = jax.vmap(point_term)(query_pts_world, target)  # (Q,)
+    if metric == "l1":
+        return jnp.sum(per_point) / (per_point.shape[0] * d)
+    return jnp.mean(per_point)
 
 
 def batched_pose_energy(
@@ -147,10 +170,11 @@ def batched_pose_energy(
       target: (Q, D) target descriptors.
       metric: "l1" or "l2".
       layers: "all", "first" or "last".
-      chunk_size: None evaluates all B poses at once (one vmap; B*Q*D descriptor entries live at
-        once, e.g. 4096*500*2049 floats = 16.8 GB at defaults). An integer evaluates chunks of
-        that many poses in sequence (`jax.lax.map`), bounding memory by the chunk; still one
-        jit-able call.
+      chunk_size: None evaluates all B poses at once (one vmap): every layer's activations of
+        all B*Q points are live at once; for 4096 poses x 500 points at defaults XLA (CPU
+        compile, `experiments/param_count.py --memory`) estimates 31.5 GB of temporaries. An
+        integer evaluates chunks of that many poses in sequence (`jax.lax.map`), bounding
+        memory by the chunk (3.9 GB for chunk_size=512); still one jit-able call.
 
     Returns:
       (B,) energies.

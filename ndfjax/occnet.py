@@ -370,16 +370,36 @@ def point_descriptor(
     Returns:
       (D,) unit vector, D = descriptor_dim(cfg, layers).
     """
+    desc = jnp.concatenate(descriptor_pieces(params, cfg, latent, x_world, layers))  # (2049,)
+    return vn.safe_normalize(desc)
+
+
+def descriptor_pieces(
+    params: dict, cfg: OccNetConfig, latent: Latent, x_world: jax.Array, layers: str = "all"
+) -> list[jax.Array]:
+    """The un-normalised layer activations that `point_descriptor` concatenates, in order.
+
+    Lets callers (e.g. `fields.pose_energy`) normalise and compare piece by piece without
+    materialising the concatenated descriptor.
+
+    Args:
+      params: from `init`.
+      cfg: network sizes.
+      latent: from `encode`.
+      x_world: (3,) query point, world frame, metres.
+      layers: "all", "first" or "last".
+
+    Returns:
+      List of 1-D arrays whose lengths sum to descriptor_dim(cfg, layers).
+    """
     _check_layers(layers)
     _check_point(x_world)
     acts, _ = _decoder_activations(params, cfg, latent, x_world)
     if layers == "first":
-        desc = acts[0]
-    elif layers == "last":
-        desc = acts[-1]
-    else:
-        desc = jnp.concatenate(acts)  # (2049,) at defaults
-    return vn.safe_normalize(desc)
+        return [acts[0]]
+    if layers == "last":
+        return [acts[-1]]
+    return acts
 
 
 def _check_points(x_world) -> None:

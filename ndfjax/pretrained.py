@@ -65,11 +65,15 @@ def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNe
     """
     folder = Path(path) if path is not None else DEFAULT_DIR
     if not folder.is_dir():
-        raise FileNotFoundError(f"pretrained weights folder {folder} does not exist. {RETRAIN_HINT}")
+        raise FileNotFoundError(
+            f"pretrained weights folder {folder} does not exist. {RETRAIN_HINT}"
+        )
     sums = _read_checksums(folder)
     for name in REQUIRED:
         if not (folder / name).is_file():
-            raise FileNotFoundError(f"pretrained weights: {folder / name} is missing. {RETRAIN_HINT}")
+            raise FileNotFoundError(
+                f"pretrained weights: {folder / name} is missing. {RETRAIN_HINT}"
+            )
         if name not in sums:
             raise ValueError(f"pretrained weights: {folder / CHECKSUM_FILE} lists no checksum for "
                              f"{name}. {RETRAIN_HINT}")

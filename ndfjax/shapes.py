@@ -1,4 +1,4 @@
-"""Procedural object categories (mug, bowl, bottle): parameters, exact SDF in JAX, meshes, collision pieces.
+"""Procedural mugs, bowls and bottles: parameters, exact SDF in JAX, meshes, collision pieces.
 
 Every object is a closed 2-D profile polygon in the (r, z) half-plane revolved about the object z
 axis, plus (mugs only) a handle: a tube of elliptical cross-section swept along a circular arc in
@@ -26,8 +26,13 @@ still a deterministic function of the seed):
     handle arc half-angle         U[85, 105]
     handle cross-section          in-plane half-thickness U[0.0035, 0.0055], width half-axis
                                   U[0.004, 0.008]
-    Derived: the handle ends sit at the wall mid-surface, the arc is scaled along the chord by
-    `handle_scale` in [0.6, 1.4] (redrawn otherwise); the hole must clear a 1 cm peg by 1.5 mm.
+    Derived: the handle ends sit at the wall mid-surface (the chord between them follows the wall's
+    taper), the arc is scaled along the chord by handle_scale = (L / 2) / (R sin(half-angle)),
+    which must lie in [0.5, 2] (observed 0.63-1.49 over 200 seeds); the in-plane half-thickness is
+    divided by sqrt(handle_scale) before scaling. A draw is rejected unless the handle ends sink
+    into the wall (cap points inside the wall solid), no handle point enters the cavity, the
+    handle stays 2 mm below the rim and above the table, and the hole's centre is at least
+    1 cm + 1.5 mm from every surface (a 1 cm peg passes along +y with 1.5 mm clearance).
   bowl
     outer rim radius R            U[0.05, 0.10]      (10-20 cm across)
     height                        R * U[0.35, 0.70]
@@ -36,6 +41,8 @@ still a deterministic function of the seed):
     wall thickness                U[0.003, 0.006]
     foot ring (probability 0.5)   height U[0.004, 0.008], outer radius bottom radius *
                                   U[0.85, 1.0], ring width U[0.003, 0.006]
+    The outer profile is an elliptical arc from the flat bottom (tangent horizontal) to the rim
+    (tangent at the rim angle); the inner surface is its inward normal offset by the wall.
   bottle (a closed solid)
     height H                      U[0.15, 0.30]
     body radius                   U[0.030, 0.045]    (bottom radius = body radius * U[0.95, 1])
@@ -46,6 +53,8 @@ still a deterministic function of the seed):
     shoulder exponent k           U[1.0, 2.5]        (1: conical, larger: rounder shoulder)
     bottom chamfer                U[0.002, 0.006]
     shoulder height = H - body - neck - lip, at least 0.01 (redrawn otherwise).
+    Body diameters are 6-9 cm (a Panda hand opens 8 cm); the neck and lip (diameter <= 4.2 cm)
+    are always graspable.
 
 SDF accuracy: the revolved profile's SDF is exact (2-D signed distance to the polygon in the
 (r, z) half-plane). The handle's value is a conservative bound (|value| <= true distance): the

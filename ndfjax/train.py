@@ -125,7 +125,9 @@ class TrainConfig:
         if self.steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.steps}.")
         if self.lr_schedule not in ("constant", "cosine"):
-            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}.")
+            raise ValueError(
+                f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}."
+            )
         if self.data_parallel not in ("auto", "on", "off"):
             raise ValueError(
                 f"data_parallel must be 'auto', 'on' or 'off', got {self.data_parallel!r}."
@@ -764,8 +766,8 @@ def load_npz_verified(path: Path, expected_sha256: str | None) -> dict[str, np.n
         if got != expected_sha256:
             raise ValueError(
                 f"checkpoint file {path} is corrupted or truncated: SHA-256 {got[:16]}... does not "
-                f"match the recorded {expected_sha256[:16]}.... Restore it or delete the checkpoint "
-                "folder and retrain."
+                f"match the recorded {expected_sha256[:16]}.... Restore it, or delete the "
+                "checkpoint folder and retrain."
             )
     try:
         with np.load(path, allow_pickle=False) as z:

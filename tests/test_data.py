@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ndfjax import data
+from ndfjax import cameras, data, raycast
 
 _SURFACE_TOL_M = 1e-3  # the task's bound for noise-free hits; the tracer is ~1 um
 
@@ -50,6 +50,8 @@ def make_sample_jit():
     return jax.jit(data.make_sample, static_argnames=("cfg", "shape_fns"))
 
 
+# One camera rig passed explicitly everywhere, so that the jitted functions compile once.
+_RIG = raycast.stack_cameras(cameras.default_cameras())
 _partial_cloud = jax.jit(data.partial_cloud, static_argnames=("cfg", "shape_fns"))
 _sample_pose = jax.jit(data.sample_pose, static_argnames=("mode", "cfg", "shape_fns"))
 
@@ -57,9 +59,9 @@ _sample_pose = jax.jit(data.sample_pose, static_argnames=("mode", "cfg", "shape_
 def test_sample_shapes_finiteness_and_determinism(make_sample_jit):
     """Shapes and dtypes as documented, finite, and a pure function of the key."""
     params = _params()
-    s1 = make_sample_jit(jax.random.key(0), params, _CFG, shape_fns=CAPSULE)
-    s2 = make_sample_jit(jax.random.key(0), params, _CFG, shape_fns=CAPSULE)
-    s3 = make_sample_jit(jax.random.key(1), params, _CFG, shape_fns=CAPSULE)
+    s1 = make_sample_jit(jax.random.key(0), params, _CFG, _RIG, shape_fns=CAPSULE)
+    s2 = make_sample_jit(jax.random.key(0), params, _CFG, _RIG, shape_fns=CAPSULE)
+    s3 = make_sample_jit(jax.random.key(1), params, _CFG, _RIG, shape_fns=CAPSULE)
     assert s1.cloud.shape == (256, 3) and s1.query.shape == (300, 3) and s1.occ.shape == (300,)
     assert s1.T_world_obj.shape == (4, 4) and s1.occ.dtype == jnp.float32
     assert int(s1.category) == 7 and bool(s1.valid)
@@ -76,7 +78,7 @@ def test_cloud_on_surface_and_labels_match_occupancy(make_sample_jit):
     params = _params()
     fractions = []
     for seed in range(3):
-        s = make_sample_jit(jax.random.key(seed), params, _CFG, shape_fns=CAPSULE)
+        s = make_sample_jit(jax.random.key(seed), params, _CFG, _RIG, shape_fns=CAPSULE)
         T_obj_world = np.linalg.inv(np.asarray(s.T_world_obj, np.float64))
         cloud_obj = np.asarray(s.cloud) @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
         sdf_cloud = np.asarray(jax.vmap(lambda p: _capsule_sdf(params, p))(jnp.asarray(cloud_obj, jnp.float32)))
@@ -112,12 +114,10 @@ def test_upright_pose_rests_on_table_and_arbitrary_is_above():
 
 def test_camera_subset_only_uses_chosen_cameras():
     """With one camera enabled, every cloud point is seen by that camera (lies on its visible side)."""
-    from ndfjax import cameras
-
     params = _params()
     T = jnp.eye(4)
     mask = jnp.array([False, True, False, False])
-    cloud, n_valid = _partial_cloud(jax.random.key(3), params, T, _CFG.cloud, mask, shape_fns=CAPSULE)
+    cloud, n_valid = _partial_cloud(jax.random.key(3), params, T, _CFG.cloud, mask, _RIG, shape_fns=CAPSULE)
     assert int(n_valid) > 32
     cam = cameras.default_cameras()[1]
     # Points visible from camera 1 have their outward normal towards it; the capsule normal is radial.
@@ -126,7 +126,7 @@ def test_camera_subset_only_uses_chosen_cameras():
     normals = cloud - np.stack([0 * z, 0 * z, z], -1)
     to_cam = cam.position_world - cloud
     assert np.all(np.sum(normals * to_cam, axis=1) > 0)
-    cloud_all, n_all = _partial_cloud(jax.random.key(3), params, T, _CFG.cloud, jnp.ones(4, bool),
+    cloud_all, n_all = _partial_cloud(jax.random.key(3), params, T, _CFG.cloud, jnp.ones(4, bool), _RIG,
                                       shape_fns=CAPSULE)
     assert int(n_all) > 2 * int(n_valid)
 
@@ -142,8 +142,6 @@ def test_depth_noise_moves_points_off_the_surface():
 def test_unseen_object_is_invalid_not_nan(make_sample_jit):
     """Cameras that look away from the workspace: partial_cloud reports n_valid == 0 and a zero
     cloud; make_sample retries its poses, then returns valid=False with finite values."""
-    from ndfjax import cameras, raycast
-
     params = _params()
     away = [cameras.CameraSpec(name=f"away{i}", T_world_cam=cameras.look_at([0.0, 0.0, 1.0 + i], [0.0, 0.0, 5.0 + i],
                                                                             up_world=(1.0, 0.0, 0.0)))

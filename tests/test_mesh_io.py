@@ -70,7 +70,9 @@ def test_grid_sdf_close_to_exact_sdf(tmp_path):
 
 def _box_with_one_face_removed():
     box = trimesh.creation.box((0.04, 0.05, 0.06))
-    return trimesh.Trimesh(box.vertices, box.faces[2:], process=False)
+    top = box.face_normals[:, 2] > 0.5  # the two triangles of the +z side
+    assert top.sum() == 2
+    return trimesh.Trimesh(box.vertices, box.faces[~top], process=False)
 
 
 def test_open_box_is_repaired(tmp_path):

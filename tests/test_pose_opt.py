@@ -58,8 +58,9 @@ def test_recovers_known_pose_on_synthetic_energy(parametrisation):
     assert float(res.best_energy) == float(np.min(np.asarray(res.energy_all)))
     # Outputs are rigid transforms.
     R = np.asarray(res.T_all[:, :3, :3], np.float64)
-    np.testing.assert_allclose(R @ np.transpose(R, (0, 2, 1)), np.broadcast_to(np.eye(3), R.shape),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        R @ np.transpose(R, (0, 2, 1)), np.broadcast_to(np.eye(3), R.shape), atol=1e-5
+    )
     np.testing.assert_allclose(np.asarray(res.T_all[:, 3]), np.tile([0, 0, 0, 1.0], (16, 1)))
 
 
@@ -75,8 +76,9 @@ def test_trajectory_records_energy_before_each_update_and_decreases():
     assert np.all(traj[:, -1] < traj[:, 0])
     # energy_all is evaluated after the last update, so it is not the last trajectory entry.
     assert np.all(np.asarray(res.energy_all) <= traj[:, -1] + 1e-6)
-    no_traj = pose_opt.optimize_poses(energy_fn, jax.random.key(2), center,
-                                      pose_opt.PoseOptConfig(n_starts=2, n_iters=3))
+    no_traj = pose_opt.optimize_poses(
+        energy_fn, jax.random.key(2), center, pose_opt.PoseOptConfig(n_starts=2, n_iters=3)
+    )
     assert no_traj.energy_traj is None
 
 
@@ -98,18 +100,18 @@ def test_starts_begin_in_the_translation_box_with_uniform_rotations():
 def test_pruning_keeps_the_best_starts_and_continues_them():
     energy_fn, T_true, center = _synthetic_problem(2)
     cfg = pose_opt.PoseOptConfig(
-        n_starts=32, n_iters=1500, prune_to=4, prune_after=100, record_trajectory=True
+        n_starts=32, n_iters=1000, lr=3e-2, prune_to=4, prune_after=100, record_trajectory=True
     )
     res = jax.jit(lambda key: pose_opt.optimize_poses(energy_fn, key, center, cfg))(
         jax.random.key(4)
     )
     assert res.T_all.shape == (4, 4, 4)
-    assert res.energy_traj.shape == (4, 1500)
+    assert res.energy_traj.shape == (4, 1000)
     rot, trans = _pose_errors(res.T_all, T_true)
     assert np.all(rot < _ROT_TOL_RAD) and np.all(trans < _TRANS_TOL_M), (rot, trans)
     # The survivors are the 4 lowest of the 32 at iteration 100: compare against the unpruned run
     # with the same key (same starts, same first 100 iterations).
-    full = pose_opt.PoseOptConfig(n_starts=32, n_iters=101, record_trajectory=True)
+    full = pose_opt.PoseOptConfig(n_starts=32, n_iters=101, lr=3e-2, record_trajectory=True)
     res_full = jax.jit(lambda key: pose_opt.optimize_poses(energy_fn, key, center, full))(
         jax.random.key(4)
     )
@@ -147,8 +149,9 @@ def test_bad_config_and_inputs_raise():
     with pytest.raises(ValueError, match="lr"):
         pose_opt.PoseOptConfig(lr=0.0)
     with pytest.raises(ValueError, match="center_world"):
-        pose_opt.optimize_poses(lambda T: jnp.sum(T), jax.random.key(0), jnp.zeros(2),
-                                pose_opt.PoseOptConfig(n_iters=1))
+        pose_opt.optimize_poses(
+            lambda T: jnp.sum(T), jax.random.key(0), jnp.zeros(2), pose_opt.PoseOptConfig(n_iters=1)
+        )
 
 
 def test_nan_start_is_never_best():
@@ -167,8 +170,9 @@ def test_nan_start_is_never_best():
 # ---------------------------------------------------------------------------------------------
 
 # A small VN-OccNet (a bit larger than tiny(), which has only 8 latent vectors).
-_NET_KW = dict(hidden_dim=16, latent_dim=16, k=8, n_encoder_blocks=2, decoder_hidden=32,
-               n_decoder_blocks=2)
+_NET_KW = dict(
+    hidden_dim=16, latent_dim=16, k=8, n_encoder_blocks=2, decoder_hidden=32, n_decoder_blocks=2
+)
 _REC_ROT_TOL_DEG = 5.0
 _REC_TRANS_TOL_M = 0.005  # the object is ~12 cm across
 

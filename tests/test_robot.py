@@ -191,6 +191,26 @@ def test_scripted_grasp_lifts_the_object(box_scene, kind):
     assert np.all(np.diff(log["t"]) > 0)
 
 
+def test_top_grasp_lifts_a_shapes_bottle():
+    """A top grasp just below the rim of a procedural bottle (ndfjax.shapes) lifts it > 5 cm."""
+    from envs import scene as scene_mod
+    from ndfjax import shapes
+
+    params = shapes.sample_params("bottle", 0)
+    top_z = float(shapes.mesh(params).bounds[1, 2])
+    scene = scene_mod.build_scene(
+        scene_mod.SceneConfig(task="bottle"), scene_mod.object_asset_from_shape(params)
+    )
+    T_obj0 = scene_mod.get_object_pose(scene)
+    ex = robot.Executor(scene, robot.MotionConfig(ik=robot.ik_config_for_scene(scene)))
+    r = robot.grasp(ex, _top_grasp(T_obj0, top_z - 0.015))
+    assert r.success, r.reason
+    r = robot.lift(ex)
+    assert r.success, r.reason
+    assert scene_mod.get_object_pose(scene)[2, 3] - T_obj0[2, 3] > 0.05
+    assert ex.object_in_hand()
+
+
 def test_closing_on_nothing_reports_grasp_empty(box_scene):
     """A grasp 25 cm beside the object closes the fingers fully: the named failure grasp_empty."""
     from envs import scene as scene_mod

@@ -80,7 +80,10 @@ def test_exp_gradient_matches_finite_differences_away_from_zero():
     g = np.asarray(jax.grad(f)(jnp.asarray(omega, jnp.float32)))
     h = 1e-3
     fd = [
-        (float(f(jnp.asarray(omega + h * e, jnp.float32))) - float(f(jnp.asarray(omega - h * e, jnp.float32))))
+        (
+            float(f(jnp.asarray(omega + h * e, jnp.float32)))
+            - float(f(jnp.asarray(omega - h * e, jnp.float32)))
+        )
         / (2 * h)
         for e in np.eye(3)
     ]
@@ -141,8 +144,9 @@ def test_random_rotation_is_orthonormal_and_uniform():
     n = 4000
     R = jax.vmap(se3.random_rotation)(jax.random.split(jax.random.key(2), n))  # (n, 3, 3)
     R = np.asarray(R, np.float64)
-    np.testing.assert_allclose(R @ np.transpose(R, (0, 2, 1)), np.broadcast_to(np.eye(3), R.shape),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        R @ np.transpose(R, (0, 2, 1)), np.broadcast_to(np.eye(3), R.shape), atol=1e-5
+    )
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
     # Under the Haar measure each entry has mean 0 and variance 1/3, so the sample mean of an entry
     # has std sqrt(1/(3n)) = 0.0091; 5 std = 0.046. A biased sampler (e.g. uniform Euler angles or

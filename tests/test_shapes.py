@@ -164,7 +164,7 @@ def test_occupancy_agrees_with_mesh_contains(meshes):
 
 
 def test_mug_is_one_body_and_handle_keeps_out_of_cavity(meshes):
-    """The handle ends sink into the wall (one connected body) and no handle point is in the cavity."""
+    """The handle ends sink into the wall (one connected body); no handle point is in the cavity."""
     for (cat, _), (p, m) in meshes.items():
         if cat != "mug":
             continue
@@ -262,3 +262,41 @@ def test_semantic_frames_are_consistent():
     assert bt["neck_radius"] < bt["lip_radius"] < bt["body_radius"]
     assert bt["shoulder_height"] < bt["neck_bottom_height"] < bt["neck_top_height"]
     assert bt["neck_top_height"] < bt["top_height"]
+
+
+@pytest.mark.slow
+def test_benchmark_sdf_throughput():
+    """Timing only (run on the GPU with -m slow -s): a 16-object batch x 1500 points, and 4096
+    rays x 64 sphere-tracing steps, as data.py uses them."""
+    import time
+
+    plist = [shapes.sample_params(shapes.CATEGORIES[i % 3], i) for i in range(16)]
+    batch = jax.tree.map(jnp.asarray, shapes.stack_params(plist))
+    pts = jax.random.uniform(jax.random.key(0), (16, 1500, 3), minval=-0.1, maxval=0.2)
+    f = jax.jit(jax.vmap(jax.vmap(shapes.sdf, (None, 0)), (0, 0)))
+    f(batch, pts).block_until_ready()
+    t0 = time.perf_counter()
+    for _ in range(20):
+        f(batch, pts).block_until_ready()
+    t_query = (time.perf_counter() - t0) / 20
+
+    def trace(params, origin, direction):
+        def step(t, _):
+            return t + jnp.maximum(shapes.sdf(params, origin + t * direction), 1e-4), None
+
+        t, _ = jax.lax.scan(step, 0.0, None, length=64)
+        return t
+
+    dirs = jax.random.normal(jax.random.key(1), (4096, 3))
+    dirs = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
+    origins = jnp.array([0.0, 0.0, 0.06]) - 0.5 * dirs
+    g = jax.jit(jax.vmap(trace, (None, 0, 0)))
+    p0 = jax.tree.map(lambda x: x[0], batch)
+    g(p0, origins, dirs).block_until_ready()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        g(p0, origins, dirs).block_until_ready()
+    t_trace = (time.perf_counter() - t0) / 5
+    print(f"\n{jax.devices()[0]}: 16 x 1500 sdf queries {t_query * 1e3:.3f} ms; "
+          f"4096 rays x 64 steps {t_trace * 1e3:.3f} ms")
+    assert np.isfinite(t_query) and np.isfinite(t_trace)

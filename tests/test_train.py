@@ -16,11 +16,9 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import jax
 import numpy as np
 import pytest
-
-
-import jax
 
 from ndfjax import pretrained, train
 
@@ -194,8 +192,8 @@ def test_program_flags_and_time_budget(tmp_path):
     assert cfg.grad_clip_norm == 1.0 and cfg.net == train.occnet.OccNetConfig.tiny()
     # A budget far below 1000 steps stops early, cleanly, with a checkpoint.
     rc = train_occnet.main(
-        ["--preset", "tiny", "--steps", "100000", "--time-budget-s", "20", "--no-progress",
-         "--out", str(tmp_path / "run")]
+        ["--preset", "tiny", "--steps", "100000", "--time-budget-s", "8", "--no-progress",
+         "--categories", "mug,bottle", "--out", str(tmp_path / "run")]
     )
     assert rc == 0
     rec = json.loads((tmp_path / "run/ckpt/state.json").read_text())

@@ -1,0 +1,504 @@
+"""The NDF pick-and-place policy, pure JAX: demo targets, the batched grasp/place solve, inversion.
+
+Method (as the reference Neural Descriptor Fields system, see docs/POLICY.md):
+
+* Targets. Grasp: the mean over K demonstrations of the pose descriptor of the gripper query
+  points at the demonstrated grasp, F(T_world_tcp_grasp_k | P_k), each demo encoded from its own
+  cloud (so centred on its own cloud mean). Place: the fixture's (rack or shelf) query points at
+  the fixture pose expressed relative to the object in its START pose,
+  T_k = inv(T_place_rel_k) @ T_world_fixture_k, described with demo k's start latent, where
+  T_place_rel_k is the object's motion from start to place
+  (T_world_obj_place_k = T_place_rel_k @ T_world_obj_start_k). By the network's SE(3)
+  equivariance this equals describing the fixture at T_world_fixture_k with the latent of the
+  cloud moved by T_place_rel_k (tested in tests/test_policy.py).
+* Solve (one trial; `jax.vmap` over trials is the batched GPU path). Encode the test cloud once;
+  optimise the TCP pose against the grasp target and the fixture pose "as it would have to stand
+  relative to the object where it is now", T_hat, against the place target, both with the
+  multi-start optimiser of `pose_opt`, returning every start's final pose and energy.
+* Place inversion. The object motion that brings the object to the fixture is
+  T_rel = T_world_fixture @ inv(T_hat); the object's place pose is T_rel @ T_world_obj_now and,
+  since the object moves rigidly with the hand, the TCP place pose is T_rel @ T_world_tcp_grasp.
+
+Place query frame. The fixture's query points are given in the fixture frame, whose origin (e.g.
+the rack's base on the table) can be far from the query points. The optimiser draws initial
+translations around the cloud centre, so the place pose is optimised for a query frame p at the
+centroid of the fixture query points (`Targets.T_fixture_p`, a pure translation) and converted
+back: T_hat_fixture = T_hat_p @ inv(T_fixture_p).
+
+Grasp post-process (optional, `PolicyConfig.grasp_refine`, after the reference): the TCP is moved
+along its closing axis (tcp y) onto the mean of the cloud points within `grasp_refine_radius_m`,
+so the fingers straddle the local thin feature (a rim, a handle, a neck) symmetrically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ndfjax import fields, occnet, pose_opt, se3
+from ndfjax.occnet import OccNetConfig
+from ndfjax.pose_opt import PoseOptConfig
+
+PRESETS = ("gpu", "cpu")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """Settings of the policy (all static: they shape the jitted computation).
+
+    Attributes:
+      layers: descriptor layers, "all" (the reference's best), "first" or "last".
+      metric: descriptor distance, "l1" (the reference's mean absolute error) or "l2".
+      grasp_opt: optimiser settings of the grasp (TCP pose) search.
+      place_opt: optimiser settings of the place (fixture pose) search.
+      n_query_points: query points used per stage (the demo's points are subsampled evenly if it
+        has more); 500 as in the reference.
+      n_cloud_points: points of the observed cloud the environment should render (1500 during
+        pose optimisation, as in the reference); the policy itself accepts any N >= k.
+      grasp_refine: apply the grasp post-process (see the module docstring).
+      grasp_refine_radius_m: radius of the cloud neighbourhood of the grasp point, metres.
+      grasp_refine_min_points: fewer neighbours than this leave the grasp unchanged.
+      solve_chunk: trials per jitted batched call in `solve_trials` (bounds memory).
+    """
+
+    layers: str = "all"
+    metric: str = "l1"
+    grasp_opt: PoseOptConfig = dataclasses.field(default_factory=PoseOptConfig)
+    place_opt: PoseOptConfig = dataclasses.field(default_factory=PoseOptConfig)
+    n_query_points: int = 500
+    n_cloud_points: int = 1500
+    grasp_refine: bool = False
+    grasp_refine_radius_m: float = 0.02
+    grasp_refine_min_points: int = 5
+    solve_chunk: int = 16
+
+    def __post_init__(self):
+        if self.layers not in occnet.LAYER_CHOICES:
+            raise ValueError(f"layers must be one of {occnet.LAYER_CHOICES}, got {self.layers!r}.")
+        if self.metric not in fields.METRICS:
+            raise ValueError(f"metric must be one of {fields.METRICS}, got {self.metric!r}.")
+        if self.n_query_points < 1 or self.n_cloud_points < 1 or self.solve_chunk < 1:
+            raise ValueError("n_query_points, n_cloud_points and solve_chunk must be >= 1.")
+        if not self.grasp_refine_radius_m > 0:
+            raise ValueError(f"grasp_refine_radius_m must be > 0, got {self.grasp_refine_radius_m}.")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> PolicyConfig:
+        """Named settings.
+
+        "gpu": the reference: 500 Adam iterations from the pose_opt default number of starts (10)
+          per stage, 500 query points, 1500 cloud points.
+        "cpu": for the 2-core CPU main job: 4 starts x 100 iterations per stage, 150 query points,
+          500 cloud points (about 40x less work per stage than "gpu"; its measured effect on
+          success is in docs/POLICY.md).
+
+        Args:
+          name: one of PRESETS.
+          **overrides: further PolicyConfig fields.
+        """
+        if name == "gpu":
+            base = cls(grasp_opt=PoseOptConfig(n_iters=500), place_opt=PoseOptConfig(n_iters=500),
+                       n_query_points=500, n_cloud_points=1500)
+        elif name == "cpu":
+            base = cls(grasp_opt=PoseOptConfig(n_starts=4, n_iters=100),
+                       place_opt=PoseOptConfig(n_starts=4, n_iters=100),
+                       n_query_points=150, n_cloud_points=500, solve_chunk=4)
+        else:
+            raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
+        return dataclasses.replace(base, **overrides)
+
+
+class Targets(NamedTuple):
+    """What the demonstrations teach (a pytree of arrays; pass it as a traced argument).
+
+    Attributes:
+      grasp_query_pts: (Q, 3) gripper query points in the TCP frame, metres.
+      grasp_target: (Q, D) mean demo descriptor of the grasp.
+      place_query_pts: (Qp, 3) fixture query points in the place query frame p, metres.
+      place_target: (Qp, D) mean demo descriptor of the place.
+      T_fixture_p: (4, 4) pose of the place query frame in the fixture frame (a translation to the
+        centroid of the fixture query points).
+    """
+
+    grasp_query_pts: jax.Array
+    grasp_target: jax.Array
+    place_query_pts: jax.Array
+    place_target: jax.Array
+    T_fixture_p: jax.Array
+
+
+class Solution(NamedTuple):
+    """Every start's outcome of one trial's solve (leading axis B when batched).
+
+    Attributes:
+      T_world_tcp_grasp: (Mg, 4, 4) final TCP poses of the grasp starts (post-processed when
+        `grasp_refine` is on).
+      grasp_energy: (Mg,) their energies (before the post-process).
+      T_world_fixture_hat: (Mp, 4, 4) final fixture poses relative to the object as it stands.
+      T_rel: (Mp, 4, 4) the object motion of each place start, T_world_fixture @ inv(T_hat).
+      place_energy: (Mp,) their energies.
+      grasp_traj: (Mg, n_iters) energies over iterations, or None (record_trajectory off).
+      place_traj: (Mp, n_iters) or None.
+      center_world: (3,) the test cloud's mean, metres.
+    """
+
+    T_world_tcp_grasp: jax.Array
+    grasp_energy: jax.Array
+    T_world_fixture_hat: jax.Array
+    T_rel: jax.Array
+    place_energy: jax.Array
+    grasp_traj: jax.Array | None
+    place_traj: jax.Array | None
+    center_world: jax.Array
+
+
+# ---------------------------------------------------------------------------------------------
+# Point clouds from files
+# ---------------------------------------------------------------------------------------------
+
+
+def load_point_cloud(path: str | os.PathLike) -> np.ndarray:
+    """Loads a point cloud from .npy (N, >=3), .npz (first array or key "points") or .ply.
+
+    Rows with NaN/inf are dropped (depth sensors write NaN for missing returns). Extra columns of
+    a .npy array (colour, normals) are ignored. A .ply mesh gives its vertices.
+
+    Args:
+      path: the file.
+
+    Returns:
+      (N, 3) float32 points, metres (the file's units: convert beforehand if they are not metres).
+
+    Raises:
+      ValueError: unknown extension, unreadable file, wrong shape, or no finite point.
+    """
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if not os.path.isfile(path):
+        raise ValueError(f"point cloud file {path!r} does not exist.")
+    if ext == ".npy":
+        pts = np.load(path, allow_pickle=False)
+    elif ext == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            key = "points" if "points" in z.files else z.files[0]
+            pts = z[key]
+    elif ext == ".ply":
+        import trimesh  # host-side only
+
+        try:
+            geom = trimesh.load(path, process=False)
+        except Exception as err:  # trimesh raises many types for bad files
+            raise ValueError(f"could not read PLY file {path!r}: {err}.") from err
+        if not hasattr(geom, "vertices"):
+            raise ValueError(f"PLY file {path!r} holds no vertices (got {type(geom).__name__}).")
+        pts = np.asarray(geom.vertices)
+    else:
+        raise ValueError(f"unsupported point cloud file {path!r}: use .npy (N, 3), .npz or .ply.")
+    pts = np.asarray(pts)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"point cloud in {path!r} must have shape (N, 3) (or (N, >3) with xyz "
+                         f"first), got {pts.shape}.")
+    pts = pts[:, :3].astype(np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.shape[0] == 0:
+        raise ValueError(f"point cloud in {path!r} has no finite point.")
+    return pts.astype(np.float32)
+
+
+def subsample_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """n points of a cloud (N, 3): a seeded subset without replacement if N >= n, else with.
+
+    Args:
+      points: (N, 3).
+      n: points wanted.
+      seed: integer seed of the choice.
+
+    Returns:
+      (n, 3) float32.
+    """
+    points = np.asarray(points, np.float32)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(points.shape[0], size=n, replace=points.shape[0] < n)
+    return points[idx]
+
+
+def _even_subset(n_total: int, n: int) -> np.ndarray:
+    """Indices of n evenly spaced entries of range(n_total) (all of them when n >= n_total)."""
+    if n >= n_total:
+        return np.arange(n_total)
+    return np.round(np.linspace(0, n_total - 1, n)).astype(np.int64)
+
+
+# ---------------------------------------------------------------------------------------------
+# Targets
+# ---------------------------------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("net_cfg", "layers"))
+def _demo_descriptor(params, net_cfg: OccNetConfig, layers: str, cloud_world, T_world_q,
+                     query_pts_q):
+    latent = occnet.encode_unchecked(params, net_cfg, cloud_world)
+    return fields.pose_descriptor(params, net_cfg, latent, T_world_q, query_pts_q, layers)
+
+
+def _check_stack(name: str, T, k: int) -> np.ndarray:
+    T = np.asarray(T, np.float32)
+    if T.shape != (k, 4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} must be finite with shape ({k}, 4, 4) (one per demo), got "
+                         f"{T.shape}.")
+    return T
+
+
+def _check_query_pts(name: str, q) -> np.ndarray:
+    q = np.asarray(q, np.float32)
+    if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] == 0 or not np.all(np.isfinite(q)):
+        raise ValueError(f"{name} must be finite (Q, 3) points with Q >= 1, got {q.shape}.")
+    return q
+
+
+def build_targets(
+    params: dict,
+    net_cfg: OccNetConfig,
+    cfg: PolicyConfig,
+    demo_clouds_world,
+    T_world_tcp_grasp,
+    query_pts_gripper,
+    T_place_rel,
+    T_world_fixture,
+    query_pts_fixture,
+) -> Targets:
+    """Grasp and place targets from K demonstrations.
+
+    Args:
+      params: occnet parameters.
+      net_cfg: network sizes.
+      cfg: policy settings (layers, n_query_points).
+      demo_clouds_world: K clouds, each (N_k, 3) world metres, of the object in its START pose
+        (a list, or a (K, N, 3) array); the sizes may differ.
+      T_world_tcp_grasp: (K, 4, 4) demonstrated TCP grasp poses.
+      query_pts_gripper: (Q0, 3) gripper query points in the TCP frame (evenly subsampled to
+        cfg.n_query_points).
+      T_place_rel: (K, 4, 4) object motion start -> place of each demo.
+      T_world_fixture: (K, 4, 4) fixture pose in each demo scene.
+      query_pts_fixture: (Q0p, 3) fixture query points in the fixture frame (subsampled likewise).
+
+    Returns:
+      Targets.
+    """
+    clouds = [np.asarray(c, np.float32) for c in demo_clouds_world]
+    k = len(clouds)
+    if k == 0:
+        raise ValueError("no demonstrations given (K = 0); record demos first.")
+    for i, c in enumerate(clouds):
+        try:
+            occnet.validate_cloud(c, net_cfg)
+        except ValueError as err:
+            raise ValueError(f"demo {i}: {err}") from err
+    T_grasp = _check_stack("T_world_tcp_grasp", T_world_tcp_grasp, k)
+    T_rel = _check_stack("T_place_rel", T_place_rel, k)
+    T_fix = _check_stack("T_world_fixture", T_world_fixture, k)
+    q_g = _check_query_pts("query_pts_gripper", query_pts_gripper)
+    q_f = _check_query_pts("query_pts_fixture", query_pts_fixture)
+    q_g = q_g[_even_subset(q_g.shape[0], cfg.n_query_points)]
+    q_f = q_f[_even_subset(q_f.shape[0], cfg.n_query_points)]
+
+    centroid = q_f.mean(axis=0)
+    T_fixture_p = np.eye(4, dtype=np.float32)
+    T_fixture_p[:3, 3] = centroid
+    q_p = q_f - centroid  # (Qp, 3) in the place query frame
+
+    grasp_desc, place_desc = [], []
+    for i in range(k):
+        grasp_desc.append(_demo_descriptor(params, net_cfg, cfg.layers, clouds[i], T_grasp[i],
+                                           q_g))
+        T_world_p = np.linalg.inv(T_rel[i].astype(np.float64)) @ T_fix[i] @ T_fixture_p
+        place_desc.append(_demo_descriptor(params, net_cfg, cfg.layers, clouds[i],
+                                           T_world_p.astype(np.float32), q_p))
+    return Targets(
+        grasp_query_pts=jnp.asarray(q_g),
+        grasp_target=jnp.mean(jnp.stack(grasp_desc), axis=0),
+        place_query_pts=jnp.asarray(q_p),
+        place_target=jnp.mean(jnp.stack(place_desc), axis=0),
+        T_fixture_p=jnp.asarray(T_fixture_p),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Place inversion
+# ---------------------------------------------------------------------------------------------
+
+
+def object_motion(T_world_fixture: jax.Array, T_world_fixture_hat: jax.Array) -> jax.Array:
+    """The object motion that brings the real fixture into the optimised relative pose.
+
+    Args:
+      T_world_fixture: (4, 4) where the fixture really is.
+      T_world_fixture_hat: (4, 4) where it would have to be relative to the object as it stands.
+
+    Returns:
+      (4, 4) T_rel = T_world_fixture @ inv(T_hat): moving the object by T_rel (left-multiplied)
+      restores the optimised object-fixture relation.
+    """
+    return T_world_fixture @ se3.inv_T(T_world_fixture_hat)
+
+
+def place_poses(T_rel: jax.Array, T_world_obj_now: jax.Array, T_world_tcp_grasp: jax.Array):
+    """Object and TCP poses at the place, for an object moved rigidly with the hand.
+
+    Args:
+      T_rel: (4, 4) object motion (`object_motion`).
+      T_world_obj_now: (4, 4) the object's current pose.
+      T_world_tcp_grasp: (4, 4) the grasp pose of the TCP.
+
+    Returns:
+      (T_world_obj_place (4, 4), T_world_tcp_place (4, 4)).
+    """
+    return T_rel @ T_world_obj_now, T_rel @ T_world_tcp_grasp
+
+
+# ---------------------------------------------------------------------------------------------
+# The solve
+# ---------------------------------------------------------------------------------------------
+
+
+def refine_grasp(T_world_tcp: jax.Array, cloud_world: jax.Array, radius_m: float,
+                 min_points: int) -> jax.Array:
+    """Moves the TCP along its closing axis (y) onto the mean of the nearby cloud points.
+
+    Args:
+      T_world_tcp: (4, 4) grasp pose.
+      cloud_world: (N, 3) observed cloud, metres.
+      radius_m: neighbourhood radius around the TCP position, metres.
+      min_points: fewer neighbours leave the pose unchanged.
+
+    Returns:
+      (4, 4) the post-processed pose (same rotation).
+    """
+    p = T_world_tcp[:3, 3]
+    near = (jnp.sum((cloud_world - p) ** 2, axis=-1) < radius_m**2).astype(cloud_world.dtype)
+    n = jnp.sum(near)
+    mean = jnp.sum(near[:, None] * cloud_world, axis=0) / jnp.maximum(n, 1.0)
+    y = T_world_tcp[:3, 1]
+    shift = jnp.dot(mean - p, y) * y
+    p_new = jnp.where(n >= min_points, p + shift, p)
+    return T_world_tcp.at[:3, 3].set(p_new)
+
+
+def solve(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targets,
+          cloud_world: jax.Array, T_world_fixture: jax.Array, key: jax.Array) -> Solution:
+    """One trial: encode the cloud, optimise grasp and place from every start (traceable).
+
+    `jax.vmap` it over (cloud_world, key) for many trials (see `solve_batch`).
+
+    Args:
+      params: occnet parameters.
+      net_cfg: network sizes (static).
+      cfg: policy settings (static).
+      targets: from `build_targets`.
+      cloud_world: (N, 3) observed object cloud, world metres.
+      T_world_fixture: (4, 4) fixture pose in the test scene.
+      key: PRNG key of the starts.
+
+    Returns:
+      Solution.
+    """
+    key_grasp, key_place = jax.random.split(key)
+    latent = occnet.encode_unchecked(params, net_cfg, cloud_world)
+
+    def grasp_energy(T_world_tcp):
+        return fields.pose_energy(params, net_cfg, latent, T_world_tcp, targets.grasp_query_pts,
+                                  targets.grasp_target, cfg.metric, cfg.layers)
+
+    def place_energy(T_world_p):
+        return fields.pose_energy(params, net_cfg, latent, T_world_p, targets.place_query_pts,
+                                  targets.place_target, cfg.metric, cfg.layers)
+
+    grasp = pose_opt.optimize_poses(grasp_energy, key_grasp, latent.center_world, cfg.grasp_opt)
+    place = pose_opt.optimize_poses(place_energy, key_place, latent.center_world, cfg.place_opt)
+
+    T_grasp = grasp.T_all  # (Mg, 4, 4)
+    if cfg.grasp_refine:
+        T_grasp = jax.vmap(refine_grasp, in_axes=(0, None, None, None))(
+            T_grasp, cloud_world, cfg.grasp_refine_radius_m, cfg.grasp_refine_min_points)
+    T_hat = place.T_all @ se3.inv_T(targets.T_fixture_p)  # (Mp, 4, 4) fixture frame
+    T_rel = jax.vmap(object_motion, in_axes=(None, 0))(T_world_fixture, T_hat)
+    return Solution(
+        T_world_tcp_grasp=T_grasp,
+        grasp_energy=grasp.energy_all,
+        T_world_fixture_hat=T_hat,
+        T_rel=T_rel,
+        place_energy=place.energy_all,
+        grasp_traj=grasp.energy_traj,
+        place_traj=place.energy_traj,
+        center_world=latent.center_world,
+    )
+
+
+solve_jit = jax.jit(solve, static_argnames=("net_cfg", "cfg"))
+
+
+@functools.partial(jax.jit, static_argnames=("net_cfg", "cfg"))
+def solve_batch(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targets,
+                clouds_world: jax.Array, T_world_fixture: jax.Array,
+                keys: jax.Array) -> Solution:
+    """`solve` vmapped over trials: clouds (B, N, 3), keys (B,) -> Solution with leading B."""
+    return jax.vmap(solve, in_axes=(None, None, None, None, 0, None, 0))(
+        params, net_cfg, cfg, targets, clouds_world, T_world_fixture, keys)
+
+
+def trial_key(seed: int, trial_index: int) -> jax.Array:
+    """The PRNG key of one trial's solve: independent of batching and of worker counts."""
+    return jax.random.fold_in(jax.random.key(seed), trial_index)
+
+
+def trial_keys(seed: int, trial_indices) -> jax.Array:
+    """(B,) keys `trial_key(seed, i)` of the given trial indices."""
+    idx = jnp.asarray(np.asarray(trial_indices, np.uint32))
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
+
+
+def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targets,
+                 clouds_world, T_world_fixture, keys, progress=None) -> Solution:
+    """Solves B trials in jitted chunks of cfg.solve_chunk (the last one padded), on the host.
+
+    Every chunk has the same shape, so there is one compilation whatever B is, and each trial's
+    result depends only on its own cloud and key.
+
+    Args:
+      params, net_cfg, cfg, targets: as in `solve`.
+      clouds_world: (B, N, 3) observed clouds.
+      T_world_fixture: (4, 4) fixture pose (the same for all trials).
+      keys: (B,) PRNG keys (e.g. `trial_key(seed, i)`).
+      progress: optional callable(n_done) called after each chunk.
+
+    Returns:
+      Solution of NumPy arrays with leading axis B.
+    """
+    clouds = np.asarray(clouds_world, np.float32)
+    if clouds.ndim != 3 or clouds.shape[2] != 3 or clouds.shape[0] == 0:
+        raise ValueError(f"clouds_world must have shape (B, N, 3) with B >= 1, got {clouds.shape}.")
+    if clouds.shape[1] < net_cfg.k:
+        raise ValueError(f"clouds have {clouds.shape[1]} points, fewer than k={net_cfg.k}.")
+    b, c = clouds.shape[0], cfg.solve_chunk
+    T_fix = jnp.asarray(T_world_fixture, jnp.float32)
+    outs = []
+    for start in range(0, b, c):
+        idx = np.minimum(np.arange(start, start + c), b - 1)  # pad with the last trial
+        sol = solve_batch(params, net_cfg, cfg, targets, jnp.asarray(clouds[idx]), T_fix,
+                          keys[idx])
+        n_real = min(c, b - start)
+        outs.append(jax.tree_util.tree_map(lambda x, n=n_real: np.asarray(x)[:n], sol))
+        if progress is not None:
+            progress(start + n_real)
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *outs)
+
+
+def solution_of_trial(sol: Solution, i: int) -> Solution:
+    """Trial i of a batched (NumPy) Solution."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], sol)

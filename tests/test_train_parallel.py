@@ -1,0 +1,123 @@
+"""Data-parallel training on 4 fake CPU devices agrees with 1 device (data-parallel issue).
+
+XLA's host device count must be set before JAX is imported, so the work runs in a subprocess
+with `XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu`. In it, a tiny model
+trains a few steps with the same global batch (4) on a 4-device mesh (1 example per device) and
+on 1 device. What it proves:
+  * the batch really is split over the 4 devices and the compiled step holds the gradient
+    all-reduce;
+  * the parameters after the steps agree with the 1-device run to _RTOL / _ATOL. They are not
+    bit-identical: the 4-device run sums the per-device gradient partial sums in another order,
+    and float32 addition is not associative (~1e-7 relative per step; Adam's normalisation keeps
+    these differences at the level of lr * 1e-6).
+
+A second, slow test runs the program with `--coordinator-address localhost:PORT --num-processes 1
+--process-id 0`, which is as much of multi-host training as one machine can check.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+_REPO = Path(__file__).resolve().parents[1]
+_RTOL = 1e-5  # float32 reduction order, see the module docstring
+_ATOL = 1e-6
+
+_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    import numpy as np
+    from ndfjax import train
+
+    assert len(jax.devices()) == 4, jax.devices()
+    out = {}
+    params = {}
+    for mode in ("on", "off"):
+        cfg = train.TrainConfig.tiny(batch_size=4, data_parallel=mode, lr=1e-3)
+        mesh = train.make_mesh(cfg)
+        state = train.put_replicated(train.init_state(cfg), mesh)
+        bank = train.put_replicated(train.make_bank(cfg)[0], mesh)
+        step = train.make_train_step(cfg, mesh)
+        hlo = step.lower(state, bank).compile().as_text()
+        out[mode + "_devices"] = int(mesh.devices.size)
+        out[mode + "_all_reduce"] = "all-reduce" in hlo
+        key = jax.random.fold_in(jax.random.wrap_key_data(state.key), 0)
+        batch = jax.jit(lambda b: train.make_batch_in_step(cfg, b, key, mesh))(bank)
+        out[mode + "_batch_shards"] = len(batch.cloud.addressable_shards)
+        out[mode + "_batch_shard_rows"] = int(batch.cloud.addressable_shards[0].data.shape[0])
+        losses = []
+        for _ in range(3):
+            state, m = step(state, bank)
+            losses.append(float(m["loss"]))
+        out[mode + "_losses"] = losses
+        params[mode] = train.flatten_tree(state.params)
+    diffs = {k: float(np.max(np.abs(params["on"][k] - params["off"][k])
+                            / (np.abs(params["off"][k]) + 1e-3)))
+             for k in params["on"]}
+    out["max_scaled_diff"] = max(diffs.values())
+    ok = all(np.allclose(params["on"][k], params["off"][k], rtol=float(sys.argv[1]),
+                         atol=float(sys.argv[2])) for k in params["on"])
+    out["allclose"] = bool(ok)
+    out["max_abs_diff"] = max(float(np.max(np.abs(params["on"][k] - params["off"][k])))
+                              for k in params["on"])
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def _env(n_devices: int | None) -> dict:
+    env = dict(os.environ)
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = str(_REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    if n_devices:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                            f" --xla_force_host_platform_device_count={n_devices}").strip()
+    return env
+
+
+def test_four_devices_match_one_device():
+    proc = subprocess.run(
+        [sys.executable, "-c", _SCRIPT, str(_RTOL), str(_ATOL)],
+        env=_env(4), cwd=_REPO, capture_output=True, text=True, timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    out = json.loads(line[len("RESULT "):])
+    print(out)
+    assert out["on_devices"] == 4 and out["off_devices"] == 1
+    assert out["on_batch_shards"] == 4 and out["on_batch_shard_rows"] == 1
+    assert out["on_all_reduce"], "no all-reduce in the 4-device step"
+    assert out["allclose"], out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_program_with_distributed_initialize_single_process(tmp_path):
+    cmd = [
+        sys.executable, "-m", "experiments.train_occnet", "--preset", "tiny",
+        "--coordinator-address", f"localhost:{_free_port()}", "--num-processes", "1",
+        "--process-id", "0", "--max-steps", "2", "--no-progress", "--no-final-eval",
+        "--out", str(tmp_path / "run"),
+    ]
+    proc = subprocess.run(cmd, env=_env(None), cwd=_REPO, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    rec = json.loads((tmp_path / "run/ckpt/state.json").read_text())
+    assert rec["step"] == 2
+    start = [r for r in map(json.loads, (tmp_path / "run/train_log.jsonl").read_text().splitlines())
+             if r.get("event") == "start"][0]
+    assert start["processes"] == 1
