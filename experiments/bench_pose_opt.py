@@ -17,7 +17,8 @@ tests/test_pose_opt.py); its energy landscape is not a trained network's, but th
 iteration is exactly the trained network's.
 
 Matmul precision: at JAX's "default" precision, float32 matmuls on recent NVIDIA GPUs may run in
-TF32 (10-bit mantissa inputs, per the JAX docs); "highest" forces full float32. Both are measured by default and printed per row.
+TF32 (10-bit mantissa inputs, per the JAX docs); "highest" forces full float32. Both are measured
+by default and printed per row.
 """
 
 from __future__ import annotations

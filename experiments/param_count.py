@@ -140,13 +140,16 @@ def main(cfg: ParamCountConfig) -> dict:
         f"decoder {result['param_count_decoder']:,}); descriptor dim {result['descriptor_dim_all']}"
     )
     print(f"max |z| = {result['latent_abs_max']:.3e}; occupancy range {result['occupancy_range']}")
-    print(f"{'transform':<20} {'desc max':>10} {'desc med':>10} {'occ max':>10} {'occ med':>10} "
-          f"{'z max':>10} {'z med':>10} {'z rel max':>10}")
+    print(
+        f"{'transform':<20} {'desc max':>10} {'desc med':>10} {'occ max':>10} {'occ med':>10} "
+        f"{'z max':>10} {'z med':>10} {'z rel max':>10}"
+    )
     for r in result["equivariance"]:
         d, o, z = r["descriptor_abs_err"], r["occupancy_abs_err"], r["latent_abs_err"]
         print(
             f"{r['transform']:<20} {d['max']:10.2e} {d['median']:10.2e} {o['max']:10.2e} "
-            f"{o['median']:10.2e} {z['max']:10.2e} {z['median']:10.2e} {r['latent_rel_err_max']:10.2e}"
+            f"{o['median']:10.2e} {z['max']:10.2e} {z['median']:10.2e} "
+            f"{r['latent_rel_err_max']:10.2e}"
         )
     if cfg.memory:
         result["memory_4096x500"] = measure_memory()

@@ -222,7 +222,8 @@ def target_descriptor(
         raise ValueError(f"clouds_world must have shape (K, N, 3), got {shape}.")
     if tuple(T_world_q.shape) != (shape[0], 4, 4):
         raise ValueError(
-            f"T_world_q must have shape (K, 4, 4) = ({shape[0]}, 4, 4), got {tuple(T_world_q.shape)}."
+            f"T_world_q must have shape (K, 4, 4) = ({shape[0]}, 4, 4), "
+            f"got {tuple(T_world_q.shape)}."
         )
     if shape[0] == 0:
         raise ValueError("clouds_world holds no demonstrations (K = 0).")

@@ -97,9 +97,15 @@ def _up_rotation(up_axis: str) -> np.ndarray:
     return R[up_axis]
 
 
-def load_mesh_instance(path, category: str, size_m: float, size_axis: str = "height",
-                       up_axis: str = "z", grid_pitch_m: float = 0.002,
-                       piece_pitch_m: float = 0.003) -> MeshInstance:
+def load_mesh_instance(
+    path,
+    category: str,
+    size_m: float,
+    size_axis: str = "height",
+    up_axis: str = "z",
+    grid_pitch_m: float = 0.002,
+    piece_pitch_m: float = 0.003,
+) -> MeshInstance:
     """Load a mesh file (OBJ, STL, PLY) as an object instance of `category`.
 
     Args:
@@ -133,17 +139,21 @@ def load_mesh_instance(path, category: str, size_m: float, size_axis: str = "hei
     try:
         m = trimesh.load(str(path), force="mesh", process=True)
     except Exception as err:  # trimesh raises many types for bad files
-        raise ValueError(f"could not read mesh file {path!s}: {err}. Pass an OBJ, STL or PLY "
-                         "file that trimesh can load.") from err
+        raise ValueError(
+            f"could not read mesh file {path!s}: {err}. Pass an OBJ, STL or PLY "
+            "file that trimesh can load."
+        ) from err
     if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
         raise ValueError(f"mesh file {path!s} holds no triangles; pass a triangle mesh")
     m.merge_vertices()
     if not m.is_watertight:
         m = _fill_holes(m)
     if not m.is_watertight:
-        raise ValueError(f"mesh {path!s} is not watertight even after filling holes; close it "
-                         "(e.g. MeshLab 'Close Holes' or Blender '3D Print: Make Manifold') and "
-                         "export again")
+        raise ValueError(
+            f"mesh {path!s} is not watertight even after filling holes; close it "
+            "(e.g. MeshLab 'Close Holes' or Blender '3D Print: Make Manifold') and "
+            "export again"
+        )
     trimesh.repair.fix_winding(m)
     if m.volume < 0:
         m.invert()
@@ -166,8 +176,9 @@ def load_mesh_instance(path, category: str, size_m: float, size_axis: str = "hei
 
     grid = voxel_grid(mesh, grid_pitch_m)
     pieces = box_pieces(mesh, piece_pitch_m)
-    return MeshInstance(name=name, category=category, mesh=mesh, grid=grid, pieces=pieces,
-                        scale=scale)
+    return MeshInstance(
+        name=name, category=category, mesh=mesh, grid=grid, pieces=pieces, scale=scale
+    )
 
 
 def _fill_holes(m):
@@ -206,8 +217,9 @@ def _fill_holes(m):
             return m
         centre = m.vertices[loop].mean(axis=0)
         verts.append(centre[None])
-        faces.append(np.array([[loop[(i + 1) % len(loop)], loop[i], n_v]
-                               for i in range(len(loop))]))
+        faces.append(
+            np.array([[loop[(i + 1) % len(loop)], loop[i], n_v] for i in range(len(loop))])
+        )
         n_v += 1
     return trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=True)
 
@@ -230,7 +242,7 @@ def _column_occupancy(mesh, origin: np.ndarray, pitch: float, shape) -> np.ndarr
     starts = np.searchsorted(ray_idx, np.arange(nx * ny))
     ends = np.searchsorted(ray_idx, np.arange(nx * ny), side="right")
     for c in np.nonzero(ends > starts)[0]:
-        z = locs[starts[c]:ends[c], 2]
+        z = locs[starts[c] : ends[c], 2]
         z = z[np.concatenate([[True], np.diff(z) > 1e-9])]  # hits on shared edges come twice
         crossings = np.searchsorted(z, zc, side="right")
         occ[c] = crossings % 2 == 1
@@ -249,8 +261,12 @@ def voxel_grid(mesh, pitch_m: float, pad_voxels: int = 8) -> VoxelGrid:
     d_out = ndimage.distance_transform_edt(~occ) - 0.5
     d_in = ndimage.distance_transform_edt(occ) - 0.5
     sdf = np.where(occ, -d_in, d_out) * pitch_m
-    return VoxelGrid(occ=occ, sdf=sdf.astype(np.float32), origin=origin.astype(np.float32),
-                     pitch=np.float32(pitch_m))
+    return VoxelGrid(
+        occ=occ,
+        sdf=sdf.astype(np.float32),
+        origin=origin.astype(np.float32),
+        pitch=np.float32(pitch_m),
+    )
 
 
 def grid_occupancy(grid: VoxelGrid, p_obj: jax.Array) -> jax.Array:
@@ -279,8 +295,11 @@ def grid_sdf(grid: VoxelGrid, p_obj: jax.Array) -> jax.Array:
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                wgt = ((t[0] if dx else 1 - t[0]) * (t[1] if dy else 1 - t[1])
-                       * (t[2] if dz else 1 - t[2]))
+                wgt = (
+                    (t[0] if dx else 1 - t[0])
+                    * (t[1] if dy else 1 - t[1])
+                    * (t[2] if dz else 1 - t[2])
+                )
                 val = val + wgt * s[i0[0] + dx, i0[1] + dy, i0[2] + dz]
     outside = (f - fc) * grid.pitch
     dout2 = jnp.sum(outside * outside)
@@ -321,6 +340,9 @@ def box_pieces(mesh, pitch_m: float) -> list[CollisionPiece]:
     pieces = []
     for a, b in _greedy_boxes(occ):
         box_lo, box_hi = lo + a * pitch_m, lo + b * pitch_m
-        pieces.append(CollisionPiece("box", 0.5 * (box_lo + box_hi), np.array([1.0, 0, 0, 0]),
-                                     0.5 * (box_hi - box_lo)))
+        pieces.append(
+            CollisionPiece(
+                "box", 0.5 * (box_lo + box_hi), np.array([1.0, 0, 0, 0]), 0.5 * (box_hi - box_lo)
+            )
+        )
     return pieces

@@ -179,7 +179,7 @@ def _check_layers(layers: str) -> None:
 
 
 def _concrete_or_none(x) -> np.ndarray | None:
-    """Host copy of x, or None when x is a tracer (inside jit/vmap/grad) whose values are unknown."""
+    """Host copy of x, or None for a tracer (inside jit/vmap/grad: values unknown)."""
     if isinstance(x, jax.core.Tracer):
         return None
     return np.asarray(x)
@@ -267,7 +267,9 @@ def _encode_network(params: dict, cfg: OccNetConfig, x: jax.Array) -> jax.Array:
     slope, eps = cfg.negative_slope, cfg.eps
     enc = params["encoder"]
     feat = _knn_edge_features(x, cfg.k)  # (N, k, 3, 3)
-    edge_layer = jax.vmap(jax.vmap(lambda f: vn.vn_linear_leaky_relu(enc["conv_pos"], f, slope, eps)))
+    edge_layer = jax.vmap(
+        jax.vmap(lambda f: vn.vn_linear_leaky_relu(enc["conv_pos"], f, slope, eps))
+    )
     net = jnp.mean(edge_layer(feat), axis=1)  # (N, h, 3)
     net = jax.vmap(lambda v: vn.vn_linear(enc["fc_pos"], v))(net)  # (N, 2h, 3)
     for i in range(cfg.n_encoder_blocks):
@@ -334,7 +336,9 @@ def _decoder_activations(
     return acts, logit
 
 
-def occupancy_logit(params: dict, cfg: OccNetConfig, latent: Latent, x_world: jax.Array) -> jax.Array:
+def occupancy_logit(
+    params: dict, cfg: OccNetConfig, latent: Latent, x_world: jax.Array
+) -> jax.Array:
     """Occupancy logit of one query point.
 
     Args:
@@ -416,7 +420,9 @@ def occupancy_logit_batch(
     return jax.vmap(lambda x: occupancy_logit(params, cfg, latent, x))(x_world)
 
 
-def occupancy_batch(params: dict, cfg: OccNetConfig, latent: Latent, x_world: jax.Array) -> jax.Array:
+def occupancy_batch(
+    params: dict, cfg: OccNetConfig, latent: Latent, x_world: jax.Array
+) -> jax.Array:
     """Occupancy probabilities of (Q, 3) query points (world, metres) -> (Q,)."""
     return jax.nn.sigmoid(occupancy_logit_batch(params, cfg, latent, x_world))
 

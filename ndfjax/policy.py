@@ -124,6 +124,10 @@ class Targets(NamedTuple):
       place_target: (Qp, D) mean demo descriptor of the place.
       T_fixture_p: (4, 4) pose of the place query frame in the fixture frame (a translation to the
         centroid of the fixture query points).
+      grasp_demo_pts: (Q, 3) demo 0's grasp query points relative to demo 0's cloud mean (world
+        axes), for drawing the target next to a test cloud.
+      place_demo_pts: (Qp, 3) demo 0's place query points (at T = inv(T_place_rel) @
+        T_world_fixture) relative to its cloud mean.
     """
 
     grasp_query_pts: jax.Array
@@ -131,6 +135,8 @@ class Targets(NamedTuple):
     place_query_pts: jax.Array
     place_target: jax.Array
     T_fixture_p: jax.Array
+    grasp_demo_pts: jax.Array
+    place_demo_pts: jax.Array
 
 
 class Solution(NamedTuple):
@@ -313,19 +319,25 @@ def build_targets(
     T_fixture_p[:3, 3] = centroid
     q_p = q_f - centroid  # (Qp, 3) in the place query frame
 
-    grasp_desc, place_desc = [], []
+    grasp_desc, place_desc, demo_pts = [], [], []
     for i in range(k):
         grasp_desc.append(_demo_descriptor(params, net_cfg, cfg.layers, clouds[i], T_grasp[i],
                                            q_g))
         T_world_p = np.linalg.inv(T_rel[i].astype(np.float64)) @ T_fix[i] @ T_fixture_p
         place_desc.append(_demo_descriptor(params, net_cfg, cfg.layers, clouds[i],
                                            T_world_p.astype(np.float32), q_p))
+        if i == 0:
+            c0 = clouds[0].astype(np.float64).mean(axis=0)
+            demo_pts = [q_g @ T_grasp[0][:3, :3].T + T_grasp[0][:3, 3] - c0,
+                        q_p @ T_world_p[:3, :3].T + T_world_p[:3, 3] - c0]
     return Targets(
         grasp_query_pts=jnp.asarray(q_g),
         grasp_target=jnp.mean(jnp.stack(grasp_desc), axis=0),
         place_query_pts=jnp.asarray(q_p),
         place_target=jnp.mean(jnp.stack(place_desc), axis=0),
         T_fixture_p=jnp.asarray(T_fixture_p),
+        grasp_demo_pts=jnp.asarray(demo_pts[0], jnp.float32),
+        place_demo_pts=jnp.asarray(demo_pts[1], jnp.float32),
     )
 
 

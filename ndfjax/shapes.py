@@ -295,8 +295,13 @@ def bounding_box(params: ShapeParams):
     u = rm * jnp.cos(ang) - rm * jnp.cos(phi)
     w = params.handle_scale * rm * jnp.sin(ang)
     centre = origin[None] + u[:, None] * e_out[None] + w[:, None] * e_up[None]  # (65, 3)
-    pad = jnp.maximum(params.handle_semi_axes[0] * jnp.maximum(1.0, params.handle_scale),
-                      params.handle_semi_axes[1]) + 1e-3
+    pad = (
+        jnp.maximum(
+            params.handle_semi_axes[0] * jnp.maximum(1.0, params.handle_scale),
+            params.handle_semi_axes[1],
+        )
+        + 1e-3
+    )
     has = params.has_handle > 0.5
     x_hi = jnp.where(has, jnp.maximum(r_max, jnp.max(centre[:, 0]) + pad), r_max)
     margin = 1e-3
@@ -377,9 +382,21 @@ def _mug_wall(height, r_bottom, r_top, bulge, thickness, z_levels):
     return r_out, r_in
 
 
-def mug_params(height, radius_bottom, radius_top, bulge, wall, bottom, chamfer,
-               handle_chord, handle_center_z, handle_protrusion, handle_half_angle_deg,
-               handle_thickness, handle_width) -> ShapeParams:
+def mug_params(
+    height,
+    radius_bottom,
+    radius_top,
+    bulge,
+    wall,
+    bottom,
+    chamfer,
+    handle_chord,
+    handle_center_z,
+    handle_protrusion,
+    handle_half_angle_deg,
+    handle_thickness,
+    handle_width,
+) -> ShapeParams:
     """A mug (metres, degrees); raises ValueError if the dimensions are degenerate.
 
     Args:
@@ -392,9 +409,17 @@ def mug_params(height, radius_bottom, radius_top, bulge, wall, bottom, chamfer,
         handle_width: half-width of the tube along y.
     """
     what = "mug_params"
-    vals = dict(height=height, radius_bottom=radius_bottom, radius_top=radius_top, wall=wall,
-                bottom=bottom, handle_chord=handle_chord, handle_protrusion=handle_protrusion,
-                handle_thickness=handle_thickness, handle_width=handle_width)
+    vals = dict(
+        height=height,
+        radius_bottom=radius_bottom,
+        radius_top=radius_top,
+        wall=wall,
+        bottom=bottom,
+        handle_chord=handle_chord,
+        handle_protrusion=handle_protrusion,
+        handle_thickness=handle_thickness,
+        handle_width=handle_width,
+    )
     for k, v in vals.items():
         if not v > 0:
             raise ValueError(f"{what}: {k} must be positive, got {v}")
@@ -409,15 +434,20 @@ def mug_params(height, radius_bottom, radius_top, bulge, wall, bottom, chamfer,
     r0 = radius_bottom
     if chamfer >= min(bottom, r0 * 0.5):
         raise ValueError(f"{what}: chamfer {chamfer} must be below the bottom thickness")
-    verts = ([(0.0, 0.0), (r0 - chamfer, 0.0)] + list(zip(r_out, z, strict=True))
-             + list(zip(r_in[::-1], z[::-1], strict=True)) + [(0.0, bottom)])
+    verts = (
+        [(0.0, 0.0), (r0 - chamfer, 0.0)]
+        + list(zip(r_out, z, strict=True))
+        + list(zip(r_in[::-1], z[::-1], strict=True))
+        + [(0.0, bottom)]
+    )
     verts = np.asarray(verts)
     _check_profile(verts, what)
 
     # Handle: ends on the wall mid-surface at z_lo, z_hi; the arc bulges out along e_out.
     z_lo, z_hi = handle_center_z - handle_chord / 2, handle_center_z + handle_chord / 2
-    ends_out, ends_in = _mug_wall(height, radius_bottom, radius_top, bulge, wall,
-                                  np.array([z_lo, z_hi]))
+    ends_out, ends_in = _mug_wall(
+        height, radius_bottom, radius_top, bulge, wall, np.array([z_lo, z_hi])
+    )
     r_mid = 0.5 * (ends_out + ends_in)
     chord = np.array([r_mid[1] - r_mid[0], z_hi - z_lo])
     tilt = float(np.arctan2(chord[0], chord[1]))
@@ -428,11 +458,18 @@ def mug_params(height, radius_bottom, radius_top, bulge, wall, bottom, chamfer,
     rm = handle_protrusion / (1.0 - np.cos(phi))
     scale = half_chord / (rm * np.sin(phi))
     if not 0.5 <= scale <= 2.0:
-        raise ValueError(f"{what}: handle chord/protrusion ratio gives scale {scale:.2f} outside "
-                         "[0.5, 2]; change handle_chord or handle_protrusion")
-    handle = dict(origin=(0.5 * (r_mid[0] + r_mid[1]), handle_center_z), tilt=tilt,
-                  major_radius=rm, half_angle=phi,
-                  semi_axes=(handle_thickness / np.sqrt(scale), handle_width), scale=scale)
+        raise ValueError(
+            f"{what}: handle chord/protrusion ratio gives scale {scale:.2f} outside "
+            "[0.5, 2]; change handle_chord or handle_protrusion"
+        )
+    handle = dict(
+        origin=(0.5 * (r_mid[0] + r_mid[1]), handle_center_z),
+        tilt=tilt,
+        major_radius=rm,
+        half_angle=phi,
+        semi_axes=(handle_thickness / np.sqrt(scale), handle_width),
+        scale=scale,
+    )
     params = _make_params("mug", verts, wall_start=2, n_wall=_MUG_WALL_LEVELS, handle=handle)
     _check_handle(params, what)
     return params
@@ -447,12 +484,12 @@ def _cavity_polygon(params: ShapeParams) -> np.ndarray:
 
 def _outer_wall(params):
     s, m = int(params.wall_start), int(params.n_wall)
-    return np.asarray(params.profile[s:s + m], np.float64)
+    return np.asarray(params.profile[s : s + m], np.float64)
 
 
 def _inner_wall(params):
     s, m = int(params.wall_start), int(params.n_wall)
-    return np.asarray(params.profile[s + m:s + 2 * m][::-1], np.float64)
+    return np.asarray(params.profile[s + m : s + 2 * m][::-1], np.float64)
 
 
 def _handle_centreline(params, n=33, ang=None):
@@ -479,8 +516,12 @@ def _handle_surface_points(params, n_arc=64, n_sec=24):
     u = rad * np.cos(ang) - rm * np.cos(phi)
     w = sz * rad * np.sin(ang)
     v = sb * np.sin(sec) * np.ones_like(ang)
-    pts = (origin + u[..., None] * e_out + w[..., None] * e_up
-           + v[..., None] * np.array([0.0, 1.0, 0.0]))
+    pts = (
+        origin
+        + u[..., None] * e_out
+        + w[..., None] * e_up
+        + v[..., None] * np.array([0.0, 1.0, 0.0])
+    )
     # The flat end caps: ellipse interiors at the two ends.
     fr = np.linspace(0, 1, 4)[:, None]
     caps = []
@@ -489,8 +530,12 @@ def _handle_surface_points(params, n_arc=64, n_sec=24):
         uc = rad_c * np.cos(a_end) - rm * np.cos(phi)
         wc = sz * rad_c * np.sin(a_end)
         vc = fr * sb * np.sin(sec)
-        caps.append(origin + uc[..., None] * e_out + wc[..., None] * e_up
-                    + vc[..., None] * np.array([0.0, 1.0, 0.0]))
+        caps.append(
+            origin
+            + uc[..., None] * e_out
+            + wc[..., None] * e_up
+            + vc[..., None] * np.array([0.0, 1.0, 0.0])
+        )
     return pts.reshape(-1, 3), np.concatenate([c.reshape(-1, 3) for c in caps])
 
 
@@ -500,21 +545,26 @@ def _check_handle(params: ShapeParams, what: str) -> None:
     surf, caps = _handle_surface_points(params)
     height = float(np.max(params.profile[:, 1]))
     if sdf_np(body, caps).max() > -1e-4:
-        raise ValueError(f"{what}: the handle ends do not sink into the wall; move the handle "
-                         "attachment heights inside the body or reduce the handle thickness")
+        raise ValueError(
+            f"{what}: the handle ends do not sink into the wall; move the handle "
+            "attachment heights inside the body or reduce the handle thickness"
+        )
     cav = _cavity_polygon(params)
     allp = np.concatenate([surf, caps])
     q = np.stack([np.hypot(allp[:, 0], allp[:, 1]), allp[:, 2]], -1)
     if _polygon_sdf(np, cav, q, skip_axis=False).min() < 2e-4:
-        raise ValueError(f"{what}: the handle reaches into the cavity; thin the handle or "
-                         "thicken the wall")
+        raise ValueError(
+            f"{what}: the handle reaches into the cavity; thin the handle or thicken the wall"
+        )
     if allp[:, 2].min() < 2e-3 or allp[:, 2].max() > height - 2e-3:
         raise ValueError(f"{what}: the handle extends beyond the mug's height; shorten the chord")
     info = _handle_hole(params)
     if info["clearance"] < PEG_RADIUS_M + HOLE_CLEARANCE_M:
-        raise ValueError(f"{what}: the handle hole clears only {info['clearance'] * 100:.2f} cm "
-                         f"around its centre; a {PEG_RADIUS_M * 100:.0f} cm peg needs "
-                         f"{(PEG_RADIUS_M + HOLE_CLEARANCE_M) * 100:.2f} cm: enlarge the handle")
+        raise ValueError(
+            f"{what}: the handle hole clears only {info['clearance'] * 100:.2f} cm "
+            f"around its centre; a {PEG_RADIUS_M * 100:.0f} cm peg needs "
+            f"{(PEG_RADIUS_M + HOLE_CLEARANCE_M) * 100:.2f} cm: enlarge the handle"
+        )
 
 
 def _free_run(d, i0):
@@ -546,12 +596,26 @@ def _handle_hole(params: ShapeParams) -> dict:
     height = t[b] - t[a] if d2[320] > 0 else 0.0
     centre = centre + 0.5 * (t[a] + t[b]) * e_up
     clearance = float(sdf_np(params, centre[None])[0])
-    return dict(centre=centre, depth=float(depth), height=float(height), clearance=clearance,
-                e_out=e_out, e_up=e_up)
+    return dict(
+        centre=centre,
+        depth=float(depth),
+        height=float(height),
+        clearance=clearance,
+        e_out=e_out,
+        e_up=e_up,
+    )
 
 
-def bowl_params(radius, height, bottom_radius, rim_angle_deg, wall,
-                foot_height=0.0, foot_radius=0.0, foot_width=0.0) -> ShapeParams:
+def bowl_params(
+    radius,
+    height,
+    bottom_radius,
+    rim_angle_deg,
+    wall,
+    foot_height=0.0,
+    foot_radius=0.0,
+    foot_width=0.0,
+) -> ShapeParams:
     """A bowl (metres, degrees); foot_height = 0 for none. Raises ValueError if degenerate.
 
     The outer profile is a quarter-ellipse arc from (bottom_radius, foot_height) to
@@ -559,8 +623,7 @@ def bowl_params(radius, height, bottom_radius, rim_angle_deg, wall,
     inner surface is its inward normal offset by `wall`.
     """
     what = "bowl_params"
-    for k, v in dict(radius=radius, height=height, bottom_radius=bottom_radius,
-                     wall=wall).items():
+    for k, v in dict(radius=radius, height=height, bottom_radius=bottom_radius, wall=wall).items():
         if not v > 0:
             raise ValueError(f"{what}: {k} must be positive, got {v}")
     if not bottom_radius < radius - 2 * wall:
@@ -584,8 +647,12 @@ def bowl_params(radius, height, bottom_radius, rim_angle_deg, wall,
     if np.any(inner[:, 0] <= 0.005):
         raise ValueError(f"{what}: the wall is too thick for the bowl's size")
     if zf > 0:
-        pre = [(0.0, zf), (foot_radius - foot_width, zf), (foot_radius - foot_width, 0.0),
-               (foot_radius, 0.0)]
+        pre = [
+            (0.0, zf),
+            (foot_radius - foot_width, zf),
+            (foot_radius - foot_width, 0.0),
+            (foot_radius, 0.0),
+        ]
     else:
         pre = [(0.0, 0.0)]
     verts = np.concatenate([pre, outer, inner[::-1], [(0.0, inner[0, 1])]])
@@ -593,35 +660,72 @@ def bowl_params(radius, height, bottom_radius, rim_angle_deg, wall,
     return _make_params("bowl", verts, wall_start=len(pre), n_wall=_BOWL_WALL_LEVELS)
 
 
-def bottle_params(height, body_radius, bottom_radius, body_height, neck_radius, neck_height,
-                  lip_radius, lip_height, shoulder_exponent, chamfer) -> ShapeParams:
+def bottle_params(
+    height,
+    body_radius,
+    bottom_radius,
+    body_height,
+    neck_radius,
+    neck_height,
+    lip_radius,
+    lip_height,
+    shoulder_exponent,
+    chamfer,
+) -> ShapeParams:
     """A closed bottle (metres); raises ValueError if the dimensions are degenerate."""
     what = "bottle_params"
-    for k, v in dict(height=height, body_radius=body_radius, bottom_radius=bottom_radius,
-                     body_height=body_height, neck_radius=neck_radius, neck_height=neck_height,
-                     lip_radius=lip_radius, lip_height=lip_height,
-                     shoulder_exponent=shoulder_exponent).items():
+    for k, v in dict(
+        height=height,
+        body_radius=body_radius,
+        bottom_radius=bottom_radius,
+        body_height=body_height,
+        neck_radius=neck_radius,
+        neck_height=neck_height,
+        lip_radius=lip_radius,
+        lip_height=lip_height,
+        shoulder_exponent=shoulder_exponent,
+    ).items():
         if not v > 0:
             raise ValueError(f"{what}: {k} must be positive, got {v}")
     shoulder = height - body_height - neck_height - lip_height
     if shoulder < 0.01:
-        raise ValueError(f"{what}: body + neck + lip heights leave a shoulder of {shoulder:.4f} m; "
-                         "need at least 0.01 m")
+        raise ValueError(
+            f"{what}: body + neck + lip heights leave a shoulder of {shoulder:.4f} m; "
+            "need at least 0.01 m"
+        )
     if not neck_radius < lip_radius < body_radius - 0.005:
         raise ValueError(f"{what}: need neck_radius < lip_radius < body_radius - 5 mm")
     if not 0 <= chamfer < min(bottom_radius, body_height) * 0.3:
         raise ValueError(f"{what}: chamfer {chamfer} out of range")
     s = np.linspace(0.0, 1.0, 6)[1:-1]
     k = shoulder_exponent
-    sh = [(neck_radius + (body_radius - neck_radius) * (1 - si**k) ** (1 / k),
-           body_height + shoulder * si) for si in s]
+    sh = [
+        (
+            neck_radius + (body_radius - neck_radius) * (1 - si**k) ** (1 / k),
+            body_height + shoulder * si,
+        )
+        for si in s
+    ]
     z_neck = body_height + shoulder
     z_lip = height - lip_height
     bevel = min(0.001, 0.3 * lip_height)
-    verts = ([(0.0, 0.0), (bottom_radius - chamfer, 0.0), (bottom_radius, chamfer),
-              (body_radius, body_height)] + sh
-             + [(neck_radius, z_neck), (neck_radius, z_lip), (lip_radius, z_lip),
-                (lip_radius, height - bevel), (lip_radius - bevel, height), (0.0, height)])
+    verts = (
+        [
+            (0.0, 0.0),
+            (bottom_radius - chamfer, 0.0),
+            (bottom_radius, chamfer),
+            (body_radius, body_height),
+        ]
+        + sh
+        + [
+            (neck_radius, z_neck),
+            (neck_radius, z_lip),
+            (lip_radius, z_lip),
+            (lip_radius, height - bevel),
+            (lip_radius - bevel, height),
+            (0.0, height),
+        ]
+    )
     if chamfer == 0:
         verts.pop(2)
     verts = np.asarray(verts)
@@ -651,30 +755,56 @@ def _draw(category, rng) -> ShapeParams:
         rt = rb + U(-0.004, 0.010)
         chord = U(0.040, max(0.0401, min(0.085, h - 0.026)))
         zc = U(0.013 + chord / 2, max(0.0131 + chord / 2, h - 0.013 - chord / 2))
-        return mug_params(height=h, radius_bottom=rb, radius_top=rt, bulge=U(0.0, 0.005),
-                          wall=U(0.003, 0.006), bottom=U(0.004, 0.008), chamfer=U(0.001, 0.003),
-                          handle_chord=chord, handle_center_z=zc,
-                          handle_protrusion=U(0.034, 0.046), handle_half_angle_deg=U(85, 105),
-                          handle_thickness=U(0.0035, 0.0055), handle_width=U(0.004, 0.008))
+        return mug_params(
+            height=h,
+            radius_bottom=rb,
+            radius_top=rt,
+            bulge=U(0.0, 0.005),
+            wall=U(0.003, 0.006),
+            bottom=U(0.004, 0.008),
+            chamfer=U(0.001, 0.003),
+            handle_chord=chord,
+            handle_center_z=zc,
+            handle_protrusion=U(0.034, 0.046),
+            handle_half_angle_deg=U(85, 105),
+            handle_thickness=U(0.0035, 0.0055),
+            handle_width=U(0.004, 0.008),
+        )
     if category == "bowl":
         r = U(0.05, 0.10)
         foot = rng.uniform() < 0.5
         rb = r * U(0.30, 0.55)
         kw = {}
         if foot:
-            kw = dict(foot_height=U(0.004, 0.008), foot_radius=rb * U(0.85, 1.0),
-                      foot_width=U(0.003, 0.006))
-        return bowl_params(radius=r, height=r * U(0.35, 0.70), bottom_radius=rb,
-                           rim_angle_deg=U(60, 90), wall=U(0.003, 0.006), **kw)
+            kw = dict(
+                foot_height=U(0.004, 0.008),
+                foot_radius=rb * U(0.85, 1.0),
+                foot_width=U(0.003, 0.006),
+            )
+        return bowl_params(
+            radius=r,
+            height=r * U(0.35, 0.70),
+            bottom_radius=rb,
+            rim_angle_deg=U(60, 90),
+            wall=U(0.003, 0.006),
+            **kw,
+        )
     h = U(0.15, 0.30)
     rbody = U(0.030, 0.045)
     rn = U(0.011, 0.018)
     lip_h = U(0.004, 0.008)
-    return bottle_params(height=h, body_radius=rbody, bottom_radius=rbody * U(0.95, 1.0),
-                         body_height=h * U(0.45, 0.62), neck_radius=rn,
-                         neck_height=h * U(0.12, 0.25), lip_radius=rn + U(0.001, 0.003),
-                         lip_height=lip_h, shoulder_exponent=U(1.0, 2.5),
-                         chamfer=U(0.002, 0.006))
+    return bottle_params(
+        height=h,
+        body_radius=rbody,
+        bottom_radius=rbody * U(0.95, 1.0),
+        body_height=h * U(0.45, 0.62),
+        neck_radius=rn,
+        neck_height=h * U(0.12, 0.25),
+        lip_radius=rn + U(0.001, 0.003),
+        lip_height=lip_h,
+        shoulder_exponent=U(1.0, 2.5),
+        chamfer=U(0.002, 0.006),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -691,8 +821,9 @@ def _to_trimesh(manifold):
     import trimesh
 
     m = manifold.to_mesh()
-    return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3], np.asarray(m.tri_verts),
-                           process=True)
+    return trimesh.Trimesh(
+        np.asarray(m.vert_properties)[:, :3], np.asarray(m.tri_verts), process=True
+    )
 
 
 def _ccw(poly: np.ndarray) -> np.ndarray:
@@ -764,8 +895,13 @@ _CAPSULE_EXTRA_M = 1.5e-3  # capsule radius may exceed the tube's in-plane half-
 
 
 def _mesh_piece(vertices) -> CollisionPiece:
-    return CollisionPiece("mesh", np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3),
-                          np.asarray(vertices, np.float64))
+    return CollisionPiece(
+        "mesh",
+        np.zeros(3),
+        np.array([1.0, 0.0, 0.0, 0.0]),
+        np.zeros(3),
+        np.asarray(vertices, np.float64),
+    )
 
 
 def _revolved_points(rz: np.ndarray, theta0: float, theta1: float, n_sectors: int) -> np.ndarray:
@@ -789,7 +925,7 @@ def _adaptive_rings(inner: np.ndarray, tol: float) -> list[tuple[int, int]]:
         while j1 + 1 < m:
             a, b = inner[j0], inner[j1 + 1]
             e = (b - a) / np.linalg.norm(b - a)
-            w = inner[j0 + 1:j1 + 1] - a
+            w = inner[j0 + 1 : j1 + 1] - a
             if np.max(np.abs(w[:, 0] * e[1] - w[:, 1] * e[0])) > tol:
                 break
             j1 += 1
@@ -806,13 +942,17 @@ def _hollow_pieces(params, n_sectors, ring_tol):
         for k in range(n_sectors):
             # Inner points also sit at r / cos(pi / K): the chords then stay out of the cavity
             # (a strip of at most r (1 / cos(pi / K) - 1) next to the inner surface is left out).
-            verts = _revolved_points(np.concatenate([outer[j0:j1 + 1], inner[j0:j1 + 1]]),
-                                     th[k], th[k + 1], n_sectors)
+            verts = _revolved_points(
+                np.concatenate([outer[j0 : j1 + 1], inner[j0 : j1 + 1]]),
+                th[k],
+                th[k + 1],
+                n_sectors,
+            )
             pieces.append(_mesh_piece(verts))
     s = int(params.wall_start)
     n = int(params.n_vertices)
     prof = np.asarray(params.profile[:n], np.float64)
-    bottom_rz = np.concatenate([prof[:s + 1], inner[:1], prof[n - 1:n]])
+    bottom_rz = np.concatenate([prof[: s + 1], inner[:1], prof[n - 1 : n]])
     pieces.append(_mesh_piece(_ring_points(bottom_rz, n_sectors)))
     return pieces
 
@@ -826,8 +966,9 @@ def _ring_points(rz: np.ndarray, n_sectors: int) -> np.ndarray:
         if r < _AXIS_EPS:
             out.append(np.array([[0.0, 0.0, z]]))
         else:
-            out.append(np.stack([r * grow * np.cos(th), r * grow * np.sin(th),
-                                 np.full_like(th, z)], -1))
+            out.append(
+                np.stack([r * grow * np.cos(th), r * grow * np.sin(th), np.full_like(th, z)], -1)
+            )
     return np.concatenate(out)
 
 
@@ -841,17 +982,19 @@ def _solid_pieces(params, n_sectors):
     """A closed revolved solid as frustum-like convex pieces (greedy over the outer chain)."""
     n = int(params.n_vertices)
     prof = np.asarray(params.profile[:n], np.float64)
-    chain = prof[1:n - 1]  # outer boundary from the bottom to the top (axis ends excluded)
+    chain = prof[1 : n - 1]  # outer boundary from the bottom to the top (axis ends excluded)
     pieces, i = [], 0
     while i < len(chain) - 1:
         j = i + 1
         while j + 1 < len(chain):
-            cand = np.concatenate([[(0.0, chain[i, 1])], chain[i:j + 2], [(0.0, chain[j + 1, 1])]])
+            cand = np.concatenate(
+                [[(0.0, chain[i, 1])], chain[i : j + 2], [(0.0, chain[j + 1, 1])]]
+            )
             if not _convex_rz(_dedupe(cand)):
                 break
             j += 1
         z0, z1 = chain[i, 1], chain[j, 1]
-        rz = np.concatenate([[(0.0, z0)], chain[i:j + 1], [(0.0, z1)]])
+        rz = np.concatenate([[(0.0, z0)], chain[i : j + 1], [(0.0, z1)]])
         if i == 0:
             rz = np.concatenate([prof[:1], rz])
         pieces.append(_mesh_piece(_ring_points(rz, n_sectors)))
@@ -902,8 +1045,14 @@ def _handle_pieces(params):
         radius = min(max(al, sb), al + _CAPSULE_EXTRA_M)
         seg = b - a
         half = 0.5 * float(np.linalg.norm(seg))
-        pieces.append(CollisionPiece("capsule", 0.5 * (a + b), _quat_z_to(seg / (2 * half)),
-                                     np.array([radius, half, 0.0])))
+        pieces.append(
+            CollisionPiece(
+                "capsule",
+                0.5 * (a + b),
+                _quat_z_to(seg / (2 * half)),
+                np.array([radius, half, 0.0]),
+            )
+        )
     return pieces
 
 
@@ -922,8 +1071,7 @@ def collision_pieces(params: ShapeParams) -> list[CollisionPiece]:
     """
     cat = category_name(params)
     if cat == "mug":
-        return (_hollow_pieces(params, _MUG_SECTORS, RING_TOL_M["mug"])
-                + _handle_pieces(params))
+        return _hollow_pieces(params, _MUG_SECTORS, RING_TOL_M["mug"]) + _handle_pieces(params)
     if cat == "bowl":
         return _hollow_pieces(params, _BOWL_SECTORS, RING_TOL_M["bowl"])
     return _solid_pieces(params, _BOTTLE_SECTORS)
@@ -931,9 +1079,13 @@ def collision_pieces(params: ShapeParams) -> list[CollisionPiece]:
 
 def _quat_to_mat(q):
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def point_in_piece(piece: CollisionPiece, points_obj: np.ndarray, tol: float = 0.0) -> np.ndarray:
@@ -998,8 +1150,11 @@ def semantic_frames(params: ShapeParams) -> dict:
         outer, inner = _outer_wall(params), _inner_wall(params)
         rim_z = float(max(outer[-1, 1], inner[-1, 1]))
         r_o, r_i = float(outer[-1, 0]), float(inner[-1, 0])
-        out.update(rim_center=np.array([0.0, 0.0, rim_z]), rim_radius=np.float64(r_o),
-                   rim_inner_radius=np.float64(r_i))
+        out.update(
+            rim_center=np.array([0.0, 0.0, rim_z]),
+            rim_radius=np.float64(r_o),
+            rim_inner_radius=np.float64(r_i),
+        )
         r_mid = 0.5 * (r_o + r_i)
         if cat == "mug":
             out["rim_grasp_point"] = np.array([-r_mid, 0.0, rim_z])
@@ -1016,8 +1171,11 @@ def semantic_frames(params: ShapeParams) -> dict:
             out["handle_grasp_point"] = _handle_centreline(params, ang=np.array([0.0]))[0][0]
         else:
             z_floor = float(inner[0, 1])
-            out.update(rim_height=np.float64(rim_z), bottom_center=np.array([0.0, 0.0, z_floor]),
-                       bottom_inner_z=np.float64(z_floor))
+            out.update(
+                rim_height=np.float64(rim_z),
+                bottom_center=np.array([0.0, 0.0, z_floor]),
+                bottom_inner_z=np.float64(z_floor),
+            )
         return out
     # bottle: vertex layout of bottle_params, counted from the top.
     lip_r = float(prof[-3, 0])
@@ -1026,10 +1184,16 @@ def semantic_frames(params: ShapeParams) -> dict:
     neck_bottom_z = float(prof[-6, 1])
     body_r = float(prof[:, 0].max())
     shoulder_z = float(prof[prof[:, 0] >= body_r - 1e-9, 1].max())
-    out.update(top_center=np.array([0.0, 0.0, height]), top_height=np.float64(height),
-               neck_radius=np.float64(neck_r), neck_bottom_height=np.float64(neck_bottom_z),
-               neck_top_height=np.float64(neck_top_z), lip_radius=np.float64(lip_r),
-               body_radius=np.float64(body_r), shoulder_height=np.float64(shoulder_z),
-               grasp_point_body=np.array([0.0, 0.0, 0.5 * shoulder_z]),
-               grasp_point_neck=np.array([0.0, 0.0, 0.5 * (neck_bottom_z + neck_top_z)]))
+    out.update(
+        top_center=np.array([0.0, 0.0, height]),
+        top_height=np.float64(height),
+        neck_radius=np.float64(neck_r),
+        neck_bottom_height=np.float64(neck_bottom_z),
+        neck_top_height=np.float64(neck_top_z),
+        lip_radius=np.float64(lip_r),
+        body_radius=np.float64(body_r),
+        shoulder_height=np.float64(shoulder_z),
+        grasp_point_body=np.array([0.0, 0.0, 0.5 * shoulder_z]),
+        grasp_point_neck=np.array([0.0, 0.0, 0.5 * (neck_bottom_z + neck_top_z)]),
+    )
     return out

@@ -123,7 +123,7 @@ def mean_pool(v_points: jax.Array) -> jax.Array:
 
 
 def vn_linear_init(key: jax.Array, c_in: int, c_out: int) -> dict:
-    """Parameters of a VNLinear layer: {"W": (c_out, c_in)}, no bias (a bias breaks equivariance)."""
+    """Parameters of a VNLinear: {"W": (c_out, c_in)}; no bias (a bias breaks equivariance)."""
     return {"W": _uniform_fan_in(key, (c_out, c_in), c_in)}
 
 

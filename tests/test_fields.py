@@ -95,7 +95,9 @@ def _target(query_q):
     """A target from another pose of the same scene (so energies are O(descriptor spread))."""
     cloud, _, _ = _scene()
     lat = _encode(_PARAMS, cloud)
-    T = jnp.asarray(_make_T(_rodrigues(np.array([0.0, 0.0, 1.0]), 0.7), [0.18, 0.12, 0.1]), jnp.float32)
+    T = jnp.asarray(
+        _make_T(_rodrigues(np.array([0.0, 0.0, 1.0]), 0.7), [0.18, 0.12, 0.1]), jnp.float32
+    )
     return _pose_desc(_PARAMS, lat, T, query_q)
 
 
@@ -103,9 +105,7 @@ def test_pose_descriptor_is_point_descriptor_of_moved_points():
     cloud, query_q, T = _scene()
     lat = _encode(_PARAMS, cloud)
     moved = np.asarray(query_q) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
-    expected = np.stack(
-        [np.asarray(_point_desc(_PARAMS, lat, jnp.asarray(x))) for x in moved]
-    )
+    expected = np.stack([np.asarray(_point_desc(_PARAMS, lat, jnp.asarray(x))) for x in moved])
     got = _pose_desc(_PARAMS, lat, T, query_q)
     assert got.shape == (_N_QUERY, occnet.descriptor_dim(_CFG, "all"))
     np.testing.assert_allclose(np.asarray(got), expected, atol=_TOL_F32)
@@ -150,7 +150,9 @@ def test_energy_gradient_finite_float32_at_identity():
             assert bool(jnp.all(jnp.isfinite(g))), (metric, g)
             assert float(jnp.max(jnp.abs(g))) > 0.0
     g_params = jax.jit(
-        jax.grad(lambda p: fields.pose_energy(p, _CFG, occnet.encode(p, _CFG, cloud), T, query_q, target))
+        jax.grad(
+            lambda p: fields.pose_energy(p, _CFG, occnet.encode(p, _CFG, cloud), T, query_q, target)
+        )
     )(_PARAMS)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g_params))
 
@@ -166,7 +168,11 @@ def test_energy_gradient_matches_finite_differences(metric, at_identity):
         target = _target(query_q.astype(jnp.float32)).astype(jnp.float64)
         lat = _encode(params, cloud)
         T0 = jnp.eye(4, dtype=jnp.float64) if at_identity else T.astype(jnp.float64)
-        xi0 = jnp.asarray([0.0] * 6) if at_identity else jnp.asarray([0.1, -0.2, 0.05, 0.01, 0.0, -0.02])
+        xi0 = (
+            jnp.asarray([0.0] * 6)
+            if at_identity
+            else jnp.asarray([0.1, -0.2, 0.05, 0.01, 0.0, -0.02])
+        )
 
         def energy(xi):
             return _energy_xi(params, lat, T0, xi, query_q, target, metric)
@@ -174,7 +180,8 @@ def test_energy_gradient_matches_finite_differences(metric, at_identity):
         g = np.asarray(_grad_energy_xi(params, lat, T0, xi0, query_q, target, metric))
         fd = np.array(
             [
-                (float(energy(xi0.at[i].add(_FD_H))) - float(energy(xi0.at[i].add(-_FD_H)))) / (2 * _FD_H)
+                (float(energy(xi0.at[i].add(_FD_H))) - float(energy(xi0.at[i].add(-_FD_H))))
+                / (2 * _FD_H)
                 for i in range(6)
             ]
         )
@@ -195,7 +202,9 @@ def test_batched_energy_equals_loop_and_chunks():
         loop = np.array(
             [float(_energy(_PARAMS, lat, Tb, query_q, target, metric)) for Tb in T_batch]
         )
-        batched = jax.jit(fields.batched_pose_energy, static_argnums=1, static_argnames=("metric", "chunk_size"))
+        batched = jax.jit(
+            fields.batched_pose_energy, static_argnums=1, static_argnames=("metric", "chunk_size")
+        )
         vmapped = batched(_PARAMS, _CFG, lat, T_batch, query_q, target, metric=metric)
         chunked = batched(_PARAMS, _CFG, lat, T_batch, query_q, target, metric=metric, chunk_size=2)
         np.testing.assert_allclose(np.asarray(vmapped), loop, rtol=1e-5)
@@ -210,11 +219,15 @@ def test_many_poses_one_jit_call():
     rng = np.random.default_rng(8)
     query_q = jnp.asarray(rng.uniform(-0.04, 0.04, (100, 3)), jnp.float32)
     target = _target(query_q)
-    T_batch = jnp.tile(jnp.eye(4), (512, 1, 1)).at[:, :3, 3].set(
-        jnp.asarray(rng.uniform(0.0, 0.3, (512, 3)), jnp.float32)
+    T_batch = (
+        jnp.tile(jnp.eye(4), (512, 1, 1))
+        .at[:, :3, 3]
+        .set(jnp.asarray(rng.uniform(0.0, 0.3, (512, 3)), jnp.float32))
     )
     fn = jax.jit(
-        lambda lat, T_b: fields.batched_pose_energy(_PARAMS, _CFG, lat, T_b, query_q, target, chunk_size=128)
+        lambda lat, T_b: fields.batched_pose_energy(
+            _PARAMS, _CFG, lat, T_b, query_q, target, chunk_size=128
+        )
     )
     e = fn(lat, T_batch)
     assert e.shape == (512,) and bool(jnp.all(jnp.isfinite(e)))
@@ -235,7 +248,9 @@ def test_target_descriptor_is_mean_over_demos():
         poses.append(G @ np.asarray(T))
     clouds = jnp.asarray(np.stack(clouds), jnp.float32)
     poses = jnp.asarray(np.stack(poses), jnp.float32)
-    got = jax.jit(lambda c, p: fields.target_descriptor(_PARAMS, _CFG, c, p, query_q))(clouds, poses)
+    got = jax.jit(lambda c, p: fields.target_descriptor(_PARAMS, _CFG, c, p, query_q))(
+        clouds, poses
+    )
     expected = np.mean(
         [
             np.asarray(_pose_desc(_PARAMS, _encode(_PARAMS, c), Tk, query_q))

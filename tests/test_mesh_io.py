@@ -28,8 +28,9 @@ def test_reloaded_procedural_mug_matches_original(tmp_path, mug, fmt):
     m2.apply_scale(10.0)
     path = tmp_path / f"mug.{fmt}"
     m2.export(path)
-    inst = mesh_io.load_mesh_instance(path, "mug", size_m=float(m.extents[2]), up_axis="y",
-                                      grid_pitch_m=_PITCH)
+    inst = mesh_io.load_mesh_instance(
+        path, "mug", size_m=float(m.extents[2]), up_axis="y", grid_pitch_m=_PITCH
+    )
     assert inst.mesh.is_watertight
     assert abs(inst.scale - 0.1) < 1e-6
     assert abs(inst.mesh.volume - m.volume) < 1e-3 * m.volume
@@ -38,8 +39,9 @@ def test_reloaded_procedural_mug_matches_original(tmp_path, mug, fmt):
     np.testing.assert_allclose(hi, m.bounds[1], atol=3e-4)
 
     rng = np.random.default_rng(0)
-    pts = np.concatenate([rng.uniform(lo, hi, (800, 3)),
-                          m.sample(800, seed=0) + rng.normal(0, 0.003, (800, 3))])
+    pts = np.concatenate(
+        [rng.uniform(lo, hi, (800, 3)), m.sample(800, seed=0) + rng.normal(0, 0.003, (800, 3))]
+    )
     d = shapes.sdf_np(p, pts)
     occ = np.asarray(jax.vmap(inst.occupancy)(pts.astype(np.float32)))
     assert np.all(np.abs(d[occ != (d < 0)]) < _OCC_TOL_M)
@@ -48,9 +50,10 @@ def test_reloaded_procedural_mug_matches_original(tmp_path, mug, fmt):
     assert not covered[d > 2 * 0.003 + 1e-3].any()  # at most one coarse voxel beyond the surface
     T = shapes.semantic_frames(p)["T_obj_handle"]
     ang, rad = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, 0.01, 4))
-    disk = (T[:3, 0] * (rad * np.cos(ang)).reshape(-1, 1)
-            + T[:3, 1] * (rad * np.sin(ang)).reshape(-1, 1))
-    peg = (T[:3, 3] + disk[:, None, :] + np.linspace(-0.06, 0.06, 25)[None, :, None] * T[:3, 2])
+    disk = T[:3, 0] * (rad * np.cos(ang)).reshape(-1, 1) + T[:3, 1] * (rad * np.sin(ang)).reshape(
+        -1, 1
+    )
+    peg = T[:3, 3] + disk[:, None, :] + np.linspace(-0.06, 0.06, 25)[None, :, None] * T[:3, 2]
     assert not shapes.points_in_pieces(inst.pieces, peg.reshape(-1, 3)).any()
 
 
@@ -83,8 +86,9 @@ def test_open_box_is_repaired(tmp_path):
     inst = mesh_io.load_mesh_instance(path, "bowl", size_m=0.06, size_axis="height")
     assert inst.mesh.is_watertight
     assert abs(inst.mesh.volume - 0.04 * 0.05 * 0.06) < 1e-9
-    np.testing.assert_allclose(inst.mesh.bounds, [[-0.02, -0.025, 0], [0.02, 0.025, 0.06]],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        inst.mesh.bounds, [[-0.02, -0.025, 0], [0.02, 0.025, 0.06]], atol=1e-9
+    )
 
 
 def test_unrepairable_and_unreadable_files_raise(tmp_path):
@@ -92,8 +96,9 @@ def test_unrepairable_and_unreadable_files_raise(tmp_path):
     # A fin: a third triangle on one edge makes the mesh non-manifold; hole filling cannot fix it.
     v0, v1 = box.vertices[box.faces[0][0]], box.vertices[box.faces[0][1]]
     fin = np.array([v0, v1, (v0 + v1) / 2 + [0.0, 0.0, 0.05]])
-    finned = trimesh.Trimesh(np.vstack([box.vertices, fin]),
-                             np.vstack([box.faces, [[8, 9, 10]]]), process=False)
+    finned = trimesh.Trimesh(
+        np.vstack([box.vertices, fin]), np.vstack([box.faces, [[8, 9, 10]]]), process=False
+    )
     path = tmp_path / "finned.ply"
     finned.export(path)
     with pytest.raises(ValueError, match="finned.ply"):
@@ -114,5 +119,5 @@ def test_greedy_boxes_partition_voxels_exactly():
     occ = np.random.default_rng(2).uniform(size=(7, 6, 5)) < 0.6
     cover = np.zeros(occ.shape, int)
     for a, b in mesh_io._greedy_boxes(occ):
-        cover[a[0]:b[0], a[1]:b[1], a[2]:b[2]] += 1
+        cover[a[0] : b[0], a[1] : b[1], a[2] : b[2]] += 1
     np.testing.assert_array_equal(cover, occ.astype(int))

@@ -80,9 +80,13 @@ def test_se3_equivariance(name, R, t):
     assert c_err < 1e-5, (name, c_err)
 
     query_moved = query @ R32.T + t32
-    d_err = float(jnp.max(jnp.abs(_desc(_PARAMS, lat_moved, query_moved) - _desc(_PARAMS, lat, query))))
+    d_err = float(
+        jnp.max(jnp.abs(_desc(_PARAMS, lat_moved, query_moved) - _desc(_PARAMS, lat, query)))
+    )
     assert d_err < _TOL_DESC, (name, d_err)
-    o_err = float(jnp.max(jnp.abs(_occ(_PARAMS, lat_moved, query_moved) - _occ(_PARAMS, lat, query))))
+    o_err = float(
+        jnp.max(jnp.abs(_occ(_PARAMS, lat_moved, query_moved) - _occ(_PARAMS, lat, query)))
+    )
     assert o_err < _TOL_OCC, (name, o_err)
 
 
@@ -178,9 +182,13 @@ def test_default_sizes_via_eval_shape():
     lat = jax.eval_shape(lambda p, c: occnet.encode(p, cfg, c), params, cloud)
     assert lat.z.shape == (256, 3) and lat.center_world.shape == (3,)
     query = jax.ShapeDtypeStruct((500, 3), jnp.float32)
-    desc = jax.eval_shape(lambda p, lat, q: occnet.point_descriptor_batch(p, cfg, lat, q), params, lat, query)
+    desc = jax.eval_shape(
+        lambda p, lat, q: occnet.point_descriptor_batch(p, cfg, lat, q), params, lat, query
+    )
     assert desc.shape == (500, 2049)
-    occ = jax.eval_shape(lambda p, lat, q: occnet.occupancy_batch(p, cfg, lat, q), params, lat, query)
+    occ = jax.eval_shape(
+        lambda p, lat, q: occnet.occupancy_batch(p, cfg, lat, q), params, lat, query
+    )
     assert occ.shape == (500,)
 
 

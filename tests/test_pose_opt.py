@@ -203,8 +203,9 @@ def _random_net():
 def test_recovers_moved_object_pose_through_random_occupancy_network():
     """The descriptor target of a pose T0 on cloud P is matched on the moved cloud A P at A T0.
 
-    Measured (16 starts, 500 iterations, lr 1e-2): all 5 seeds recover A T0 within 0.16 deg and
-    0.7 mm, with 14-16 of 16 starts each within the tolerance; we assert >= 4 of 5 seeds."""
+    Measured (CPU, these seeds; 16 starts, 500 iterations, lr 1e-2): all 5 seeds recover A T0,
+    best-pose errors 0.02-0.18 deg and 0.2-0.6 mm, with 15-16 of 16 starts each within 5 deg and
+    5 mm. We assert >= 4 of 5 seeds within those tolerances."""
     from ndfjax import fields, occnet  # noqa: PLC0415
 
     params, cfg_net = _random_net()

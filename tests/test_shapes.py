@@ -41,8 +41,10 @@ def test_sample_params_deterministic_and_same_structure():
     c = shapes.sample_params("mug", 8)
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert not np.array_equal(a.profile, c.profile)
-    structs = [jax.tree.map(lambda x: (np.shape(x), np.asarray(x).dtype),
-                            shapes.sample_params(cat, 0)) for cat in shapes.CATEGORIES]
+    structs = [
+        jax.tree.map(lambda x: (np.shape(x), np.asarray(x).dtype), shapes.sample_params(cat, 0))
+        for cat in shapes.CATEGORIES
+    ]
     assert structs[0] == structs[1] == structs[2]
     with pytest.raises(ValueError):
         shapes.sample_params("teapot", 0)
@@ -76,22 +78,48 @@ def test_sampled_params_satisfy_constraints(category):
 
 
 def test_degenerate_parameters_raise():
-    good = dict(height=0.1, radius_bottom=0.04, radius_top=0.045, bulge=0.0, wall=0.004,
-                bottom=0.006, chamfer=0.002, handle_chord=0.06, handle_center_z=0.05,
-                handle_protrusion=0.04, handle_half_angle_deg=95, handle_thickness=0.0045,
-                handle_width=0.006)
+    good = dict(
+        height=0.1,
+        radius_bottom=0.04,
+        radius_top=0.045,
+        bulge=0.0,
+        wall=0.004,
+        bottom=0.006,
+        chamfer=0.002,
+        handle_chord=0.06,
+        handle_center_z=0.05,
+        handle_protrusion=0.04,
+        handle_half_angle_deg=95,
+        handle_thickness=0.0045,
+        handle_width=0.006,
+    )
     shapes.mug_params(**good)
-    for change in (dict(wall=-0.001), dict(handle_protrusion=0.02), dict(handle_chord=0.12),
-                   dict(wall=0.04), dict(handle_thickness=0.012)):
+    for change in (
+        dict(wall=-0.001),
+        dict(handle_protrusion=0.02),
+        dict(handle_chord=0.12),
+        dict(wall=0.04),
+        dict(handle_thickness=0.012),
+    ):
         with pytest.raises(ValueError):
             shapes.mug_params(**{**good, **change})
     with pytest.raises(ValueError):
-        shapes.bowl_params(radius=0.06, height=0.04, bottom_radius=0.07, rim_angle_deg=80,
-                           wall=0.004)
+        shapes.bowl_params(
+            radius=0.06, height=0.04, bottom_radius=0.07, rim_angle_deg=80, wall=0.004
+        )
     with pytest.raises(ValueError):
-        shapes.bottle_params(height=0.2, body_radius=0.03, bottom_radius=0.03, body_height=0.1,
-                             neck_radius=0.04, neck_height=0.05, lip_radius=0.042,
-                             lip_height=0.005, shoulder_exponent=2, chamfer=0.003)
+        shapes.bottle_params(
+            height=0.2,
+            body_radius=0.03,
+            bottom_radius=0.03,
+            body_height=0.1,
+            neck_radius=0.04,
+            neck_height=0.05,
+            lip_radius=0.042,
+            lip_height=0.005,
+            shoulder_exponent=2,
+            chamfer=0.003,
+        )
 
 
 def test_jax_sdf_matches_host_and_vmaps_mixed_batch():
@@ -109,9 +137,16 @@ def test_sdf_grad_finite_everywhere_and_matches_finite_differences():
     p = shapes.sample_params("mug", 0)
     grad = jax.jit(shapes.sdf_grad)
     origin = np.array([p.handle_origin[0], 0.0, p.handle_origin[1]])
-    special = np.array([[0, 0, 0], [0, 0, 0.05], [0, 0, -0.02], origin,
-                        origin - [p.handle_major_radius * np.cos(p.handle_half_angle), 0, 0]],
-                       np.float32)
+    special = np.array(
+        [
+            [0, 0, 0],
+            [0, 0, 0.05],
+            [0, 0, -0.02],
+            origin,
+            origin - [p.handle_major_radius * np.cos(p.handle_half_angle), 0, 0],
+        ],
+        np.float32,
+    )
     for x in special:
         assert np.all(np.isfinite(np.asarray(grad(p, jnp.asarray(x)))))
     rng = np.random.default_rng(1)
@@ -132,8 +167,12 @@ def test_sdf_is_exact_against_mesh_distance(meshes, category):
     key = next(k for k in meshes if k[0] == category)
     p, m = meshes[key]
     rng = np.random.default_rng(2)
-    pts = np.concatenate([m.sample(150, seed=0) + rng.normal(0, 0.005, (150, 3)),
-                          rng.uniform(*[np.asarray(b) for b in shapes.bounding_box(p)], (150, 3))])
+    pts = np.concatenate(
+        [
+            m.sample(150, seed=0) + rng.normal(0, 0.005, (150, 3)),
+            rng.uniform(*[np.asarray(b) for b in shapes.bounding_box(p)], (150, 3)),
+        ]
+    )
     _, dist, _ = trimesh.proximity.closest_point(m, pts)
     np.testing.assert_allclose(np.abs(shapes.sdf_np(p, pts)), dist, atol=3e-4)
 
@@ -153,8 +192,12 @@ def test_occupancy_agrees_with_mesh_contains(meshes):
         assert m.is_watertight and m.volume > 0
         lo, hi = [np.asarray(b) for b in shapes.bounding_box(p)]
         assert np.all(m.bounds[0] >= lo) and np.all(m.bounds[1] <= hi)
-        pts = np.concatenate([rng.uniform(lo, hi, (500, 3)),
-                              m.sample(500, seed=seed) + rng.normal(0, 0.002, (500, 3))])
+        pts = np.concatenate(
+            [
+                rng.uniform(lo, hi, (500, 3)),
+                m.sample(500, seed=seed) + rng.normal(0, 0.002, (500, 3)),
+            ]
+        )
         occ = np.asarray(jax.vmap(shapes.occupancy, (None, 0))(p, pts.astype(np.float32)))
         bad = m.contains(pts) != occ
         if bad.any():
@@ -184,11 +227,19 @@ def test_point_in_piece_primitives():
     q = np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0])
     cap = shapes.CollisionPiece("capsule", np.zeros(3), q, np.array([0.1, 0.5, 0]))
     assert shapes.point_in_piece(cap, [[0.55, 0, 0.05], [0, 0, 0.15], [0.65, 0, 0]]).tolist() == [
-        True, False, False]
+        True,
+        False,
+        False,
+    ]
     sph = shapes.CollisionPiece("sphere", np.zeros(3), I, np.array([0.1, 0, 0]))
     assert shapes.point_in_piece(sph, [[0.0, 0.09, 0], [0.0, 0.11, 0]]).tolist() == [True, False]
-    cube = shapes.CollisionPiece("mesh", np.zeros(3), I, np.zeros(3),
-                                 np.array(np.meshgrid([0, 1], [0, 1], [0, 1])).reshape(3, -1).T)
+    cube = shapes.CollisionPiece(
+        "mesh",
+        np.zeros(3),
+        I,
+        np.zeros(3),
+        np.array(np.meshgrid([0, 1], [0, 1], [0, 1])).reshape(3, -1).T,
+    )
     assert shapes.point_in_piece(cube, [[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]]).tolist() == [True, False]
 
 
@@ -226,8 +277,9 @@ def test_collision_pieces_cover_object_and_keep_concavities(category):
             T = fr["T_obj_handle"]
             ang, rad = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, 0.01, 4))
             y = np.linspace(-0.06, 0.06, 25)
-            disk = (T[:3, 0] * (rad * np.cos(ang)).reshape(-1, 1)
-                    + T[:3, 1] * (rad * np.sin(ang)).reshape(-1, 1))
+            disk = T[:3, 0] * (rad * np.cos(ang)).reshape(-1, 1) + T[:3, 1] * (
+                rad * np.sin(ang)
+            ).reshape(-1, 1)
             peg = T[:3, 3] + disk[:, None, :] + y[None, :, None] * T[:3, 2]
             peg = peg.reshape(-1, 3)
             assert shapes.sdf_np(p, peg).min() > 0
@@ -297,6 +349,8 @@ def test_benchmark_sdf_throughput():
     for _ in range(5):
         g(p0, origins, dirs).block_until_ready()
     t_trace = (time.perf_counter() - t0) / 5
-    print(f"\n{jax.devices()[0]}: 16 x 1500 sdf queries {t_query * 1e3:.3f} ms; "
-          f"4096 rays x 64 steps {t_trace * 1e3:.3f} ms")
+    print(
+        f"\n{jax.devices()[0]}: 16 x 1500 sdf queries {t_query * 1e3:.3f} ms; "
+        f"4096 rays x 64 steps {t_trace * 1e3:.3f} ms"
+    )
     assert np.isfinite(t_query) and np.isfinite(t_trace)

@@ -65,12 +65,24 @@ def _layers():
             vn.vn_linear_leaky_relu,
             _C_IN,
         ),
-        ("resnet_shortcut", vn.vn_resnet_block_init(keys[5], _C_IN, 4, _C_OUT), vn.vn_resnet_block, _C_IN),
-        ("resnet_identity", vn.vn_resnet_block_init(keys[5], _C_IN, 4, _C_IN), vn.vn_resnet_block, _C_IN),
+        (
+            "resnet_shortcut",
+            vn.vn_resnet_block_init(keys[5], _C_IN, 4, _C_OUT),
+            vn.vn_resnet_block,
+            _C_IN,
+        ),
+        (
+            "resnet_identity",
+            vn.vn_resnet_block_init(keys[5], _C_IN, 4, _C_IN),
+            vn.vn_resnet_block,
+            _C_IN,
+        ),
     ]
 
 
-@pytest.mark.parametrize("name,params,fn,c_in", _layers(), ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(
+    "name,params,fn,c_in", _layers(), ids=lambda x: x if isinstance(x, str) else ""
+)
 def test_layer_equivariance(name, params, fn, c_in):
     """f(V R^T) = f(V) R^T for random, near-identity and (near-)180-degree rotations."""
     v = jax.random.normal(jax.random.PRNGKey(1), (c_in, 3))
@@ -125,7 +137,9 @@ def test_mean_pool_equivariant():
     assert jnp.max(jnp.abs(vn.mean_pool(v @ R.T) - vn.mean_pool(v) @ R.T)) < _TOL_EQUIV
 
 
-@pytest.mark.parametrize("name,params,fn,c_in", _layers(), ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(
+    "name,params,fn,c_in", _layers(), ids=lambda x: x if isinstance(x, str) else ""
+)
 def test_gradient_finite_at_zero_input(name, params, fn, c_in):
     """grad of sum(layer(V)) and of |layer(V)| at V = 0 is finite (zero-length features)."""
     v0 = jnp.zeros((c_in, 3))
@@ -160,7 +174,7 @@ def test_safe_norm_and_normalize_at_zero():
 
 
 def test_leaky_relu_gradient_matches_finite_differences():
-    """jax.grad of a scalar loss through VNLinearLeakyReLU and a ResNet block vs central FD (x64)."""
+    """jax.grad through VNLinearLeakyReLU and a ResNet block vs central FD (float64)."""
     with jax.enable_x64(True):
         p_lin = vn.vn_linear_leaky_relu_init(jax.random.PRNGKey(12), _C_IN, _C_OUT)
         p_blk = vn.vn_resnet_block_init(jax.random.PRNGKey(13), _C_OUT, 4, 3)

@@ -1,0 +1,645 @@
+"""Scripted expert for the three tasks, and the demonstration file format.
+
+The expert knows each training instance's true geometry (ndfjax.shapes.semantic_frames, the
+shape's SDF) and the object's true start pose (upright, random yaw, near the table centre). It
+chooses
+  * a grasp pose T_world_tcp (tcp: z = approach, y = the fingers' closing line, origin between
+    the pad centres):
+      mug    on the rim, from above, at a rim point 90 degrees from the handle, one finger in the
+             cavity and one outside, closing radially, the pads centred on the wall;
+      bowl   on the rim likewise, at the rim point nearest the robot (or the farthest);
+      bottle from the side, horizontal approach and closing line, across the neck when the neck
+             is tall enough for the pads (2.2 cm), else across the upper body when it fits the
+             gripper's 8 cm opening (diameter <= 7 cm), else no grasp;
+  * a place pose T_world_obj (envs.tasks: mug hung by its handle on the peg; bowl and bottle
+    upright on the shelf, centred), with the rigid transform T_place_rel = T_world_obj_place @
+    inv(T_world_obj_start) that carries object and gripper from grasp to place;
+and checks each candidate's grasp, pre-grasp, place and pre-place poses for IK solutions before
+executing the first feasible one with envs.robot's phases (grasp, lift, place). A demonstration
+is kept only when the grasp check and the physical place check (envs.tasks) succeed; the
+teleport place check is run and recorded too.
+
+Demonstration file (`save_demo`, `load_demo`; docs/DEMOS.md documents every field): a compressed
+.npz with the object cloud the cameras saw at the start, the grasp and place poses, the fixture
+pose, the gripper and fixture query points, the instance's ShapeParams, seed, task, success flags
+and FORMAT_VERSION.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import tempfile
+import time
+import zipfile
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from envs import render as render_lib
+from envs import robot
+from envs import scene as scene_lib
+from envs import tasks
+from ndfjax import shapes
+
+FORMAT_VERSION = 1
+N_QUERY_POINTS = 500  # query points per frame, as in the reference implementation
+QUERY_SEED = 0  # one fixed set of query points shared by every demo (targets average over demos)
+START_XY_HALF_RANGE_M = 0.05  # object start: uniform in a 10 x 10 cm square at the table centre
+RIM_GRASP_DEPTH_M = 0.012  # tcp (pad centre) below the rim top for rim grasps
+PAD_HALF_HEIGHT_M = 0.009  # the pads' half extent along the approach axis (mjcf/panda.xml)
+FINGER_TIP_BEYOND_TCP_M = 0.009  # the finger tips reach this far past the tcp along the approach
+BOTTLE_MIN_NECK_M = 0.022  # neck height that fits the pads (18 mm) with 2 mm to spare each side
+BOTTLE_MAX_BODY_DIAMETER_M = 0.07  # a body grasp leaves >= 5 mm per finger of the 8 cm opening
+_HAND_GEOMS = ("hand_flange", "hand_body", "left_finger", "right_finger", "left_pad", "right_pad")
+
+
+class DemoFormatError(ValueError):
+    """A demonstration file is missing, corrupt, of another version, or lacks a field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """Settings of one scripted episode.
+
+    Attributes:
+      task: one of envs.tasks.TASKS.
+      render: camera and cloud settings (envs.render.RenderConfig; 4 cameras, 1000 points).
+      start_xy_half_range_m: the object starts uniformly within +-this of the table centre.
+      check_ik: check the IK of each candidate's key poses before executing it.
+      settle_s: physics after release before the physical place check (seconds).
+      teleport_s: physics of the teleport place check (seconds).
+      n_query_points: query points per frame.
+      query_seed: seed of the query points (the same for every demo).
+      render_final_rgb: also render an RGB image of the final state (EpisodeResult.final_rgb).
+    """
+
+    task: str = "mug"
+    render: render_lib.RenderConfig = dataclasses.field(default_factory=render_lib.RenderConfig)
+    start_xy_half_range_m: float = START_XY_HALF_RANGE_M
+    check_ik: bool = True
+    settle_s: float = tasks.PHYSICAL_SETTLE_S
+    teleport_s: float = tasks.TELEPORT_DURATION_S
+    n_query_points: int = N_QUERY_POINTS
+    query_seed: int = QUERY_SEED
+    render_final_rgb: bool = False
+
+    def __post_init__(self):
+        tasks.task_spec(self.task)
+
+
+@dataclasses.dataclass(frozen=True)
+class Demo:
+    """One demonstration. Frames: world (origin at the table-top centre, z up), tcp (z approach,
+    y closing line), fixture (the rack or shelf body frame); metres.
+
+    Attributes:
+      format_version: FORMAT_VERSION of the file.
+      task, category, fixture: task name, shapes category, "rack" or "shelf".
+      seed: the episode seed (shape instance = shapes.sample_params(category, seed)).
+      cloud_world: (N, 3) float32, the fused object cloud the cameras saw at the start.
+      T_world_obj_start: (4, 4) object pose at the start.
+      T_world_tcp_grasp: (4, 4) gripper (tcp) pose at the grasp.
+      T_world_obj_place: (4, 4) the place pose the expert aimed for.
+      T_place_rel: (4, 4) T_world_obj_place @ inv(T_world_obj_start) (world frame, moves the
+        object and the grasping gripper rigidly: T_world_tcp_place = T_place_rel @ grasp).
+      T_world_fixture: (4, 4) rack or shelf pose.
+      T_world_obj_final: (4, 4) the object's pose after the physical place and settling.
+      query_pts_gripper_tcp: (Q, 3) float32, uniform in the hand's bounding box, tcp frame.
+      query_pts_fixture: (Q, 3) float32, uniform in the fixture's bounding box, fixture frame.
+      params: the instance's ShapeParams.
+      grasp_success, place_success_teleport, place_success_physical: check outcomes.
+    """
+
+    format_version: int
+    task: str
+    category: str
+    fixture: str
+    seed: int
+    cloud_world: np.ndarray
+    T_world_obj_start: np.ndarray
+    T_world_tcp_grasp: np.ndarray
+    T_world_obj_place: np.ndarray
+    T_place_rel: np.ndarray
+    T_world_fixture: np.ndarray
+    T_world_obj_final: np.ndarray
+    query_pts_gripper_tcp: np.ndarray
+    query_pts_fixture: np.ndarray
+    params: shapes.ShapeParams
+    grasp_success: bool
+    place_success_teleport: bool
+    place_success_physical: bool
+
+    @property
+    def T_world_tcp_place(self) -> np.ndarray:
+        """(4, 4) gripper pose at the place: T_place_rel @ T_world_tcp_grasp."""
+        return self.T_place_rel @ self.T_world_tcp_grasp
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of `run_episode`.
+
+    Attributes:
+      task, seed: what ran.
+      success: grasp check and physical place check both succeeded (a demo was made).
+      grasp_success, place_success_teleport, place_success_physical: the checks (False when not
+        reached).
+      reason: "" on success, else the first failure ("no_grasp_candidate", "ik_infeasible", a
+        motion phase reason of envs.robot, "grasp_<GraspCheck.reason>",
+        "place_<PlaceCheck.reason>").
+      wall_s: wall time of the episode, seconds.
+      timing: envs.robot timing of the motion (ik_s, physics_s, sim_s, ...).
+      demo: the Demo (also for failures once the motion ran, with the flags False), or None.
+      final_rgb: (H, W, 3) uint8 image of the final state (DemoConfig.render_final_rgb), or None.
+    """
+
+    task: str
+    seed: int
+    success: bool
+    grasp_success: bool
+    place_success_teleport: bool
+    place_success_physical: bool
+    reason: str
+    wall_s: float
+    timing: dict
+    demo: Demo | None
+    final_rgb: np.ndarray | None = None
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry of the expert
+
+
+def start_pose(seed: int, xy_half_range_m: float = START_XY_HALF_RANGE_M) -> np.ndarray:
+    """T_world_obj (4, 4) of an upright start: yaw U[-pi, pi], xy uniform near the table centre.
+
+    Drawn from its own stream of the episode seed (independent of the shape's draw).
+    """
+    rng = np.random.default_rng([int(seed), 1])
+    yaw = rng.uniform(-np.pi, np.pi)
+    xy = rng.uniform(-xy_half_range_m, xy_half_range_m, size=2)
+    return scene_lib.object_on_table_pose(yaw, xy)
+
+
+def wall_radii(params: shapes.ShapeParams, z_obj: float, step_m: float = 2.5e-4):
+    """(inner, outer) radius of the outermost material interval at height z, object frame.
+
+    Read along the object's +y direction (never the mug handle's side) from the shape's SDF.
+
+    Raises:
+      ValueError: no material at that height.
+    """
+    r = np.arange(0.0, 0.15, step_m)
+    pts = np.stack([np.zeros_like(r), r, np.full_like(r, z_obj)], -1)
+    inside = shapes.sdf_np(params, pts) < 0
+    if not inside.any():
+        raise ValueError(f"no material at height {z_obj:.4f} m of this object")
+    i_out = int(np.nonzero(inside)[0][-1])
+    i_in = i_out
+    while i_in > 0 and inside[i_in - 1]:
+        i_in -= 1
+    return float(r[i_in]), float(r[i_out])
+
+
+def _tcp_frame(z_world: np.ndarray, y_world: np.ndarray, p_world: np.ndarray) -> np.ndarray:
+    z = z_world / np.linalg.norm(z_world)
+    y = y_world - np.dot(y_world, z) * z
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    T[:3, 3] = p_world
+    return T
+
+
+def rim_grasps(params: shapes.ShapeParams, T_world_obj: np.ndarray,
+               radial_dirs_obj: list[np.ndarray]) -> list[np.ndarray]:
+    """Top-down rim grasps (4, 4) T_world_tcp, one per radial direction and finger order.
+
+    The tcp sits RIM_GRASP_DEPTH_M below the rim (less for shallow objects, keeping the finger
+    tips 4 mm above the table) at the middle of the wall at that height; z = -object z,
+    y = +-radial direction.
+
+    Args:
+      params: a mug or bowl.
+      T_world_obj: (4, 4) object pose (upright).
+      radial_dirs_obj: unit horizontal directions (3,) from the axis to the grasp points, object
+        frame.
+    """
+    rim_z = float(shapes.semantic_frames(params)["rim_center"][2])
+    depth = float(np.clip(rim_z - FINGER_TIP_BEYOND_TCP_M - 0.004, 0.004, RIM_GRASP_DEPTH_M))
+    z_tcp = rim_z - depth
+    r_in, r_out = wall_radii(params, z_tcp)
+    r_mid = 0.5 * (r_in + r_out)
+    R, t = T_world_obj[:3, :3], T_world_obj[:3, 3]
+    out = []
+    for e in radial_dirs_obj:
+        e = np.asarray(e, np.float64) / np.linalg.norm(e)
+        p_world = R @ np.array([r_mid * e[0], r_mid * e[1], z_tcp]) + t
+        for sign in (1.0, -1.0):
+            out.append(_tcp_frame(-R[:, 2], sign * (R @ e), p_world))
+    return out
+
+
+def bottle_grasp_height(params: shapes.ShapeParams) -> float | None:
+    """Height (object frame, m) of a horizontal side grasp of a bottle, or None if none fits."""
+    f = shapes.semantic_frames(params)
+    nb, nt = float(f["neck_bottom_height"]), float(f["neck_top_height"])
+    if nt - nb >= BOTTLE_MIN_NECK_M:
+        return 0.5 * (nb + nt)
+    if 2.0 * float(f["body_radius"]) <= BOTTLE_MAX_BODY_DIAMETER_M:
+        return float(f["shoulder_height"]) - 0.015
+    return None
+
+
+def side_grasp(T_world_obj: np.ndarray, z_obj: float, approach_yaw_rad: float) -> np.ndarray:
+    """Horizontal side grasp T_world_tcp across the object's axis at height z_obj.
+
+    Approach (tcp z) along world (cos yaw, sin yaw, 0), closing line (tcp y) horizontal, tcp x
+    pointing down.
+    """
+    a = np.array([np.cos(approach_yaw_rad), np.sin(approach_yaw_rad), 0.0])
+    p = T_world_obj[:3, :3] @ np.array([0.0, 0.0, z_obj]) + T_world_obj[:3, 3]
+    return _tcp_frame(a, np.cross(np.array([0.0, 0.0, 1.0]), a), p)
+
+
+def _yaw_of(T: np.ndarray) -> float:
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """One candidate of the expert: grasp, place, and the pre-place offset (world, m)."""
+
+    T_world_tcp_grasp: np.ndarray
+    T_world_obj_place: np.ndarray
+    preplace_offset_world: np.ndarray
+    label: str
+
+    def T_place_rel(self, T_world_obj_start: np.ndarray) -> np.ndarray:
+        return self.T_world_obj_place @ np.linalg.inv(T_world_obj_start)
+
+    def T_world_tcp_place(self, T_world_obj_start: np.ndarray) -> np.ndarray:
+        return self.T_place_rel(T_world_obj_start) @ self.T_world_tcp_grasp
+
+
+def candidate_plans(task: str, params: shapes.ShapeParams, T_world_obj_start: np.ndarray,
+                    scene_cfg: scene_lib.SceneConfig, com_obj: np.ndarray | None = None,
+                    ) -> list[Plan]:
+    """The expert's candidates in order of preference (empty when no grasp fits the object)."""
+    spec = tasks.task_spec(task)
+    if shapes.category_name(params) != spec.category:
+        raise ValueError(f"task {task!r} needs a {spec.category}, got a "
+                         f"{shapes.category_name(params)}")
+    default_off = np.array([0.0, 0.0, 0.10])
+    plans = []
+    if task == "mug":
+        T_place = tasks.mug_place_pose(params, com_obj, scene_cfg.rack_pos_world)
+        _, d = tasks.peg_axis_world(scene_cfg.rack_pos_world)
+        off = tasks.MUG_PREPLACE_ALONG_PEG_M * d
+        dirs = [np.array([0.0, 1.0, 0.0]), np.array([0.0, -1.0, 0.0])]  # 90 deg from the handle
+        for i, T_g in enumerate(rim_grasps(params, T_world_obj_start, dirs)):
+            plans.append(Plan(T_g, T_place, off, f"rim{'+-'[i // 2]}y_flip{i % 2}"))
+    elif task == "bowl":
+        T_place = tasks.shelf_place_pose(params, _yaw_of(T_world_obj_start),
+                                         scene_cfg.shelf_pos_world)
+        R = T_world_obj_start[:3, :3]
+        toward_robot = R.T @ np.array([-1.0, 0.0, 0.0])
+        for i, T_g in enumerate(rim_grasps(params, T_world_obj_start,
+                                           [toward_robot, -toward_robot])):
+            plans.append(Plan(T_g, T_place, default_off, f"rim{('near', 'far')[i // 2]}_flip{i % 2}"))
+    else:
+        z = bottle_grasp_height(params)
+        if z is None:
+            return []
+        yaw0 = _yaw_of(T_world_obj_start)
+        for yaw_g in (0.0, 0.5, -0.5):  # approach from the robot's side
+            for yaw_p in (-0.5 * np.pi, -np.pi / 3, -0.25 * np.pi):  # from the shelf's open side
+                T_place = tasks.shelf_place_pose(params, yaw0 + yaw_p - yaw_g,
+                                                 scene_cfg.shelf_pos_world)
+                plans.append(Plan(side_grasp(T_world_obj_start, z, yaw_g), T_place, default_off,
+                                  f"side_g{yaw_g:+.2f}_p{yaw_p:+.2f}"))
+    return plans
+
+
+def plan_is_feasible(scene: scene_lib.Scene, plan: Plan, T_world_obj_start: np.ndarray,
+                     motion: robot.MotionConfig) -> bool:
+    """Whether the grasp, pre-grasp, place and pre-place tcp poses all have IK solutions
+    (collision-free against table, rack and shelf)."""
+    q0 = robot.robot_index(scene.model).q_home
+    T_g = plan.T_world_tcp_grasp
+    T_pre = T_g.copy()
+    T_pre[:3, 3] -= motion.pregrasp_offset_m * T_g[:3, 2]
+    T_p = plan.T_world_tcp_place(T_world_obj_start)
+    T_pp = T_p.copy()
+    T_pp[:3, 3] += plan.preplace_offset_world
+    for T in (T_g, T_pre, T_p, T_pp):
+        if not robot.solve_ik(scene.model, T, q0, motion.ik).success:
+            return False
+    return True
+
+
+# ----------------------------------------------------------------------------------------------
+# Query points
+
+
+def _geom_box_corners(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> np.ndarray:
+    """(8, 3) world corners of a box bounding geom g (box, capsule, cylinder, sphere)."""
+    size = model.geom_size[g]
+    t = int(model.geom_type[g])
+    if t == int(mujoco.mjtGeom.mjGEOM_BOX):
+        h = size.copy()
+    elif t == int(mujoco.mjtGeom.mjGEOM_CAPSULE):
+        h = np.array([size[0], size[0], size[1] + size[0]])
+    elif t == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
+        h = np.array([size[0], size[0], size[1]])
+    elif t == int(mujoco.mjtGeom.mjGEOM_SPHERE):
+        h = np.full(3, size[0])
+    else:
+        raise ValueError(f"geom {g} has type {t}; only primitive geoms are bounded here")
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    R = data.geom_xmat[g].reshape(3, 3)
+    return (signs * h) @ R.T + data.geom_xpos[g]
+
+
+def _uniform_in_box(lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (lo + (hi - lo) * rng.uniform(size=(n, 3))).astype(np.float32)
+
+
+def hand_bounding_box_tcp(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)) of the Panda hand with open fingers, tcp frame, metres."""
+    idx = robot.robot_index(model)
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    data.qpos[idx.arm_qpos] = idx.q_home
+    data.qpos[idx.finger_qpos] = robot.GRIPPER_OPEN_M
+    mujoco.mj_kinematics(model, data)
+    T_world_tcp = np.eye(4)
+    T_world_tcp[:3, :3] = data.site_xmat[idx.tcp_site].reshape(3, 3)
+    T_world_tcp[:3, 3] = data.site_xpos[idx.tcp_site]
+    pts = np.concatenate([_geom_box_corners(model, data, mujoco.mj_name2id(
+        model, mujoco.mjtObj.mjOBJ_GEOM, n)) for n in _HAND_GEOMS])
+    pts_tcp = (pts - T_world_tcp[:3, 3]) @ T_world_tcp[:3, :3]
+    return pts_tcp.min(0), pts_tcp.max(0)
+
+
+def gripper_query_points(model: mujoco.MjModel, n: int = N_QUERY_POINTS,
+                         seed: int = QUERY_SEED) -> np.ndarray:
+    """(n, 3) float32 points uniform in the hand's bounding box (open fingers), tcp frame."""
+    lo, hi = hand_bounding_box_tcp(model)
+    return _uniform_in_box(lo, hi, n, seed)
+
+
+def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POINTS,
+                         seed: int = QUERY_SEED) -> np.ndarray:
+    """(n, 3) float32 points uniform in the bounding box of the rack or shelf, fixture frame."""
+    T = tasks.T_world_fixture(scene, task)
+    pts = np.concatenate([_geom_box_corners(scene.model, scene.data, g)
+                          for g in sorted(tasks.fixture_geoms(scene, task))])
+    pts_f = (pts - T[:3, 3]) @ T[:3, :3]
+    return _uniform_in_box(pts_f.min(0), pts_f.max(0), n, seed + 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# The episode
+
+
+def _motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:
+    return robot.MotionConfig(ik=robot.ik_config_for_scene(scene))
+
+
+def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
+    """One scripted demonstration on the training instance `seed` of the task's category.
+
+    Builds the scene, poses the object upright (start_pose(seed)), records the cloud, chooses
+    the first feasible candidate plan, grasps and lifts (grasp check), places, settles and runs
+    the physical place check; the teleport check runs on the chosen place pose before the motion.
+    All randomness comes from `seed`.
+    """
+    t0 = time.perf_counter()
+    task = cfg.task
+    spec = tasks.task_spec(task)
+    if shapes.split_of(seed) != "train":
+        raise ValueError(f"seed {seed} is a test instance; demonstrations use training seeds "
+                         f"(shapes.split_seeds('train', n))")
+    params = shapes.sample_params(spec.category, seed)
+    scene_cfg = scene_lib.SceneConfig(task=task)
+    scene = scene_lib.build_scene(scene_cfg, scene_lib.object_asset_from_shape(params))
+    T_start = start_pose(seed, cfg.start_xy_half_range_m)
+    scene_lib.reset_to_home(scene, T_start)
+
+    def result(reason, grasp_ok=False, tele_ok=False, phys_ok=False, timing=None, demo=None):
+        return EpisodeResult(task, int(seed), reason == "", grasp_ok, tele_ok, phys_ok, reason,
+                             time.perf_counter() - t0, timing or {}, demo)
+
+    with render_lib.DepthCameras(scene, cfg.render) as cams:
+        cloud = render_lib.object_cloud(cams, np.random.default_rng([int(seed), 2]))
+    query_gripper = gripper_query_points(scene.model, cfg.n_query_points, cfg.query_seed)
+    query_fixture = fixture_query_points(scene, task, cfg.n_query_points, cfg.query_seed)
+    motion = _motion_config(scene)
+    plans = candidate_plans(task, params, T_start, scene_cfg,
+                            com_obj=scene.model.body_ipos[scene.object_body])
+    if not plans:
+        return result("no_grasp_candidate")
+    chosen = None
+    for plan in plans:
+        if not cfg.check_ik or plan_is_feasible(scene, plan, T_start, motion):
+            chosen = plan
+            break
+    if chosen is None:
+        return result("ik_infeasible")
+    tele = tasks.check_place_teleport(scene, task, chosen.T_world_obj_place, cfg.teleport_s)
+
+    ex = robot.Executor(scene, motion)
+    ex.log.next_t = float(scene.data.time)
+    grasp_chk = None
+    phys = None
+    r = robot.grasp(ex, chosen.T_world_tcp_grasp)
+    if r.success:
+        r = robot.lift(ex)
+    if r.success:
+        grasp_chk = tasks.check_grasp(scene, T_start)
+        if not grasp_chk.success:
+            r = robot.PhaseResult(False, f"grasp_{grasp_chk.reason}")
+    if r.success:
+        r = robot.place(ex, chosen.T_world_tcp_place(T_start), chosen.preplace_offset_world)
+    if r.success:
+        phys = tasks.check_place_physical(scene, task, cfg.settle_s)
+        if not phys.success:
+            r = robot.PhaseResult(False, f"place_{phys.reason}")
+    timing = {"ik_s": ex.ik_s, "physics_s": ex.physics_s, "sim_s": float(scene.data.time),
+              "physics_steps": float(ex.physics_steps), "plan": chosen.label}
+    grasp_ok = grasp_chk is not None and grasp_chk.success
+    phys_ok = phys is not None and phys.success
+    demo = Demo(
+        format_version=FORMAT_VERSION, task=task, category=spec.category, fixture=spec.fixture,
+        seed=int(seed), cloud_world=cloud.points_world.astype(np.float32),
+        T_world_obj_start=T_start, T_world_tcp_grasp=chosen.T_world_tcp_grasp,
+        T_world_obj_place=chosen.T_world_obj_place, T_place_rel=chosen.T_place_rel(T_start),
+        T_world_fixture=tasks.T_world_fixture(scene, task),
+        T_world_obj_final=scene_lib.get_object_pose(scene),
+        query_pts_gripper_tcp=query_gripper, query_pts_fixture=query_fixture,
+        params=params, grasp_success=grasp_ok, place_success_teleport=tele.success,
+        place_success_physical=phys_ok)
+    rgb = render_rgb(scene, task) if cfg.render_final_rgb else None
+    return dataclasses.replace(
+        result("" if r.success else r.reason, grasp_ok, tele.success, phys_ok, timing, demo),
+        final_rgb=rgb)
+
+
+def render_rgb(scene: scene_lib.Scene, task: str, width: int = 640, height: int = 480
+               ) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of the scene from a free camera looking at the task's fixture."""
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    T = tasks.T_world_fixture(scene, task)
+    cam.lookat[:] = T[:3, 3] + np.array([0.0, 0.0, 0.2 if task == "mug" else 0.15])
+    cam.distance = 0.9
+    cam.azimuth = 200.0 if task == "mug" else 160.0
+    cam.elevation = -20.0
+    with mujoco.Renderer(scene.model, height=height, width=width) as renderer:
+        renderer.update_scene(scene.data, camera=cam)
+        return renderer.render().copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# File format
+
+
+_POSE_FIELDS = ("T_world_obj_start", "T_world_tcp_grasp", "T_world_obj_place", "T_place_rel",
+                "T_world_fixture", "T_world_obj_final")
+_FLAG_FIELDS = ("grasp_success", "place_success_teleport", "place_success_physical")
+_STR_FIELDS = ("task", "category", "fixture")
+_PARAM_PREFIX = "params_"
+
+
+def _demo_arrays(demo: Demo) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {
+        "format_version": np.asarray(demo.format_version, np.int32),
+        "seed": np.asarray(demo.seed, np.int64),
+        "cloud_world": np.asarray(demo.cloud_world, np.float32),
+        "query_pts_gripper_tcp": np.asarray(demo.query_pts_gripper_tcp, np.float32),
+        "query_pts_fixture": np.asarray(demo.query_pts_fixture, np.float32),
+    }
+    for k in _STR_FIELDS:
+        out[k] = np.asarray(getattr(demo, k))
+    for k in _POSE_FIELDS:
+        out[k] = np.asarray(getattr(demo, k), np.float64)
+    for k in _FLAG_FIELDS:
+        out[k] = np.asarray(bool(getattr(demo, k)))
+    for k, v in demo.params._asdict().items():
+        out[_PARAM_PREFIX + k] = np.asarray(v)
+    return out
+
+
+def save_demo(path: str | os.PathLike, demo: Demo) -> pathlib.Path:
+    """Write a demo to `path` (.npz, compressed), atomically: a temp file renamed into place."""
+    path = pathlib.Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"demo files end in .npz, got {path}")
+    _validate(demo, str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **_demo_arrays(demo))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def _expected_keys() -> set[str]:
+    return ({"format_version", "seed", "cloud_world", "query_pts_gripper_tcp",
+             "query_pts_fixture"} | set(_STR_FIELDS) | set(_POSE_FIELDS) | set(_FLAG_FIELDS)
+            | {_PARAM_PREFIX + k for k in shapes.ShapeParams._fields})
+
+
+def _validate(demo: Demo, where: str) -> None:
+    def bad(msg):
+        raise DemoFormatError(f"{where}: {msg}")
+
+    if demo.task not in tasks.TASKS:
+        bad(f"task {demo.task!r} is not one of {tasks.TASKS}")
+    c = np.asarray(demo.cloud_world)
+    if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] < 1:
+        bad(f"cloud_world must be (N, 3), got {c.shape}")
+    for k in ("query_pts_gripper_tcp", "query_pts_fixture"):
+        q = np.asarray(getattr(demo, k))
+        if q.ndim != 2 or q.shape[1] != 3:
+            bad(f"{k} must be (Q, 3), got {q.shape}")
+    for k in _POSE_FIELDS:
+        T = np.asarray(getattr(demo, k))
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            bad(f"{k} must be a finite (4, 4) transform, got shape {T.shape}")
+
+
+def load_demo(path: str | os.PathLike) -> Demo:
+    """Read a demo written by `save_demo`.
+
+    Raises:
+      DemoFormatError: the file is missing or not a readable .npz, was written by another
+        FORMAT_VERSION, lacks a field, or holds fields of the wrong shape.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DemoFormatError(f"{path}: no such demo file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
+        raise DemoFormatError(f"{path}: not a readable demo .npz (corrupt or truncated?): "
+                              f"{e!r}; re-run experiments.collect_demos") from e
+    if "format_version" not in arrays:
+        raise DemoFormatError(f"{path}: no format_version field; not a demo file")
+    version = int(arrays["format_version"])
+    if version != FORMAT_VERSION:
+        raise DemoFormatError(f"{path}: format version {version}, this code reads "
+                              f"{FORMAT_VERSION}; re-run experiments.collect_demos")
+    missing = sorted(_expected_keys() - set(arrays))
+    if missing:
+        raise DemoFormatError(f"{path}: missing fields {missing}")
+    params = shapes.ShapeParams(**{k: arrays[_PARAM_PREFIX + k]
+                                   for k in shapes.ShapeParams._fields})
+    demo = Demo(
+        format_version=version, task=str(arrays["task"]), category=str(arrays["category"]),
+        fixture=str(arrays["fixture"]), seed=int(arrays["seed"]),
+        cloud_world=arrays["cloud_world"],
+        **{k: arrays[k] for k in _POSE_FIELDS},
+        query_pts_gripper_tcp=arrays["query_pts_gripper_tcp"],
+        query_pts_fixture=arrays["query_pts_fixture"], params=params,
+        **{k: bool(arrays[k]) for k in _FLAG_FIELDS})
+    _validate(demo, str(path))
+    return demo
+
+
+def load_demos(folder: str | os.PathLike, task: str | None = None) -> list[Demo]:
+    """All demo_*.npz files of a folder, sorted by name; with `task`, checks they are of it.
+
+    Raises:
+      DemoFormatError: the folder holds no demo files, or one is unreadable / of another task.
+    """
+    folder = pathlib.Path(folder)
+    files = sorted(folder.glob("demo_*.npz"))
+    if not files:
+        raise DemoFormatError(f"{folder}: no demo_*.npz files; run "
+                              f"python -m experiments.collect_demos --task TASK --out {folder}")
+    demos = [load_demo(f) for f in files]
+    if task is not None:
+        wrong = [f.name for f, d in zip(files, demos, strict=True) if d.task != task]
+        if wrong:
+            raise DemoFormatError(f"{folder}: files {wrong} are not {task!r} demos")
+    return demos
+
+
+def demo_summary(demo: Demo) -> dict[str, Any]:
+    """A small JSON-ready summary of a demo (for logs and reports)."""
+    return {"task": demo.task, "seed": demo.seed, "n_cloud": int(demo.cloud_world.shape[0]),
+            "grasp_success": demo.grasp_success,
+            "place_success_teleport": demo.place_success_teleport,
+            "place_success_physical": demo.place_success_physical}
