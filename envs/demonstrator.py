@@ -53,6 +53,8 @@ PAD_HALF_HEIGHT_M = 0.009  # the pads' half extent along the approach axis (mjcf
 FINGER_TIP_BEYOND_TCP_M = 0.009  # the finger tips reach this far past the tcp along the approach
 BOTTLE_MIN_NECK_M = 0.022  # neck height that fits the pads (18 mm) with 2 mm to spare each side
 BOTTLE_MAX_BODY_DIAMETER_M = 0.07  # a body grasp leaves >= 5 mm per finger of the 8 cm opening
+EMPTY_CLOSE_M = 0.0005
+MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG = 35.0  # keep the hand clear of the handle
 _HAND_GEOMS = ("hand_flange", "hand_body", "left_finger", "right_finger", "left_pad", "right_pad")
 
 
@@ -254,13 +256,15 @@ def bottle_grasp_height(params: shapes.ShapeParams) -> float | None:
     return None
 
 
-def side_grasp(T_world_obj: np.ndarray, z_obj: float, approach_yaw_rad: float) -> np.ndarray:
-    """Horizontal side grasp T_world_tcp across the object's axis at height z_obj.
+def side_grasp(T_world_obj: np.ndarray, z_obj: float, approach_yaw_rad: float,
+               pitch_rad: float = 0.0) -> np.ndarray:
+    """Side grasp T_world_tcp across the object's axis at height z_obj, closing horizontally.
 
-    Approach (tcp z) along world (cos yaw, sin yaw, 0), closing line (tcp y) horizontal, tcp x
-    pointing down.
+    Approach (tcp z) along world (cos yaw cos pitch, sin yaw cos pitch, -sin pitch) (pitch > 0
+    tilts it downward), closing line (tcp y) horizontal, tcp x pointing down.
     """
-    a = np.array([np.cos(approach_yaw_rad), np.sin(approach_yaw_rad), 0.0])
+    c = np.cos(pitch_rad)
+    a = np.array([np.cos(approach_yaw_rad) * c, np.sin(approach_yaw_rad) * c, -np.sin(pitch_rad)])
     p = T_world_obj[:3, :3] @ np.array([0.0, 0.0, z_obj]) + T_world_obj[:3, 3]
     return _tcp_frame(a, np.cross(np.array([0.0, 0.0, 1.0]), a), p)
 
@@ -299,9 +303,19 @@ def candidate_plans(task: str, params: shapes.ShapeParams, T_world_obj_start: np
         T_place = tasks.mug_place_pose(params, com_obj, scene_cfg.rack_pos_world)
         _, d = tasks.peg_axis_world(scene_cfg.rack_pos_world)
         off = tasks.MUG_PREPLACE_ALONG_PEG_M * d
-        dirs = [np.array([0.0, 1.0, 0.0]), np.array([0.0, -1.0, 0.0])]  # 90 deg from the handle
-        for i, T_g in enumerate(rim_grasps(params, T_world_obj_start, dirs)):
-            plans.append(Plan(T_g, T_place, off, f"rim{'+-'[i // 2]}y_flip{i % 2}"))
+        # The rim point that is straight above the mug's axis once it hangs: there the closing
+        # line is vertical at the place, the centre of mass hangs below the pinch and gravity
+        # cannot roll the thin wall between the pads (it does at 90 degrees from the handle,
+        # where the pinch axis is 40 degrees from vertical). It lies ~50 degrees from the handle.
+        up_obj = T_place[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        phi_up = float(np.arctan2(up_obj[1], up_obj[0]))
+        for dphi in (0.0, 0.35, -0.35):
+            phi = phi_up + dphi
+            if abs(np.angle(np.exp(1j * phi))) < np.deg2rad(MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG):
+                continue
+            e = np.array([np.cos(phi), np.sin(phi), 0.0])
+            for i, T_g in enumerate(rim_grasps(params, T_world_obj_start, [e])):
+                plans.append(Plan(T_g, T_place, off, f"rim{np.rad2deg(phi):+.0f}deg_flip{i}"))
     elif task == "bowl":
         T_place = tasks.shelf_place_pose(params, _yaw_of(T_world_obj_start),
                                          scene_cfg.shelf_pos_world)
@@ -315,27 +329,35 @@ def candidate_plans(task: str, params: shapes.ShapeParams, T_world_obj_start: np
         if z is None:
             return []
         yaw0 = _yaw_of(T_world_obj_start)
-        for yaw_g in (0.0, 0.5, -0.5):  # approach from the robot's side
-            for yaw_p in (-0.5 * np.pi, -np.pi / 3, -0.25 * np.pi):  # from the shelf's open side
-                T_place = tasks.shelf_place_pose(params, yaw0 + yaw_p - yaw_g,
-                                                 scene_cfg.shelf_pos_world)
-                plans.append(Plan(side_grasp(T_world_obj_start, z, yaw_g), T_place, default_off,
-                                  f"side_g{yaw_g:+.2f}_p{yaw_p:+.2f}"))
+        # Horizontal approaches first; tilted 20 degrees down when no horizontal one is feasible
+        # (a horizontal hand pointing straight ahead 15 cm above the neck is out of reach).
+        for pitch in (0.0, 0.35):
+            for yaw_g in (0.5, -0.5, 0.0):  # approach from the robot's side
+                for yaw_p in (-0.5 * np.pi, -np.pi / 3, -0.25 * np.pi):  # from the open side
+                    T_place = tasks.shelf_place_pose(params, yaw0 + yaw_p - yaw_g,
+                                                     scene_cfg.shelf_pos_world)
+                    plans.append(Plan(side_grasp(T_world_obj_start, z, yaw_g, pitch), T_place,
+                                      default_off,
+                                      f"side_g{yaw_g:+.2f}_p{yaw_p:+.2f}_pitch{pitch:.2f}"))
     return plans
 
 
 def plan_is_feasible(scene: scene_lib.Scene, plan: Plan, T_world_obj_start: np.ndarray,
                      motion: robot.MotionConfig) -> bool:
-    """Whether the grasp, pre-grasp, place and pre-place tcp poses all have IK solutions
-    (collision-free against table, rack and shelf)."""
+    """Whether the grasp, pre-grasp, lifted, place, pre-place and retreat tcp poses all have IK
+    solutions (collision-free against table, rack and shelf)."""
     q0 = robot.robot_index(scene.model).q_home
     T_g = plan.T_world_tcp_grasp
     T_pre = T_g.copy()
     T_pre[:3, 3] -= motion.pregrasp_offset_m * T_g[:3, 2]
+    T_lift = T_g.copy()
+    T_lift[2, 3] += motion.lift_height_m
     T_p = plan.T_world_tcp_place(T_world_obj_start)
     T_pp = T_p.copy()
     T_pp[:3, 3] += plan.preplace_offset_world
-    for T in (T_g, T_pre, T_p, T_pp):
+    T_ret = T_p.copy()
+    T_ret[:3, 3] -= motion.retreat_offset_m * T_p[:3, 2]
+    for T in (T_g, T_pre, T_lift, T_p, T_pp, T_ret):
         if not robot.solve_ik(scene.model, T, q0, motion.ik).success:
             return False
     return True
@@ -407,8 +429,11 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POI
 # The episode
 
 
-def _motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:
-    return robot.MotionConfig(ik=robot.ik_config_for_scene(scene))
+def motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:
+    """envs.robot's motion settings for the expert: collision-aware IK; a finger opening above
+    0.5 mm after closing counts as something grasped (a mug or bowl rim is 3-6 mm thick, so each
+    finger stops 1.5-3 mm from closed, below the routine's default 2 mm)."""
+    return robot.MotionConfig(ik=robot.ik_config_for_scene(scene), empty_close_m=EMPTY_CLOSE_M)
 
 
 def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
@@ -439,7 +464,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
         cloud = render_lib.object_cloud(cams, np.random.default_rng([int(seed), 2]))
     query_gripper = gripper_query_points(scene.model, cfg.n_query_points, cfg.query_seed)
     query_fixture = fixture_query_points(scene, task, cfg.n_query_points, cfg.query_seed)
-    motion = _motion_config(scene)
+    motion = motion_config(scene)
     plans = candidate_plans(task, params, T_start, scene_cfg,
                             com_obj=scene.model.body_ipos[scene.object_body])
     if not plans:

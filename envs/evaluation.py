@@ -447,7 +447,7 @@ def task_targets(task: str, demos_dir: str, params, net_cfg, policy_cfg):
     from envs import scene as scene_lib
 
     folder = demos_dir or str(pathlib.Path(__file__).resolve().parent.parent / "demos" / task)
-    demos = policy_env.load_demo_set(folder)
+    demos = policy_env.load_demo_set(folder, task)
     scene = scene_lib.build_scene(scene_lib.SceneConfig(task=task))
     import mujoco
 

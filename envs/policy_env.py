@@ -470,6 +470,15 @@ def motion_config(scene: scene_lib.Scene, cfg: EpisodeConfig) -> robot.MotionCon
     return robot.MotionConfig(ik=robot.ik_config_for_scene(scene), **dict(cfg.motion_overrides))
 
 
+def preplace_offset(scene: scene_lib.Scene, task: str) -> np.ndarray:
+    """(3,) pre-place offset from the place pose, world metres: a mug comes in along the peg
+    (from beyond its tip, threading the handle, as the demonstrator does), others from above."""
+    if tasks.task_spec(task).fixture == "rack":
+        _, d = tasks.peg_axis_world(scene.cfg.rack_pos_world)
+        return tasks.MUG_PREPLACE_ALONG_PEG_M * d
+    return np.array([0.0, 0.0, 0.10])
+
+
 class EpisodeInputs(NamedTuple):
     """What one episode's host side needs besides the scene.
 
@@ -530,7 +539,7 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
             record.failure_stage = "grasp_slip" if r.reason == "lift_dropped" else "grasp_miss"
             record.detail = r.reason or g.reason
         else:
-            p = robot.place(ex, sel.T_world_tcp_place)
+            p = robot.place(ex, sel.T_world_tcp_place, preplace_offset(scene, task))
             if not p.success and p.reason not in ("ik_retreat", "retreat_blocked"):
                 record.failure_stage = _MOTION_STAGE.get(p.reason, "ik_place")
                 record.detail = p.reason
@@ -753,14 +762,14 @@ def demo_set_from_records(demos: Sequence[Any]) -> DemoSet:
         Trel.append(np.asarray(T_rel, np.float64))
         Tf.append(np.asarray(_field(d, ("T_world_fixture",), "fixture pose")))
     d0 = demos[0]
-    qg = _field(d0, ("query_pts_gripper",), "gripper query points", required=False)
+    qg = _field(d0, ("query_pts_gripper_tcp", "query_pts_gripper"), "gripper query points", required=False)
     qf = _field(d0, ("query_pts_fixture",), "fixture query points", required=False)
     return DemoSet(clouds, np.stack(Tg), np.stack(Trel), np.stack(Tf),
                    None if qg is None else np.asarray(qg, np.float32),
                    None if qf is None else np.asarray(qf, np.float32))
 
 
-def load_demo_set(folder: str | pathlib.Path) -> DemoSet:
+def load_demo_set(folder: str | pathlib.Path, task: str | None = None) -> DemoSet:
     """The demonstrations in `folder` (envs.demonstrator.load_demos) as a DemoSet."""
     from envs import demonstrator  # written by another engineer; imported when demos are used
 
@@ -768,7 +777,7 @@ def load_demo_set(folder: str | pathlib.Path) -> DemoSet:
     if not folder.is_dir():
         raise ValueError(f"demo folder {folder} does not exist; record demos with "
                          "envs.demonstrator (shipped ones live in demos/<task>/)")
-    return demo_set_from_records(demonstrator.load_demos(folder))
+    return demo_set_from_records(demonstrator.load_demos(folder, task))
 
 
 def targets_from_demos(params, net_cfg, policy_cfg, demos: DemoSet, scene: scene_lib.Scene,

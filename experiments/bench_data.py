@@ -34,16 +34,29 @@ def main(config: BenchConfig) -> dict:
     from ndfjax import data, shapes
 
     device = jax.devices()[0]
-    params = [shapes.sample_params(c, s) for c in shapes.CATEGORIES
-              for s in shapes.split_seeds("train", config.bank_per_category)]
+    params = [
+        shapes.sample_params(c, s)
+        for c in shapes.CATEGORIES
+        for s in shapes.split_seeds("train", config.bank_per_category)
+    ]
     bank = jax.tree_util.tree_map(jax.numpy.asarray, shapes.stack_params(params))
-    cfg = data.SampleConfig(pose_mode=config.pose_mode,
-                            cloud=data.CloudConfig(n_rays_per_cam=config.n_rays_per_cam))
+    cfg = data.SampleConfig(
+        pose_mode=config.pose_mode, cloud=data.CloudConfig(n_rays_per_cam=config.n_rays_per_cam)
+    )
     make_batch = jax.jit(data.make_batch, static_argnames=("cfg", "batch_size"))
-    results = {"device": str(device), "device_kind": device.device_kind, "platform": device.platform,
-               "jax": jax.__version__, "n_points": cfg.cloud.n_points, "n_query": cfg.n_query,
-               "n_cams": cfg.n_cams_max, "n_rays_per_cam": cfg.cloud.n_rays_per_cam,
-               "pose_mode": cfg.pose_mode, "bank_size": len(params), "runs": []}
+    results = {
+        "device": str(device),
+        "device_kind": device.device_kind,
+        "platform": device.platform,
+        "jax": jax.__version__,
+        "n_points": cfg.cloud.n_points,
+        "n_query": cfg.n_query,
+        "n_cams": cfg.n_cams_max,
+        "n_rays_per_cam": cfg.cloud.n_rays_per_cam,
+        "pose_mode": cfg.pose_mode,
+        "bank_size": len(params),
+        "runs": [],
+    }
     print(f"device: {device} ({device.device_kind}), jax {jax.__version__}")
     for batch_size in config.batch_sizes:
         key = jax.random.key(0)
@@ -61,15 +74,25 @@ def main(config: BenchConfig) -> dict:
         valid = np.concatenate([np.asarray(b.valid) for b in batches])
         category = np.concatenate([np.asarray(b.category) for b in batches])
         occ = np.concatenate([np.asarray(b.occ) for b in batches])  # (iters * B, Q)
-        inside = {name: float(np.mean(occ[category == c])) if np.any(category == c) else None
-                  for c, name in enumerate(shapes.CATEGORIES)}
-        run = {"batch_size": batch_size, "compile_plus_first_s": compile_s, "iters": config.iters,
-               "seconds": run_s, "samples_per_s": rate, "valid_fraction": float(np.mean(valid)),
-               "inside_fraction_per_category": inside}
+        inside = {
+            name: float(np.mean(occ[category == c])) if np.any(category == c) else None
+            for c, name in enumerate(shapes.CATEGORIES)
+        }
+        run = {
+            "batch_size": batch_size,
+            "compile_plus_first_s": compile_s,
+            "iters": config.iters,
+            "seconds": run_s,
+            "samples_per_s": rate,
+            "valid_fraction": float(np.mean(valid)),
+            "inside_fraction_per_category": inside,
+        }
         results["runs"].append(run)
-        print(f"batch {batch_size:4d}: compile+first {compile_s:7.2f} s, {rate:9.1f} samples/s "
-              f"({config.iters} batches in {run_s:.2f} s), valid {run['valid_fraction']:.3f}, inside "
-              + ", ".join(f"{k} {v:.3f}" for k, v in inside.items() if v is not None))
+        print(
+            f"batch {batch_size:4d}: compile+first {compile_s:7.2f} s, {rate:9.1f} samples/s "
+            f"({config.iters} batches in {run_s:.2f} s), valid {run['valid_fraction']:.3f}, inside "
+            + ", ".join(f"{k} {v:.3f}" for k, v in inside.items() if v is not None)
+        )
     if config.json_path:
         os.makedirs(os.path.dirname(os.path.abspath(config.json_path)), exist_ok=True)
         with open(config.json_path, "w") as f:
@@ -87,5 +110,13 @@ if __name__ == "__main__":
     parser.add_argument("--rays-per-cam", type=int, default=2048)
     parser.add_argument("--json", dest="json_path", default=None)
     a = parser.parse_args()
-    main(BenchConfig(batch_sizes=tuple(a.batch_sizes), iters=a.iters, bank_per_category=a.bank,
-                     pose_mode=a.pose_mode, n_rays_per_cam=a.rays_per_cam, json_path=a.json_path))
+    main(
+        BenchConfig(
+            batch_sizes=tuple(a.batch_sizes),
+            iters=a.iters,
+            bank_per_category=a.bank,
+            pose_mode=a.pose_mode,
+            n_rays_per_cam=a.rays_per_cam,
+            json_path=a.json_path,
+        )
+    )

@@ -40,8 +40,12 @@ def main(config: ShowConfig) -> str:
         raise ValueError(f"--n must be at least 1, got {config.n}")
     rig = raycast.stack_cameras(cameras.default_cameras())
     cloud_cfg = data.CloudConfig()
-    hits = jax.jit(jax.vmap(lambda k, p, T, c: data.camera_hits(k, p, T, c, cloud_cfg, data.default_shape_fns()),
-                            in_axes=(0, None, None, 0)))
+    hits = jax.jit(
+        jax.vmap(
+            lambda k, p, T, c: data.camera_hits(k, p, T, c, cloud_cfg, data.default_shape_fns()),
+            in_axes=(0, None, None, 0),
+        )
+    )
     seeds = shapes.split_seeds("test", config.n)
     n_rows, n_cols = len(shapes.CATEGORIES), 2 * config.n
     fig = plt.figure(figsize=(2.6 * n_cols, 2.8 * n_rows))
@@ -53,7 +57,9 @@ def main(config: ShowConfig) -> str:
             mesh = shapes.mesh(params)
             T_world_obj = jnp.eye(4)
             keys = jax.random.split(jax.random.key(config.seed * 1000 + row * 100 + i), 4)
-            points, valid = hits(keys, jax.tree_util.tree_map(jnp.asarray, params), T_world_obj, rig)
+            points, valid = hits(
+                keys, jax.tree_util.tree_map(jnp.asarray, params), T_world_obj, rig
+            )
             points, valid = np.asarray(points), np.asarray(valid)
             lo, hi = (np.asarray(x) for x in shapes.bounding_box(params))
             centre, half = 0.5 * (lo + hi), 0.5 * np.max(hi - lo)
@@ -61,8 +67,14 @@ def main(config: ShowConfig) -> str:
             ax = fig.add_subplot(n_rows, n_cols, row * n_cols + 2 * i + 1, projection="3d")
             tris = mesh.vertices[mesh.faces]
             shade = 0.35 + 0.65 * np.clip(mesh.face_normals @ light, 0.0, 1.0)
-            ax.add_collection3d(Poly3DCollection(tris, facecolors=plt.cm.Greys(0.25 + 0.6 * shade),
-                                                 edgecolors="none", linewidths=0))
+            ax.add_collection3d(
+                Poly3DCollection(
+                    tris,
+                    facecolors=plt.cm.Greys(0.25 + 0.6 * shade),
+                    edgecolors="none",
+                    linewidths=0,
+                )
+            )
             ax.set_title(f"{category} {seed}\n{len(mesh.faces)} faces", fontsize=7)
 
             ax2 = fig.add_subplot(n_rows, n_cols, row * n_cols + 2 * i + 2, projection="3d")
@@ -70,7 +82,11 @@ def main(config: ShowConfig) -> str:
             for c in range(points.shape[0]):
                 idx = np.flatnonzero(valid[c])
                 n_total += idx.size
-                idx = rng.choice(idx, size=min(idx.size, config.points_per_cam), replace=False) if idx.size else idx
+                idx = (
+                    rng.choice(idx, size=min(idx.size, config.points_per_cam), replace=False)
+                    if idx.size
+                    else idx
+                )
                 ax2.scatter(*points[c, idx].T, s=0.6, c=_CAM_COLOURS[c % 4], depthshade=False)
             ax2.set_title(f"partial cloud, {n_total} hits\n(colour = camera)", fontsize=7)
             for a in (ax, ax2):

@@ -45,8 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from ndfjax import cameras as cameras_lib
-from ndfjax import raycast
-from ndfjax import se3
+from ndfjax import raycast, se3
 
 POSE_MODES = ("upright", "arbitrary", "mixed")
 
@@ -138,15 +137,19 @@ class SampleConfig:
         if self.pose_mode not in POSE_MODES:
             raise ValueError(f"SampleConfig.pose_mode={self.pose_mode!r}; use one of {POSE_MODES}")
         if not 1 <= self.n_cams_min <= self.n_cams_max:
-            raise ValueError(f"SampleConfig needs 1 <= n_cams_min <= n_cams_max, got "
-                             f"{self.n_cams_min}, {self.n_cams_max}")
+            raise ValueError(
+                f"SampleConfig needs 1 <= n_cams_min <= n_cams_max, got "
+                f"{self.n_cams_min}, {self.n_cams_max}"
+            )
         if not 0.0 <= self.near_fraction <= 1.0:
             raise ValueError(f"SampleConfig.near_fraction={self.near_fraction} must lie in [0, 1]")
         if self.max_pose_tries < 1:
             raise ValueError("SampleConfig.max_pose_tries must be at least 1")
         if self.arbitrary_lift_m[0] < 0.0 or self.arbitrary_lift_m[1] < self.arbitrary_lift_m[0]:
-            raise ValueError(f"SampleConfig.arbitrary_lift_m={self.arbitrary_lift_m} must be "
-                             "(min, max) with 0 <= min <= max")
+            raise ValueError(
+                f"SampleConfig.arbitrary_lift_m={self.arbitrary_lift_m} must be "
+                "(min, max) with 0 <= min <= max"
+            )
 
 
 class Sample(NamedTuple):
@@ -184,8 +187,13 @@ def _get_box(shape_fns: ShapeFns, params) -> tuple[jax.Array, jax.Array]:
     return jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
 
 
-def sample_pose(key: jax.Array, params, mode: str, cfg: SampleConfig | None = None,
-                shape_fns: ShapeFns | None = None) -> jax.Array:
+def sample_pose(
+    key: jax.Array,
+    params,
+    mode: str,
+    cfg: SampleConfig | None = None,
+    shape_fns: ShapeFns | None = None,
+) -> jax.Array:
     """A random object pose on or above the table (see the module docstring for the modes).
 
     Args:
@@ -206,7 +214,9 @@ def sample_pose(key: jax.Array, params, mode: str, cfg: SampleConfig | None = No
 
     k_yaw, k_xy = jax.random.split(key_up)
     yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
-    xy = jax.random.uniform(k_xy, (2,), minval=-cfg.upright_xy_range_m, maxval=cfg.upright_xy_range_m)
+    xy = jax.random.uniform(
+        k_xy, (2,), minval=-cfg.upright_xy_range_m, maxval=cfg.upright_xy_range_m
+    )
     T_upright = se3.make_T(se3.rot_z(yaw), jnp.concatenate([xy, jnp.zeros(1)]))
     if mode == "upright":
         return T_upright
@@ -216,8 +226,12 @@ def sample_pose(key: jax.Array, params, mode: str, cfg: SampleConfig | None = No
     lo, hi = _get_box(shape_fns, params)
     corners_rot = _box_corners(lo, hi) @ R.T  # (8, 3) rotated, not yet translated
     center_rot = 0.5 * (lo + hi) @ R.T
-    xy = jax.random.uniform(k_xy, (2,), minval=-cfg.arbitrary_xy_range_m, maxval=cfg.arbitrary_xy_range_m)
-    lift = jax.random.uniform(k_lift, (), minval=cfg.arbitrary_lift_m[0], maxval=cfg.arbitrary_lift_m[1])
+    xy = jax.random.uniform(
+        k_xy, (2,), minval=-cfg.arbitrary_xy_range_m, maxval=cfg.arbitrary_xy_range_m
+    )
+    lift = jax.random.uniform(
+        k_lift, (), minval=cfg.arbitrary_lift_m[0], maxval=cfg.arbitrary_lift_m[1]
+    )
     t = jnp.concatenate([xy - center_rot[:2], (lift - jnp.min(corners_rot[:, 2]))[None]])
     T_arbitrary = se3.make_T(R, t)
     if mode == "arbitrary":
@@ -226,8 +240,14 @@ def sample_pose(key: jax.Array, params, mode: str, cfg: SampleConfig | None = No
     return jnp.where(use_arbitrary, T_arbitrary, T_upright)
 
 
-def camera_hits(key: jax.Array, params, T_world_obj: jax.Array, cam: raycast.Camera,
-                cfg: CloudConfig, shape_fns: ShapeFns) -> tuple[jax.Array, jax.Array]:
+def camera_hits(
+    key: jax.Array,
+    params,
+    T_world_obj: jax.Array,
+    cam: raycast.Camera,
+    cfg: CloudConfig,
+    shape_fns: ShapeFns,
+) -> tuple[jax.Array, jax.Array]:
     """Ray-cast random pixels of one camera inside the object's projected bounding box.
 
     Args:
@@ -269,8 +289,18 @@ def camera_hits(key: jax.Array, params, T_world_obj: jax.Array, cam: raycast.Cam
         return shape_fns.sdf(params, p)
 
     def trace(d, s):
-        return raycast.trace_rays_posed(sdf_obj, T_world_obj, origin, d, (lo, hi), cam.near_m * s,
-                                        cam.far_m * s, cfg.n_steps, cfg.hit_eps_m, cfg.n_refine)
+        return raycast.trace_rays_posed(
+            sdf_obj,
+            T_world_obj,
+            origin,
+            d,
+            (lo, hi),
+            cam.near_m * s,
+            cam.far_m * s,
+            cfg.n_steps,
+            cfg.hit_eps_m,
+            cfg.n_refine,
+        )
 
     t, hit = jax.vmap(trace)(dirs_world, scale)  # metres along the unit rays
     t = t + cfg.depth_noise_std_m * jax.random.normal(key_noise, t.shape)
@@ -294,9 +324,15 @@ def _choose_points(key: jax.Array, points: jax.Array, valid: jax.Array, n: int) 
     return jnp.where(n_valid > 0, points[idx], 0.0)
 
 
-def partial_cloud(key: jax.Array, params, T_world_obj: jax.Array, cfg: CloudConfig | None = None,
-                  cam_mask: jax.Array | None = None, rig: raycast.Camera | None = None,
-                  shape_fns: ShapeFns | None = None) -> tuple[jax.Array, jax.Array]:
+def partial_cloud(
+    key: jax.Array,
+    params,
+    T_world_obj: jax.Array,
+    cfg: CloudConfig | None = None,
+    cam_mask: jax.Array | None = None,
+    rig: raycast.Camera | None = None,
+    shape_fns: ShapeFns | None = None,
+) -> tuple[jax.Array, jax.Array]:
     """A fused partial point cloud of a posed object, as the cameras see it.
 
     Args:
@@ -317,11 +353,15 @@ def partial_cloud(key: jax.Array, params, T_world_obj: jax.Array, cfg: CloudConf
     shape_fns = default_shape_fns() if shape_fns is None else shape_fns
     n_cams = rig.T_world_cam.shape[0]
     if cfg.n_points > n_cams * cfg.n_rays_per_cam:
-        raise ValueError(f"CloudConfig asks for n_points={cfg.n_points} from only "
-                         f"{n_cams} x {cfg.n_rays_per_cam} rays; raise n_rays_per_cam")
+        raise ValueError(
+            f"CloudConfig asks for n_points={cfg.n_points} from only "
+            f"{n_cams} x {cfg.n_rays_per_cam} rays; raise n_rays_per_cam"
+        )
     key_rays, key_choose = jax.random.split(key)
     keys = jax.random.split(key_rays, n_cams)
-    points, valid = jax.vmap(lambda k, c: camera_hits(k, params, T_world_obj, c, cfg, shape_fns))(keys, rig)
+    points, valid = jax.vmap(lambda k, c: camera_hits(k, params, T_world_obj, c, cfg, shape_fns))(
+        keys, rig
+    )
     if cam_mask is not None:
         valid &= jnp.asarray(cam_mask, bool)[:, None]
     points, valid = points.reshape(-1, 3), valid.reshape(-1)  # (C * R, 3), (C * R,)
@@ -340,8 +380,9 @@ def _unit(v: jax.Array) -> jax.Array:
     return jnp.where(sq > 1e-20, v / jnp.sqrt(safe), jnp.zeros_like(v))
 
 
-def query_points(key: jax.Array, params, T_world_obj: jax.Array, cfg: SampleConfig,
-                 shape_fns: ShapeFns) -> tuple[jax.Array, jax.Array]:
+def query_points(
+    key: jax.Array, params, T_world_obj: jax.Array, cfg: SampleConfig, shape_fns: ShapeFns
+) -> tuple[jax.Array, jax.Array]:
     """Occupancy query points and their labels (see the module docstring for the mix).
 
     Returns:
@@ -370,10 +411,12 @@ def query_points(key: jax.Array, params, T_world_obj: jax.Array, cfg: SampleConf
 
     seeds_obj = jax.random.uniform(key_seed, (n_near, 3), minval=lo, maxval=hi)
     surface_obj = jax.vmap(project)(seeds_obj)  # (n_near, 3)
-    std = jnp.concatenate([jnp.full((n_small, 1), cfg.near_std_small_m),
-                           jnp.full((n_large, 1), cfg.near_std_large_m)])
-    offsets = jnp.concatenate([jax.random.normal(key_small, (n_small, 3)),
-                               jax.random.normal(key_large, (n_large, 3))])
+    std = jnp.concatenate(
+        [jnp.full((n_small, 1), cfg.near_std_small_m), jnp.full((n_large, 1), cfg.near_std_large_m)]
+    )
+    offsets = jnp.concatenate(
+        [jax.random.normal(key_small, (n_small, 3)), jax.random.normal(key_large, (n_large, 3))]
+    )
     near_obj = surface_obj + std * offsets
     query_obj = jnp.concatenate([unif_obj, near_obj])  # (Q, 3)
     occ = jax.vmap(lambda p: shape_fns.occupancy(params, p))(query_obj).astype(jnp.float32)
@@ -387,16 +430,24 @@ def _category(params) -> jax.Array:
 def _camera_subset(key: jax.Array, n_cams: int, cfg: SampleConfig) -> jax.Array:
     """(C,) bool mask of a random subset of between n_cams_min and n_cams_max cameras."""
     if cfg.n_cams_max > n_cams:
-        raise ValueError(f"SampleConfig.n_cams_max={cfg.n_cams_max} but the rig has {n_cams} cameras")
+        raise ValueError(
+            f"SampleConfig.n_cams_max={cfg.n_cams_max} but the rig has {n_cams} cameras"
+        )
     key_n, key_perm = jax.random.split(key)
     k = jax.random.randint(key_n, (), cfg.n_cams_min, cfg.n_cams_max + 1)
     rank = jax.random.permutation(key_perm, n_cams)
     return rank < k
 
 
-def sample_at_pose(key: jax.Array, params, T_world_obj: jax.Array, cfg: SampleConfig,
-                   cam_mask: jax.Array | None = None, rig: raycast.Camera | None = None,
-                   shape_fns: ShapeFns | None = None) -> Sample:
+def sample_at_pose(
+    key: jax.Array,
+    params,
+    T_world_obj: jax.Array,
+    cfg: SampleConfig,
+    cam_mask: jax.Array | None = None,
+    rig: raycast.Camera | None = None,
+    shape_fns: ShapeFns | None = None,
+) -> Sample:
     """A sample of an object at a given pose (no pose retries).
 
     Args:
@@ -415,14 +466,27 @@ def sample_at_pose(key: jax.Array, params, T_world_obj: jax.Array, cfg: SampleCo
     key_cams, key_cloud, key_query = jax.random.split(key, 3)
     if cam_mask is None:
         cam_mask = _camera_subset(key_cams, rig.T_world_cam.shape[0], cfg)
-    cloud, n_valid = partial_cloud(key_cloud, params, T_world_obj, cfg.cloud, cam_mask, rig, shape_fns)
+    cloud, n_valid = partial_cloud(
+        key_cloud, params, T_world_obj, cfg.cloud, cam_mask, rig, shape_fns
+    )
     query, occ = query_points(key_query, params, T_world_obj, cfg, shape_fns)
-    return Sample(cloud=cloud, query=query, occ=occ, T_world_obj=T_world_obj,
-                  category=_category(params), valid=n_valid >= cfg.cloud.min_valid_points)
+    return Sample(
+        cloud=cloud,
+        query=query,
+        occ=occ,
+        T_world_obj=T_world_obj,
+        category=_category(params),
+        valid=n_valid >= cfg.cloud.min_valid_points,
+    )
 
 
-def make_sample(key: jax.Array, params, cfg: SampleConfig, rig: raycast.Camera | None = None,
-                shape_fns: ShapeFns | None = None) -> Sample:
+def make_sample(
+    key: jax.Array,
+    params,
+    cfg: SampleConfig,
+    rig: raycast.Camera | None = None,
+    shape_fns: ShapeFns | None = None,
+) -> Sample:
     """A random training sample: pose, partial cloud, occupancy queries and labels.
 
     Jittable (with `cfg` and `shape_fns` static) and vmappable over (key, params). If the cloud of a
@@ -460,12 +524,24 @@ def make_sample(key: jax.Array, params, cfg: SampleConfig, rig: raycast.Camera |
 
     _, T_world_obj, cloud, n_valid = jax.lax.while_loop(cond, body, (jnp.int32(1), *attempt(0)))
     query, occ = query_points(key_query, params, T_world_obj, cfg, shape_fns)
-    return Sample(cloud=cloud, query=query, occ=occ, T_world_obj=T_world_obj,
-                  category=_category(params), valid=n_valid >= cfg.cloud.min_valid_points)
+    return Sample(
+        cloud=cloud,
+        query=query,
+        occ=occ,
+        T_world_obj=T_world_obj,
+        category=_category(params),
+        valid=n_valid >= cfg.cloud.min_valid_points,
+    )
 
 
-def make_batch(key: jax.Array, params_bank, cfg: SampleConfig, batch_size: int,
-               rig: raycast.Camera | None = None, shape_fns: ShapeFns | None = None) -> Sample:
+def make_batch(
+    key: jax.Array,
+    params_bank,
+    cfg: SampleConfig,
+    batch_size: int,
+    rig: raycast.Camera | None = None,
+    shape_fns: ShapeFns | None = None,
+) -> Sample:
     """A batch of samples of random instances drawn from a bank (so categories mix in a batch).
 
     Args:

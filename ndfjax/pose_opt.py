@@ -63,9 +63,12 @@ class PoseOptConfig:
     """Settings of the multi-start pose optimiser (all static: they shape the computation).
 
     Attributes:
-      n_starts: number of random starts M (the reference uses 10).
+      n_starts: number of random starts M. 10, the reference's, until the GPU benchmark
+        (experiments/bench_pose_opt.py: quality and time against M and pruning) says otherwise.
       n_iters: Adam iterations per start (500, as in the reference's longest setting).
       lr: Adam learning rate, shared by omega (radians) and t (metres); 1e-2 as in the reference.
+        Adam moves each coordinate by at most about lr per step, so a start ~pi rad from the
+        optimum needs a few hundred steps just to get there.
       init_trans_m: half-width (metres) of the symmetric box around the cloud centre from which the
         initial translations are drawn uniformly.
       parametrisation: "left" (R = exp(omega) @ R0) or "right" (R = R0 @ exp(omega)).

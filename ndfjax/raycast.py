@@ -56,9 +56,14 @@ class Camera(NamedTuple):
 def camera_arrays(spec: cameras_lib.CameraSpec) -> Camera:
     """The arrays of one `CameraSpec` (float32)."""
     f32 = jnp.float32
-    return Camera(T_world_cam=jnp.asarray(spec.T_world_cam, f32), focal_px=jnp.asarray(spec.focal_px, f32),
-                  width=jnp.asarray(spec.width, f32), height=jnp.asarray(spec.height, f32),
-                  near_m=jnp.asarray(spec.near_m, f32), far_m=jnp.asarray(spec.far_m, f32))
+    return Camera(
+        T_world_cam=jnp.asarray(spec.T_world_cam, f32),
+        focal_px=jnp.asarray(spec.focal_px, f32),
+        width=jnp.asarray(spec.width, f32),
+        height=jnp.asarray(spec.height, f32),
+        near_m=jnp.asarray(spec.near_m, f32),
+        far_m=jnp.asarray(spec.far_m, f32),
+    )
 
 
 def stack_cameras(specs: Sequence[cameras_lib.CameraSpec]) -> Camera:
@@ -92,7 +97,9 @@ def pixel_directions_world(cam: cameras_lib.CameraSpec | Camera, uv: jax.Array) 
     return d_cam @ cam.T_world_cam[:3, :3].T
 
 
-def project_points(cam: cameras_lib.CameraSpec | Camera, points_world: jax.Array) -> tuple[jax.Array, jax.Array]:
+def project_points(
+    cam: cameras_lib.CameraSpec | Camera, points_world: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """Project world points to continuous pixel coordinates (jnp version of `cameras.project_world`).
 
     Returns:
@@ -108,8 +115,9 @@ def project_points(cam: cameras_lib.CameraSpec | Camera, points_world: jax.Array
     return jnp.stack([u, v], axis=-1), depth
 
 
-def ray_box_interval(origin: jax.Array, direction: jax.Array, box_lo: jax.Array,
-                     box_hi: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def ray_box_interval(
+    origin: jax.Array, direction: jax.Array, box_lo: jax.Array, box_hi: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Slab test of a ray against an axis-aligned box (all in the same frame).
 
     Args:
@@ -132,9 +140,16 @@ def ray_box_interval(origin: jax.Array, direction: jax.Array, box_lo: jax.Array,
     return t_enter, t_exit, (t_exit >= t_enter) & (t_exit >= 0.0)
 
 
-def sphere_trace(sdf_fn: SdfFn, origin: jax.Array, direction: jax.Array, t_min: jax.Array | float,
-                 t_max: jax.Array | float, n_steps: int = N_STEPS, hit_eps: float = HIT_EPS_M,
-                 n_refine: int = N_REFINE) -> tuple[jax.Array, jax.Array]:
+def sphere_trace(
+    sdf_fn: SdfFn,
+    origin: jax.Array,
+    direction: jax.Array,
+    t_min: jax.Array | float,
+    t_max: jax.Array | float,
+    n_steps: int = N_STEPS,
+    hit_eps: float = HIT_EPS_M,
+    n_refine: int = N_REFINE,
+) -> tuple[jax.Array, jax.Array]:
     """Trace one ray to the first zero crossing of an SDF.
 
     Args:
@@ -169,11 +184,17 @@ def sphere_trace(sdf_fn: SdfFn, origin: jax.Array, direction: jax.Array, t_min: 
         step = jnp.maximum(d_new, hit_eps)
         advance = ~found_new & (t <= t_max)
         # Invariant: d == f(t_prev) >= 0, the last sample known to be outside.
-        return (jnp.where(advance, t, t_prev), jnp.where(advance, t + step, t),
-                jnp.where(advance, d_new, d), found_new)
+        return (
+            jnp.where(advance, t, t_prev),
+            jnp.where(advance, t + step, t),
+            jnp.where(advance, d_new, d),
+            found_new,
+        )
 
     d0 = jnp.asarray(jnp.inf, jnp.float32)
-    t_prev, t, d_last, found = jax.lax.fori_loop(0, n_steps, march, (t_min, t_min, d0, jnp.asarray(False)))
+    t_prev, t, d_last, found = jax.lax.fori_loop(
+        0, n_steps, march, (t_min, t_min, d0, jnp.asarray(False))
+    )
 
     # Bisection on [t_prev, t]: f(t_prev) >= 0 > f(t) when found.
     def bisect(_, bracket):
@@ -190,10 +211,18 @@ def sphere_trace(sdf_fn: SdfFn, origin: jax.Array, direction: jax.Array, t_min: 
     return t_out, hit
 
 
-def trace_rays_posed(sdf_fn: SdfFn, T_world_obj: jax.Array, origin_world: jax.Array,
-                     direction_world: jax.Array, box_obj: tuple[jax.Array, jax.Array] | None,
-                     t_min: jax.Array | float, t_max: jax.Array | float, n_steps: int = N_STEPS,
-                     hit_eps: float = HIT_EPS_M, n_refine: int = N_REFINE) -> tuple[jax.Array, jax.Array]:
+def trace_rays_posed(
+    sdf_fn: SdfFn,
+    T_world_obj: jax.Array,
+    origin_world: jax.Array,
+    direction_world: jax.Array,
+    box_obj: tuple[jax.Array, jax.Array] | None,
+    t_min: jax.Array | float,
+    t_max: jax.Array | float,
+    n_steps: int = N_STEPS,
+    hit_eps: float = HIT_EPS_M,
+    n_refine: int = N_REFINE,
+) -> tuple[jax.Array, jax.Array]:
     """Trace one world-frame ray against an SDF defined in the object frame of a posed object.
 
     The ray is moved into the object frame (rigid, so distances are unchanged) and, if `box_obj` is
@@ -226,10 +255,16 @@ def trace_rays_posed(sdf_fn: SdfFn, T_world_obj: jax.Array, origin_world: jax.Ar
     return jnp.where(hit, t, t_max), hit
 
 
-def render_depth(sdf_fn: SdfFn, T_world_obj: jax.Array, cam: cameras_lib.CameraSpec | Camera,
-                 uv: jax.Array | None = None, box_obj: tuple[jax.Array, jax.Array] | None = None,
-                 n_steps: int = N_STEPS, hit_eps: float = HIT_EPS_M,
-                 n_refine: int = N_REFINE) -> tuple[jax.Array, jax.Array]:
+def render_depth(
+    sdf_fn: SdfFn,
+    T_world_obj: jax.Array,
+    cam: cameras_lib.CameraSpec | Camera,
+    uv: jax.Array | None = None,
+    box_obj: tuple[jax.Array, jax.Array] | None = None,
+    n_steps: int = N_STEPS,
+    hit_eps: float = HIT_EPS_M,
+    n_refine: int = N_REFINE,
+) -> tuple[jax.Array, jax.Array]:
     """Metric z-depth of a posed SDF seen from one camera.
 
     Args:
@@ -246,11 +281,15 @@ def render_depth(sdf_fn: SdfFn, T_world_obj: jax.Array, cam: cameras_lib.CameraS
     """
     if uv is None:
         if not isinstance(cam, cameras_lib.CameraSpec):
-            raise ValueError("render_depth: a full image needs a CameraSpec (static width/height); "
-                             "pass uv (K, 2) to render selected pixels of a Camera")
+            raise ValueError(
+                "render_depth: a full image needs a CameraSpec (static width/height); "
+                "pass uv (K, 2) to render selected pixels of a Camera"
+            )
         rows, cols = jnp.meshgrid(jnp.arange(cam.height), jnp.arange(cam.width), indexing="ij")
         uv_flat = jnp.stack([cols.ravel(), rows.ravel()], axis=-1)
-        depth, hit = render_depth(sdf_fn, T_world_obj, cam, uv_flat, box_obj, n_steps, hit_eps, n_refine)
+        depth, hit = render_depth(
+            sdf_fn, T_world_obj, cam, uv_flat, box_obj, n_steps, hit_eps, n_refine
+        )
         return depth.reshape(cam.height, cam.width), hit.reshape(cam.height, cam.width)
     camera = _as_camera(cam)
     dirs_world = pixel_directions_world(camera, uv)  # (K, 3), camera-frame z = -1
@@ -258,8 +297,18 @@ def render_depth(sdf_fn: SdfFn, T_world_obj: jax.Array, cam: cameras_lib.CameraS
     origin = camera.T_world_cam[:3, 3]
 
     def one(d, s):
-        t, hit = trace_rays_posed(sdf_fn, T_world_obj, origin, d, box_obj, camera.near_m * s,
-                                  camera.far_m * s, n_steps, hit_eps, n_refine)
+        t, hit = trace_rays_posed(
+            sdf_fn,
+            T_world_obj,
+            origin,
+            d,
+            box_obj,
+            camera.near_m * s,
+            camera.far_m * s,
+            n_steps,
+            hit_eps,
+            n_refine,
+        )
         return jnp.where(hit, t / s, camera.far_m), hit
 
     return jax.vmap(one)(dirs_world, scale)

@@ -153,6 +153,7 @@ class TrainConfig:
             cloud=data.CloudConfig(n_points=128, n_rays_per_cam=128, min_valid_points=32,
                                    n_steps=24, n_refine=4),
             n_query=128,
+            n_project_iters=1,  # fewer unrolled SDF gradients: a faster compile on CPU
             pose_mode="mixed",
         )
         base = dict(

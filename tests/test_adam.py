@@ -103,4 +103,5 @@ def test_second_jitted_call_does_not_recompile():
     assert int(state.count) == 2
     jax.block_until_ready(p)
     assert n_traces == 1
-    assert step._cache_size() == 1
+    if hasattr(step, "_cache_size"):  # private jax API: checked where it exists
+        assert step._cache_size() == 1

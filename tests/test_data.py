@@ -32,8 +32,11 @@ def _capsule_box(params):
     return jnp.stack([-r, -r, 0.0 * r]), jnp.stack([r, r, 2 * (r + h)])
 
 
-CAPSULE = data.ShapeFns(sdf=_capsule_sdf, occupancy=lambda params, p: _capsule_sdf(params, p) < 0.0,
-                        bounding_box=_capsule_box)
+CAPSULE = data.ShapeFns(
+    sdf=_capsule_sdf,
+    occupancy=lambda params, p: _capsule_sdf(params, p) < 0.0,
+    bounding_box=_capsule_box,
+)
 
 
 def _params(radius=0.04, half_len=0.05, category=7):
@@ -41,8 +44,9 @@ def _params(radius=0.04, half_len=0.05, category=7):
 
 
 # Small sizes keep the tests fast on 2 CPU cores; the logic does not depend on them.
-_CFG = data.SampleConfig(cloud=data.CloudConfig(n_points=256, n_rays_per_cam=256, min_valid_points=32),
-                         n_query=300)
+_CFG = data.SampleConfig(
+    cloud=data.CloudConfig(n_points=256, n_rays_per_cam=256, min_valid_points=32), n_query=300
+)
 
 
 @pytest.fixture(scope="module")
@@ -81,14 +85,20 @@ def test_cloud_on_surface_and_labels_match_occupancy(make_sample_jit):
         s = make_sample_jit(jax.random.key(seed), params, _CFG, _RIG, shape_fns=CAPSULE)
         T_obj_world = np.linalg.inv(np.asarray(s.T_world_obj, np.float64))
         cloud_obj = np.asarray(s.cloud) @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
-        sdf_cloud = np.asarray(jax.vmap(lambda p: _capsule_sdf(params, p))(jnp.asarray(cloud_obj, jnp.float32)))
+        sdf_cloud = np.asarray(
+            jax.vmap(lambda p: _capsule_sdf(params, p))(jnp.asarray(cloud_obj, jnp.float32))
+        )
         assert np.max(np.abs(sdf_cloud)) < _SURFACE_TOL_M
         query_obj = np.asarray(s.query) @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
         # Closed-form capsule occupancy in float64, independent of the JAX SDF.
         z = np.clip(query_obj[:, 2] - 0.09, -0.05, 0.05) + 0.09
         inside = np.linalg.norm(query_obj - np.stack([0 * z, 0 * z, z], -1), axis=1) < 0.04
-        dist_to_surface = np.abs(np.linalg.norm(query_obj - np.stack([0 * z, 0 * z, z], -1), axis=1) - 0.04)
-        agree = (np.asarray(s.occ) == inside) | (dist_to_surface < 1e-5)  # float32 round-off at the surface
+        dist_to_surface = np.abs(
+            np.linalg.norm(query_obj - np.stack([0 * z, 0 * z, z], -1), axis=1) - 0.04
+        )
+        agree = (np.asarray(s.occ) == inside) | (
+            dist_to_surface < 1e-5
+        )  # float32 round-off at the surface
         assert np.all(agree)
         fractions.append(float(np.mean(np.asarray(s.occ))))
     assert 0.1 < np.mean(fractions) < 0.6, fractions
@@ -117,7 +127,9 @@ def test_camera_subset_only_uses_chosen_cameras():
     params = _params()
     T = jnp.eye(4)
     mask = jnp.array([False, True, False, False])
-    cloud, n_valid = _partial_cloud(jax.random.key(3), params, T, _CFG.cloud, mask, _RIG, shape_fns=CAPSULE)
+    cloud, n_valid = _partial_cloud(
+        jax.random.key(3), params, T, _CFG.cloud, mask, _RIG, shape_fns=CAPSULE
+    )
     assert int(n_valid) > 32
     cam = cameras.default_cameras()[1]
     # Points visible from camera 1 have their outward normal towards it; the capsule normal is radial.
@@ -126,8 +138,9 @@ def test_camera_subset_only_uses_chosen_cameras():
     normals = cloud - np.stack([0 * z, 0 * z, z], -1)
     to_cam = cam.position_world - cloud
     assert np.all(np.sum(normals * to_cam, axis=1) > 0)
-    cloud_all, n_all = _partial_cloud(jax.random.key(3), params, T, _CFG.cloud, jnp.ones(4, bool), _RIG,
-                                      shape_fns=CAPSULE)
+    cloud_all, n_all = _partial_cloud(
+        jax.random.key(3), params, T, _CFG.cloud, jnp.ones(4, bool), _RIG, shape_fns=CAPSULE
+    )
     assert int(n_all) > 2 * int(n_valid)
 
 
@@ -143,12 +156,19 @@ def test_unseen_object_is_invalid_not_nan(make_sample_jit):
     """Cameras that look away from the workspace: partial_cloud reports n_valid == 0 and a zero
     cloud; make_sample retries its poses, then returns valid=False with finite values."""
     params = _params()
-    away = [cameras.CameraSpec(name=f"away{i}", T_world_cam=cameras.look_at([0.0, 0.0, 1.0 + i], [0.0, 0.0, 5.0 + i],
-                                                                            up_world=(1.0, 0.0, 0.0)))
-            for i in range(4)]
+    away = [
+        cameras.CameraSpec(
+            name=f"away{i}",
+            T_world_cam=cameras.look_at(
+                [0.0, 0.0, 1.0 + i], [0.0, 0.0, 5.0 + i], up_world=(1.0, 0.0, 0.0)
+            ),
+        )
+        for i in range(4)
+    ]
     rig = raycast.stack_cameras(away)
-    cloud, n_valid = _partial_cloud(jax.random.key(5), params, jnp.eye(4), _CFG.cloud, jnp.ones(4, bool), rig,
-                                    shape_fns=CAPSULE)
+    cloud, n_valid = _partial_cloud(
+        jax.random.key(5), params, jnp.eye(4), _CFG.cloud, jnp.ones(4, bool), rig, shape_fns=CAPSULE
+    )
     assert int(n_valid) == 0 and np.all(np.asarray(cloud) == 0.0)
     s = make_sample_jit(jax.random.key(5), params, _CFG, rig, shape_fns=CAPSULE)
     assert not bool(s.valid)
@@ -162,8 +182,13 @@ def test_config_errors():
     with pytest.raises(ValueError, match="n_cams"):
         data.SampleConfig(n_cams_min=3, n_cams_max=2)
     with pytest.raises(ValueError, match="n_rays_per_cam"):
-        data.partial_cloud(jax.random.key(0), _params(), jnp.eye(4),
-                           data.CloudConfig(n_points=5000, n_rays_per_cam=100), shape_fns=CAPSULE)
+        data.partial_cloud(
+            jax.random.key(0),
+            _params(),
+            jnp.eye(4),
+            data.CloudConfig(n_points=5000, n_rays_per_cam=100),
+            shape_fns=CAPSULE,
+        )
 
 
 def test_procedural_shapes_samples():
@@ -172,7 +197,9 @@ def test_procedural_shapes_samples():
     shapes = pytest.importorskip("ndfjax.shapes", reason="ndfjax/shapes.py not written yet")
     bank = shapes.stack_params([shapes.sample_params(c, 1_000_000) for c in shapes.CATEGORIES])
     cfg = dataclasses.replace(_CFG, pose_mode="mixed", n_cams_min=1)
-    batch = jax.jit(data.make_batch, static_argnames=("cfg", "batch_size"))(jax.random.key(0), bank, cfg, 4)
+    batch = jax.jit(data.make_batch, static_argnames=("cfg", "batch_size"))(
+        jax.random.key(0), bank, cfg, 4
+    )
     assert batch.cloud.shape == (4, 256, 3) and batch.occ.shape == (4, 300)
     assert np.all(np.asarray(batch.valid))
     assert len(set(np.asarray(batch.category).tolist())) >= 2, "instances of a bank mix in a batch"

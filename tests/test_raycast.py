@@ -16,7 +16,9 @@ from ndfjax import cameras, raycast
 
 _FACE_TOL_M = 1e-3  # the task's bound; the tracer's bracket is ~1 um, float32 at ~1 m is ~0.1 um
 _MJ_MEDIAN_TOL_M = 1.5e-3  # mesh tessellation of the SDF surface vs the exact SDF
-_MJ_PRIMITIVE_TOL_M = 1e-3  # MuJoCo draws primitives tessellated (measured median 0.26 mm); mj_ray is exact
+_MJ_PRIMITIVE_TOL_M = (
+    1e-3  # MuJoCo draws primitives tessellated (measured median 0.26 mm); mj_ray is exact
+)
 _MIN_IOU = 0.95  # silhouettes differ by the tessellation and by pixels on the boundary
 
 _BOX_CENTER = np.array([0.01, -0.02, 0.06])
@@ -29,7 +31,10 @@ def _box_sdf(p):
 
 
 def _box_bounds():
-    return (jnp.asarray(_BOX_CENTER - _BOX_HALF, jnp.float32), jnp.asarray(_BOX_CENTER + _BOX_HALF, jnp.float32))
+    return (
+        jnp.asarray(_BOX_CENTER - _BOX_HALF, jnp.float32),
+        jnp.asarray(_BOX_CENTER + _BOX_HALF, jnp.float32),
+    )
 
 
 def _small_camera(spec, width=160, height=120):
@@ -52,7 +57,9 @@ def test_pixel_directions_match_numpy_camera():
     expected = cameras.pixel_directions_cam(cam, uv) @ cam.R_world_cam.T
     got = np.asarray(raycast.pixel_directions_world(cam, jnp.asarray(uv)))
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
-    uv_back, depth = raycast.project_points(cam, jnp.asarray(cam.position_world + 0.7 * expected, jnp.float32))
+    uv_back, depth = raycast.project_points(
+        cam, jnp.asarray(cam.position_world + 0.7 * expected, jnp.float32)
+    )
     np.testing.assert_allclose(np.asarray(uv_back), uv, atol=2e-3)
     np.testing.assert_allclose(np.asarray(depth), 0.7, atol=1e-5)
 
@@ -64,8 +71,9 @@ def test_box_faces_back_project_onto_their_planes():
     T_obj_world = np.linalg.inv(T_world_obj)
     for spec in cameras.default_cameras()[:2]:
         cam = _small_camera(spec)
-        depth, hit = jax.jit(lambda T, cam=cam: raycast.render_depth(_box_sdf, T, cam, None, _box_bounds()))(
-            jnp.asarray(T_world_obj, jnp.float32))
+        depth, hit = jax.jit(
+            lambda T, cam=cam: raycast.render_depth(_box_sdf, T, cam, None, _box_bounds())
+        )(jnp.asarray(T_world_obj, jnp.float32))
         depth, hit = np.asarray(depth), np.asarray(hit)
         assert hit.sum() > 100, "the box should cover many pixels"
         assert np.all(depth[~hit] == cam.far_m)
@@ -117,6 +125,7 @@ def test_render_depth_full_image_needs_camera_spec():
 
 # ----- MuJoCo as the independent reference -----
 
+
 def _mujoco_or_skip():
     mujoco = pytest.importorskip("mujoco")
     try:
@@ -124,13 +133,17 @@ def _mujoco_or_skip():
         renderer = mujoco.Renderer(model, 8, 8)
         renderer.close()
     except Exception as exc:  # no EGL / OSMesa context on this machine
-        pytest.skip(f"MuJoCo cannot create an OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}")
+        pytest.skip(
+            f"MuJoCo cannot create an OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}"
+        )
     return mujoco
 
 
 def _camera_xml(cam):
     pos = " ".join(f"{x:.9f}" for x in cam.position_world)
-    xyaxes = " ".join(f"{x:.9f}" for x in np.concatenate([cam.T_world_cam[:3, 0], cam.T_world_cam[:3, 1]]))
+    xyaxes = " ".join(
+        f"{x:.9f}" for x in np.concatenate([cam.T_world_cam[:3, 0], cam.T_world_cam[:3, 1]])
+    )
     return f'<camera name="{cam.name}" pos="{pos}" xyaxes="{xyaxes}" fovy="{cam.fovy_deg}"/>'
 
 
@@ -163,7 +176,14 @@ def _mj_depth(mujoco, model, cam):
 
 def _quat_wxyz(R):
     w = np.sqrt(max(1e-12, 1.0 + np.trace(R))) / 2.0
-    return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+    return np.array(
+        [
+            w,
+            (R[2, 1] - R[1, 2]) / (4 * w),
+            (R[0, 2] - R[2, 0]) / (4 * w),
+            (R[1, 0] - R[0, 1]) / (4 * w),
+        ]
+    )
 
 
 def _compare(depth_mj, depth_ours, hit_ours, far_m):
@@ -185,18 +205,31 @@ def test_capsule_depth_matches_mujoco_and_mj_ray():
     T_world_obj[:3, :3] = R_tilt @ _pose(0.5, [0, 0, 0])[:3, :3]
 
     def capsule_sdf(p):
-        return jnp.linalg.norm(p - jnp.array([0.0, 0.0, jnp.clip(p[2], -half_len, half_len)])) - radius
+        return (
+            jnp.linalg.norm(p - jnp.array([0.0, 0.0, jnp.clip(p[2], -half_len, half_len)])) - radius
+        )
 
-    box = (jnp.array([-radius, -radius, -half_len - radius]), jnp.array([radius, radius, half_len + radius]))
+    box = (
+        jnp.array([-radius, -radius, -half_len - radius]),
+        jnp.array([radius, radius, half_len + radius]),
+    )
     pos = " ".join(map(str, T_world_obj[:3, 3]))
     quat = " ".join(map(str, _quat_wxyz(T_world_obj[:3, :3])))
-    model = _mj_model(mujoco, cam, f'<geom type="capsule" size="{radius} {half_len}" pos="{pos}" '
-                                   f'quat="{quat}" material="grey"/>')
+    model = _mj_model(
+        mujoco,
+        cam,
+        f'<geom type="capsule" size="{radius} {half_len}" pos="{pos}" '
+        f'quat="{quat}" material="grey"/>',
+    )
     depth_mj, data = _mj_depth(mujoco, model, cam)
-    depth, hit = raycast.render_depth(capsule_sdf, jnp.asarray(T_world_obj, jnp.float32), cam, None, box)
+    depth, hit = raycast.render_depth(
+        capsule_sdf, jnp.asarray(T_world_obj, jnp.float32), cam, None, box
+    )
     depth, hit = np.asarray(depth), np.asarray(hit)
     iou, med, p90, n = _compare(depth_mj, depth, hit, cam.far_m)
-    print(f"capsule vs MuJoCo render: IoU {iou:.4f}, median |diff| {med * 1e3:.4f} mm, p90 {p90 * 1e3:.4f} mm, {n} px")
+    print(
+        f"capsule vs MuJoCo render: IoU {iou:.4f}, median |diff| {med * 1e3:.4f} mm, p90 {p90 * 1e3:.4f} mm, {n} px"
+    )
     assert n > 200
     assert iou > 0.97
     assert med < _MJ_PRIMITIVE_TOL_M
@@ -224,26 +257,46 @@ def _shape_vs_mujoco(category, seed, yaw):
         # Geom at the identity in a posed body: MuJoCo's mesh re-centring is compensated by the geom frame.
         pos = " ".join(map(str, T_world_obj[:3, 3]))
         quat = " ".join(map(str, _quat_wxyz(T_world_obj[:3, :3])))
-        model = _mj_model(mujoco, cam, f'<body pos="{pos}" quat="{quat}"><geom type="mesh" mesh="obj" '
-                                       'material="grey"/></body>', f'<mesh name="obj" file="{path}"/>')
+        model = _mj_model(
+            mujoco,
+            cam,
+            f'<body pos="{pos}" quat="{quat}"><geom type="mesh" mesh="obj" '
+            'material="grey"/></body>',
+            f'<mesh name="obj" file="{path}"/>',
+        )
     depth_mj, _ = _mj_depth(mujoco, model, cam)
     lo, hi = (np.asarray(x, np.float64) for x in shapes.bounding_box(params))
     # Trace only the pixels inside the projected bounding box (the rest cannot hit): keeps it fast.
     corners_obj = np.array([[(lo, hi)[(k >> j) & 1][j] for j in range(3)] for k in range(8)])
-    uv_corners, _ = cameras.project_world(cam, corners_obj @ T_world_obj[:3, :3].T + T_world_obj[:3, 3])
+    uv_corners, _ = cameras.project_world(
+        cam, corners_obj @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
+    )
     u0, v0 = np.maximum(np.floor(uv_corners.min(axis=0)).astype(int) - 1, 0)
-    u1, v1 = np.minimum(np.ceil(uv_corners.max(axis=0)).astype(int) + 1, [cam.width - 1, cam.height - 1])
+    u1, v1 = np.minimum(
+        np.ceil(uv_corners.max(axis=0)).astype(int) + 1, [cam.width - 1, cam.height - 1]
+    )
     rows, cols = np.meshgrid(np.arange(v0, v1 + 1), np.arange(u0, u1 + 1), indexing="ij")
     uv = np.stack([cols.ravel(), rows.ravel()], axis=-1)
-    depth_crop, hit_crop = jax.jit(lambda T, uv: raycast.render_depth(
-        lambda p: shapes.sdf(params, p), T, cam, uv, (jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))))(
-        jnp.asarray(T_world_obj, jnp.float32), jnp.asarray(uv))
+    depth_crop, hit_crop = jax.jit(
+        lambda T, uv: raycast.render_depth(
+            lambda p: shapes.sdf(params, p),
+            T,
+            cam,
+            uv,
+            (jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)),
+        )
+    )(jnp.asarray(T_world_obj, jnp.float32), jnp.asarray(uv))
     depth = np.full((cam.height, cam.width), cam.far_m, np.float32)
     hit = np.zeros((cam.height, cam.width), bool)
-    depth[uv[:, 1], uv[:, 0]], hit[uv[:, 1], uv[:, 0]] = np.asarray(depth_crop), np.asarray(hit_crop)
+    depth[uv[:, 1], uv[:, 0]], hit[uv[:, 1], uv[:, 0]] = (
+        np.asarray(depth_crop),
+        np.asarray(hit_crop),
+    )
     iou, med, p90, n = _compare(depth_mj, depth, hit, cam.far_m)
-    print(f"{category} vs MuJoCo mesh render: IoU {iou:.4f}, median |diff| {med * 1e3:.3f} mm, "
-          f"p90 {p90 * 1e3:.3f} mm, {n} px")
+    print(
+        f"{category} vs MuJoCo mesh render: IoU {iou:.4f}, median |diff| {med * 1e3:.3f} mm, "
+        f"p90 {p90 * 1e3:.3f} mm, {n} px"
+    )
     assert n > 500
     assert iou > _MIN_IOU
     assert med <= _MJ_MEDIAN_TOL_M

@@ -1,0 +1,268 @@
+"""The NDF policy: targets equal a direct computation, the place inversion recovers a known object
+motion, the equivariance shortcut gives the same place target, the batched solve equals the
+single-trial solve, selection rejects a hand in the table and an unreachable grasp, point clouds
+load from .npy/.ply, and one tiny episode runs the whole pipeline to a well-formed record."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ndfjax import fields, occnet, policy, se3
+from ndfjax.pose_opt import PoseOptConfig
+
+_NET = occnet.OccNetConfig.tiny()
+_PARAMS = occnet.init(jax.random.key(0), _NET)
+_CFG = policy.PolicyConfig(grasp_opt=PoseOptConfig(n_starts=2, n_iters=3),
+                           place_opt=PoseOptConfig(n_starts=2, n_iters=3), n_query_points=16,
+                           n_cloud_points=64, solve_chunk=2)
+# float32 descriptors through ~10 tiny layers; differences observed ~1e-6.
+_TOL = 1e-5
+
+
+def _rand_T(rng, trans_scale=0.2):
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = q, rng.uniform(-trans_scale, trans_scale, 3)
+    return T
+
+
+def _demo_arrays(rng, k=2, n=40):
+    clouds = [rng.normal(size=(n + 3 * i, 3)) * 0.03 + [0.0, 0.0, 0.05] for i in range(k)]
+    T_grasp = np.stack([_rand_T(rng) for _ in range(k)])
+    T_rel = np.stack([_rand_T(rng) for _ in range(k)])
+    T_fix = np.stack([_rand_T(rng) for _ in range(k)])
+    q_g = rng.uniform(-0.05, 0.05, (16, 3))
+    q_f = rng.uniform(-0.05, 0.05, (16, 3)) + [0.0, 0.0, 0.2]
+    return clouds, T_grasp, T_rel, T_fix, q_g, q_f
+
+
+_encode = jax.jit(lambda c: occnet.encode(_PARAMS, _NET, c))
+_pose_desc = jax.jit(lambda lat, T, q: fields.pose_descriptor(_PARAMS, _NET, lat, T, q))
+
+
+def test_targets_equal_direct_computation():
+    rng = np.random.default_rng(0)
+    clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng)
+    tg = policy.build_targets(_PARAMS, _NET, _CFG, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    grasp, place = [], []
+    for c, Tg, Tr, Tf in zip(clouds, T_grasp, T_rel, T_fix, strict=True):
+        lat = _encode(jnp.asarray(c, jnp.float32))
+        grasp.append(_pose_desc(lat, jnp.asarray(Tg, jnp.float32), jnp.asarray(q_g, jnp.float32)))
+        T_q = np.linalg.inv(Tr) @ Tf  # fixture relative to the object at its start
+        place.append(_pose_desc(lat, jnp.asarray(T_q, jnp.float32), jnp.asarray(q_f, jnp.float32)))
+    np.testing.assert_allclose(tg.grasp_target, np.mean(grasp, 0), atol=_TOL)
+    np.testing.assert_allclose(tg.place_target, np.mean(place, 0), atol=_TOL)
+    # The place query frame is the fixture frame shifted to the query centroid.
+    np.testing.assert_allclose(tg.place_query_pts + tg.T_fixture_p[:3, 3], q_f, atol=1e-6)
+
+
+def test_equivariance_shortcut_gives_the_same_place_target():
+    """Encoding the cloud moved by T_place_rel and describing the fixture where it is equals
+    describing the fixture at inv(T_place_rel) @ T_world_fixture with the start cloud."""
+    rng = np.random.default_rng(1)
+    clouds, _, T_rel, T_fix, _, q_f = _demo_arrays(rng, k=1)
+    c = clouds[0]
+    lat_start = _encode(jnp.asarray(c, jnp.float32))
+    a = _pose_desc(lat_start, jnp.asarray(np.linalg.inv(T_rel[0]) @ T_fix[0], jnp.float32),
+                   jnp.asarray(q_f, jnp.float32))
+    moved = c @ T_rel[0][:3, :3].T + T_rel[0][:3, 3]
+    lat_moved = _encode(jnp.asarray(moved, jnp.float32))
+    b = _pose_desc(lat_moved, jnp.asarray(T_fix[0], jnp.float32), jnp.asarray(q_f, jnp.float32))
+    np.testing.assert_allclose(a, b, atol=1e-4)  # SE(3) equivariance in float32
+
+
+def test_place_inversion_recovers_a_known_object_motion():
+    rng = np.random.default_rng(2)
+    T_world_obj_now, T_world_fixture = _rand_T(rng), _rand_T(rng)
+    T_rel_true = _rand_T(rng)
+    T_world_tcp_grasp = _rand_T(rng)
+    # The fixture relative to the object as it stands, if the object were moved by T_rel_true.
+    T_hat = np.linalg.inv(T_rel_true) @ T_world_fixture
+    T_rel = np.asarray(policy.object_motion(jnp.asarray(T_world_fixture), jnp.asarray(T_hat)))
+    np.testing.assert_allclose(T_rel, T_rel_true, atol=1e-5)
+    T_obj_place, T_tcp_place = policy.place_poses(T_rel, T_world_obj_now, T_world_tcp_grasp)
+    np.testing.assert_allclose(T_obj_place, T_rel_true @ T_world_obj_now, atol=1e-5)
+    # The hand keeps its grasp on the object: the object in the TCP frame is unchanged.
+    np.testing.assert_allclose(np.linalg.inv(T_tcp_place) @ T_obj_place,
+                               np.linalg.inv(T_world_tcp_grasp) @ T_world_obj_now, atol=1e-5)
+
+
+def test_batched_solve_equals_single_trial_and_shapes():
+    rng = np.random.default_rng(3)
+    clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng)
+    tg = policy.build_targets(_PARAMS, _NET, _CFG, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    test_clouds = np.stack([clouds[0][:40], clouds[1][:40], clouds[0][:40] + 0.1])
+    keys = policy.trial_keys(7, [0, 1, 2])
+    sol = policy.solve_trials(_PARAMS, _NET, _CFG, tg, test_clouds, T_fix[0], keys)
+    assert sol.T_world_tcp_grasp.shape == (3, 2, 4, 4)
+    assert sol.T_rel.shape == (3, 2, 4, 4) and sol.place_energy.shape == (3, 2)
+    # Chunk of 2 with the third trial padded: trial 2 must equal its own batch-of-one result.
+    one = policy.solve_trials(_PARAMS, _NET, _CFG, tg, test_clouds[2:], T_fix[0], keys[2:])
+    np.testing.assert_allclose(one.grasp_energy[0], sol.grasp_energy[2], rtol=1e-5)
+    np.testing.assert_allclose(one.T_rel[0], sol.T_rel[2], atol=1e-5)
+    # T_rel is the inversion of the returned fixture poses.
+    np.testing.assert_allclose(sol.T_rel[1, 0], T_fix[0] @ np.linalg.inv(
+        sol.T_world_fixture_hat[1, 0]), atol=1e-4)
+
+
+def test_refine_grasp_centres_on_a_thin_wall():
+    # A wall of points at y = 0.01 (TCP frame = world): the TCP moves along y onto it.
+    pts = np.stack(np.meshgrid(np.linspace(-0.01, 0.01, 5), [0.01],
+                               np.linspace(-0.01, 0.01, 5)), -1).reshape(-1, 3)
+    T = np.asarray(policy.refine_grasp(jnp.eye(4), jnp.asarray(pts), 0.03, 5))
+    np.testing.assert_allclose(T[:3, 3], [0.0, 0.01, 0.0], atol=1e-6)
+    T_none = np.asarray(policy.refine_grasp(jnp.eye(4), jnp.asarray(pts) + 1.0, 0.03, 5))
+    np.testing.assert_allclose(T_none, np.eye(4))
+
+
+def test_load_point_cloud_npy_ply_and_errors(tmp_path):
+    import trimesh
+
+    pts = np.random.default_rng(4).normal(size=(30, 3)).astype(np.float32)
+    with_nan = np.concatenate([pts, np.full((2, 3), np.nan, np.float32)])
+    np.save(tmp_path / "c.npy", np.concatenate([with_nan, np.ones((32, 3), np.float32)], 1))
+    np.testing.assert_allclose(policy.load_point_cloud(tmp_path / "c.npy"), pts)
+    trimesh.PointCloud(pts).export(tmp_path / "c.ply")
+    np.testing.assert_allclose(policy.load_point_cloud(tmp_path / "c.ply"), pts, atol=1e-6)
+    (tmp_path / "c.txt").write_text("1 2 3\n")
+    with pytest.raises(ValueError, match="unsupported"):
+        policy.load_point_cloud(tmp_path / "c.txt")
+    np.save(tmp_path / "bad.npy", np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="shape"):
+        policy.load_point_cloud(tmp_path / "bad.npy")
+
+
+def test_preset_and_config_validation():
+    gpu, cpu = policy.PolicyConfig.preset("gpu"), policy.PolicyConfig.preset("cpu")
+    assert gpu.grasp_opt.n_iters == 500 and gpu.grasp_opt.n_starts == 10
+    assert cpu.grasp_opt.n_iters * cpu.grasp_opt.n_starts < gpu.grasp_opt.n_iters
+    with pytest.raises(ValueError, match="preset"):
+        policy.PolicyConfig.preset("tpu")
+    with pytest.raises(ValueError, match="metric"):
+        dataclasses.replace(gpu, metric="cosine")
+
+
+# ----------------------------------------------------------------------------------------------
+# Host side (MuJoCo)
+
+
+@pytest.fixture(scope="module")
+def mug_scene():
+    from envs import scene as scene_lib
+    from ndfjax import shapes
+
+    params = shapes.sample_params("mug", shapes.split_seeds("train", 1)[0])
+    scene = scene_lib.build_scene(scene_lib.SceneConfig(task="mug"),
+                                  scene_lib.object_asset_from_shape(params))
+    return scene, params
+
+
+def _down_grasp(p):
+    """TCP pointing straight down (z = -world z) at p."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = p
+    return T
+
+
+def test_selection_rejects_hand_in_table_and_unreachable(mug_scene):
+    from envs import policy_env, robot
+
+    scene, _ = mug_scene
+    cloud = np.random.default_rng(5).normal(size=(50, 3)) * 0.01 + [0.0, 0.0, 0.05]
+    T_bad_table = _down_grasp([0.0, -0.15, 0.01])  # fingers reach 9 mm below the TCP: in the table
+    T_unreachable = _down_grasp([0.6, 0.0, 0.25])  # 1.15 m from the base: beyond the Panda's reach
+    T_good = _down_grasp([0.0, -0.15, 0.15])
+    T_all = np.stack([T_bad_table, T_unreachable, T_good])
+    energy = np.array([0.1, 0.2, 0.3])  # the bad ones are preferred by energy
+    T_rel = np.eye(4)[None]
+    T_rel[0, 2, 3] = 0.02
+    ik = robot.ik_config_for_scene(scene)
+    sel = policy_env.select_candidates(scene, "mug", T_all, energy, T_rel, np.zeros(1), cloud,
+                                       np.eye(4), policy_env.SelectConfig(max_ik_checks=8), ik)
+    assert sel.grasp_index == 2 and not sel.fallback
+    assert sel.rejected["hand_env"] == 1 and sel.rejected["ik_grasp"] == 1
+    off = policy_env.select_candidates(scene, "mug", T_all, energy, T_rel, np.zeros(1), cloud,
+                                       np.eye(4), policy_env.SelectConfig(enabled=False), ik)
+    assert off.grasp_index == 0  # the reference's rule: lowest energy
+
+
+def test_selection_rejects_hand_through_cloud_and_place_into_table(mug_scene):
+    from envs import policy_env, robot
+
+    scene, _ = mug_scene
+    T = _down_grasp([0.0, 0.0, 0.2])
+    boxes = policy_env.hand_boxes(scene.model)
+    between = np.array([[0.0, 0.0, 0.2]])  # between the fingers: allowed
+    in_finger = np.array([[0.0, -0.05, 0.2]])  # the TCP y is world -y here; finger at |y|~0.05
+    assert policy_env.cloud_points_in_hand(T, between, boxes) == 0
+    assert policy_env.cloud_points_in_hand(T, in_finger, boxes) == 1
+    cloud = np.random.default_rng(6).normal(size=(50, 3)) * 0.01 + [0.0, -0.15, 0.05]
+    T_rel = np.tile(np.eye(4), (2, 1, 1))
+    T_rel[0, 2, 3] = -0.2  # moves the object 20 cm down: into the table
+    sel = policy_env.select_candidates(
+        scene, "mug", _down_grasp([0.0, -0.15, 0.2])[None], np.zeros(1), T_rel,
+        np.array([0.0, 1.0]), cloud, np.eye(4),
+        policy_env.SelectConfig(check_ik=False), robot.ik_config_for_scene(scene))
+    assert sel.place_index == 1 and sel.rejected["place_table"] == 1
+
+
+def _synthetic_demo(task, seed, render_cfg):
+    """A demonstration without execution: the expert's first plan and the rendered cloud."""
+    from envs import demonstrator, policy_env, tasks
+    from envs import scene as scene_lib
+    from ndfjax import shapes
+
+    params = shapes.sample_params(task, seed)
+    scene = scene_lib.build_scene(scene_lib.SceneConfig(task=task),
+                                  scene_lib.object_asset_from_shape(params))
+    T0 = scene_lib.object_on_table_pose(0.3, (0.0, 0.0))
+    scene_lib.reset_to_home(scene, T0)
+    obs, why = policy_env.observe(scene, render_cfg, seed)
+    assert obs is not None, why
+    plan = demonstrator.candidate_plans(task, params, T0, scene.cfg)[0]
+    return {"cloud_world": obs.points_world, "T_world_tcp_grasp": plan.T_world_tcp_grasp,
+            "T_world_obj_start": T0, "T_world_obj_place": plan.T_world_obj_place,
+            "T_world_fixture": tasks.T_world_fixture(scene, task)}, scene
+
+
+def test_small_episode_runs_to_a_well_formed_record(tmp_path):
+    """The whole pipeline on the CPU with a tiny random network: it need not succeed."""
+    from envs import episode_log, policy_env, render
+    from envs import scene as scene_lib
+    from ndfjax import shapes
+
+    rcfg = render.RenderConfig(backend="raycast", downscale=8, n_points=_CFG.n_cloud_points)
+    demo, _ = _synthetic_demo("mug", shapes.split_seeds("train", 2)[1], rcfg)
+    demos = policy_env.demo_set_from_records([demo])
+    params = shapes.sample_params("mug", shapes.split_seeds("test", 1)[0])
+    scene = scene_lib.build_scene(scene_lib.SceneConfig(task="mug"),
+                                  scene_lib.object_asset_from_shape(params))
+    T0 = scene_lib.object_on_table_pose(-0.4, (0.03, -0.02))
+    scene_lib.reset_to_home(scene, T0)
+    targets = policy_env.targets_from_demos(_PARAMS, _NET, _CFG, demos, scene, "mug")
+    rec = policy_env.EpisodeRecord(trial=0, seed=0, task="mug", pose_mode="upright",
+                                   object_name="test")
+    path = tmp_path / "ep.mcap"
+    ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(max_ik_checks=4))
+    rec = policy_env.run_episode(scene, "mug", _PARAMS, _NET, _CFG, targets, T0,
+                                 policy.trial_key(0, 0), record=rec, episode_cfg=ecfg,
+                                 render_cfg=rcfg, mcap_path=path)
+    d = rec.to_dict()
+    print(d)
+    assert d["failure_stage"] in ("",) + policy_env.FAILURE_STAGES
+    assert d["success_physical"] == (d["grasp_success"] and bool(d["place_success_physical"]))
+    assert (d["failure_stage"] == "") == d["success_physical"]
+    assert d["place_success_teleport"] in (True, False)
+    assert 0 <= d["grasp_index"] < 2 and 0 <= d["place_index"] < 2
+    assert all(np.isfinite(v) for v in d["timings"].values())
+    ep = episode_log.read_episode(path)
+    assert ep.queries["grasp"].starts_final.shape == (2, 16, 3)
+    assert ep.outcome["grasp_success"] == d["grasp_success"]
+    assert "grasp" in ep.poses and ep.cloud.shape == (64, 3)
