@@ -5,19 +5,22 @@ shape's SDF) and the object's true start pose (upright, random yaw, near the tab
 chooses
   * a grasp pose T_world_tcp (tcp: z = approach, y = the fingers' closing line, origin between
     the pad centres):
-      mug    on the rim, from above, at a rim point 90 degrees from the handle, one finger in the
-             cavity and one outside, closing radially, the pads centred on the wall;
+      mug    on the rim, from above, one finger in the cavity and one outside, closing
+             radially, the pads centred on the wall, at the rim point that is straight above the
+             mug's axis once the mug hangs on the peg (~50 degrees from the handle; at 90 degrees
+             gravity rolls the thin wall between the pads when the mug is turned on its side);
       bowl   on the rim likewise, at the rim point nearest the robot (or the farthest);
-      bottle from the side, horizontal approach and closing line, across the neck when the neck
-             is tall enough for the pads (2.2 cm), else across the upper body when it fits the
-             gripper's 8 cm opening (diameter <= 7 cm), else no grasp;
+      bottle from the side, closing horizontally across the neck when the neck is tall enough
+             for the pads (2.2 cm), else across the upper body when it fits the gripper's 8 cm
+             opening (diameter <= 7 cm), else no grasp; the approach is horizontal, or tilted
+             20 degrees down when no horizontal one is reachable;
   * a place pose T_world_obj (envs.tasks: mug hung by its handle on the peg; bowl and bottle
     upright on the shelf, centred), with the rigid transform T_place_rel = T_world_obj_place @
     inv(T_world_obj_start) that carries object and gripper from grasp to place;
-and checks each candidate's grasp, pre-grasp, place and pre-place poses for IK solutions before
-executing the first feasible one with envs.robot's phases (grasp, lift, place). A demonstration
-is kept only when the grasp check and the physical place check (envs.tasks) succeed; the
-teleport place check is run and recorded too.
+checks each candidate's grasp, pre-grasp, lifted, place, pre-place and retreat poses for IK
+solutions, and executes the first feasible one with envs.robot's phases (grasp with a two-stage
+close, see `grasp_two_stage`; lift; place). A demonstration is kept only when the grasp check and
+the physical place check (envs.tasks) succeed; the teleport place check is run and recorded too.
 
 Demonstration file (`save_demo`, `load_demo`; docs/DEMOS.md documents every field): a compressed
 .npz with the object cloud the cameras saw at the start, the grasp and place poses, the fixture
@@ -39,9 +42,8 @@ import mujoco
 import numpy as np
 
 from envs import render as render_lib
-from envs import robot
+from envs import robot, tasks
 from envs import scene as scene_lib
-from envs import tasks
 from ndfjax import shapes
 
 FORMAT_VERSION = 1
@@ -54,6 +56,10 @@ FINGER_TIP_BEYOND_TCP_M = 0.009  # the finger tips reach this far past the tcp a
 BOTTLE_MIN_NECK_M = 0.022  # neck height that fits the pads (18 mm) with 2 mm to spare each side
 BOTTLE_MAX_BODY_DIAMETER_M = 0.07  # a body grasp leaves >= 5 mm per finger of the 8 cm opening
 EMPTY_CLOSE_M = 0.0005
+# Closing in one go drives the pads at ~1 m/s into a 3-6 mm rim; on sloped bowl walls they then
+# tunnel through the thin convex wall pieces (seen in 8 of 18 bowl episodes). The expert first
+# closes to this gap from the surface, then squeezes.
+PRECLOSE_GAP_M = 0.003
 MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG = 35.0  # keep the hand clear of the handle
 _HAND_GEOMS = ("hand_flange", "hand_body", "left_finger", "right_finger", "left_pad", "right_pad")
 
@@ -217,8 +223,9 @@ def _tcp_frame(z_world: np.ndarray, y_world: np.ndarray, p_world: np.ndarray) ->
 
 
 def rim_grasps(params: shapes.ShapeParams, T_world_obj: np.ndarray,
-               radial_dirs_obj: list[np.ndarray]) -> list[np.ndarray]:
-    """Top-down rim grasps (4, 4) T_world_tcp, one per radial direction and finger order.
+               radial_dirs_obj: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
+    """Top-down rim grasps (4, 4) T_world_tcp, one per radial direction and finger order, and
+    the wall's half thickness at the tcp height (m).
 
     The tcp sits RIM_GRASP_DEPTH_M below the rim (less for shallow objects, keeping the finger
     tips 4 mm above the table) at the middle of the wall at that height; z = -object z,
@@ -229,6 +236,9 @@ def rim_grasps(params: shapes.ShapeParams, T_world_obj: np.ndarray,
       T_world_obj: (4, 4) object pose (upright).
       radial_dirs_obj: unit horizontal directions (3,) from the axis to the grasp points, object
         frame.
+
+    Returns:
+      (grasps, wall_half_thickness_m).
     """
     rim_z = float(shapes.semantic_frames(params)["rim_center"][2])
     depth = float(np.clip(rim_z - FINGER_TIP_BEYOND_TCP_M - 0.004, 0.004, RIM_GRASP_DEPTH_M))
@@ -242,7 +252,7 @@ def rim_grasps(params: shapes.ShapeParams, T_world_obj: np.ndarray,
         p_world = R @ np.array([r_mid * e[0], r_mid * e[1], z_tcp]) + t
         for sign in (1.0, -1.0):
             out.append(_tcp_frame(-R[:, 2], sign * (R @ e), p_world))
-    return out
+    return out, 0.5 * (r_out - r_in)
 
 
 def bottle_grasp_height(params: shapes.ShapeParams) -> float | None:
@@ -275,11 +285,21 @@ def _yaw_of(T: np.ndarray) -> float:
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
-    """One candidate of the expert: grasp, place, and the pre-place offset (world, m)."""
+    """One candidate of the expert.
+
+    Attributes:
+      T_world_tcp_grasp: (4, 4) grasp pose.
+      T_world_obj_place: (4, 4) the object's place pose.
+      preplace_offset_world: (3,) pre-place offset from the place pose (world, m).
+      preclose_m: each finger's opening for the first, gentle closing stage: PRECLOSE_GAP_M
+        beyond the half width of what the pads will pinch.
+      label: a name for logs.
+    """
 
     T_world_tcp_grasp: np.ndarray
     T_world_obj_place: np.ndarray
     preplace_offset_world: np.ndarray
+    preclose_m: float
     label: str
 
     def T_place_rel(self, T_world_obj_start: np.ndarray) -> np.ndarray:
@@ -314,20 +334,24 @@ def candidate_plans(task: str, params: shapes.ShapeParams, T_world_obj_start: np
             if abs(np.angle(np.exp(1j * phi))) < np.deg2rad(MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG):
                 continue
             e = np.array([np.cos(phi), np.sin(phi), 0.0])
-            for i, T_g in enumerate(rim_grasps(params, T_world_obj_start, [e])):
-                plans.append(Plan(T_g, T_place, off, f"rim{np.rad2deg(phi):+.0f}deg_flip{i}"))
+            grasps, half = rim_grasps(params, T_world_obj_start, [e])
+            for i, T_g in enumerate(grasps):
+                plans.append(Plan(T_g, T_place, off, half + PRECLOSE_GAP_M,
+                                  f"rim{np.rad2deg(phi):+.0f}deg_flip{i}"))
     elif task == "bowl":
         T_place = tasks.shelf_place_pose(params, _yaw_of(T_world_obj_start),
                                          scene_cfg.shelf_pos_world)
         R = T_world_obj_start[:3, :3]
         toward_robot = R.T @ np.array([-1.0, 0.0, 0.0])
-        for i, T_g in enumerate(rim_grasps(params, T_world_obj_start,
-                                           [toward_robot, -toward_robot])):
-            plans.append(Plan(T_g, T_place, default_off, f"rim{('near', 'far')[i // 2]}_flip{i % 2}"))
+        grasps, half = rim_grasps(params, T_world_obj_start, [toward_robot, -toward_robot])
+        for i, T_g in enumerate(grasps):
+            plans.append(Plan(T_g, T_place, default_off, half + PRECLOSE_GAP_M,
+                              f"rim{('near', 'far')[i // 2]}_flip{i % 2}"))
     else:
         z = bottle_grasp_height(params)
         if z is None:
             return []
+        _, half = wall_radii(params, z)  # the solid's radius at the grasp height
         yaw0 = _yaw_of(T_world_obj_start)
         # Horizontal approaches first; tilted 20 degrees down when no horizontal one is feasible
         # (a horizontal hand pointing straight ahead 15 cm above the neck is out of reach).
@@ -337,7 +361,7 @@ def candidate_plans(task: str, params: shapes.ShapeParams, T_world_obj_start: np
                     T_place = tasks.shelf_place_pose(params, yaw0 + yaw_p - yaw_g,
                                                      scene_cfg.shelf_pos_world)
                     plans.append(Plan(side_grasp(T_world_obj_start, z, yaw_g, pitch), T_place,
-                                      default_off,
+                                      default_off, half + PRECLOSE_GAP_M,
                                       f"side_g{yaw_g:+.2f}_p{yaw_p:+.2f}_pitch{pitch:.2f}"))
     return plans
 
@@ -429,6 +453,37 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POI
 # The episode
 
 
+def grasp_two_stage(ex: robot.Executor, T_world_tcp_grasp: np.ndarray,
+                    preclose_m: float) -> robot.PhaseResult:
+    """envs.robot.grasp with a two-stage close: open, pre-grasp, straight approach, close to
+    `preclose_m` per finger, then fully (the 70 N squeeze), release the hold.
+
+    Failure reasons as envs.robot.grasp: "ik_pregrasp", "ik_grasp", "ik_lift",
+    "pregrasp_blocked", "grasp_blocked", "grasp_empty".
+    """
+    T_grasp = np.asarray(T_world_tcp_grasp, np.float64)
+    ex.gripper_ctrl = robot.GRIPPER_OPEN_M
+    T_pre = T_grasp.copy()
+    T_pre[:3, 3] -= ex.cfg.pregrasp_offset_m * T_grasp[:3, 2]
+    T_lifted = T_grasp.copy()
+    T_lifted[2, 3] += ex.cfg.lift_height_m
+    q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_grasp, T_lifted], robot.GRIPPER_OPEN_M)
+    if q_pre is None:
+        return robot.PhaseResult(False, "ik_pregrasp")
+    if n_ok < 2:
+        return robot.PhaseResult(False, ("ik_grasp", "ik_lift")[n_ok])
+    if ex.move_joints(q_pre, ex.cfg.speed_scale) > ex.cfg.track_tol_rad:
+        return robot.PhaseResult(False, "pregrasp_blocked")
+    if ex.move_joints(paths[0].q_knots[1:], ex.cfg.line_speed_scale) > ex.cfg.track_tol_rad:
+        return robot.PhaseResult(False, "grasp_blocked")
+    ex.gripper(min(robot.GRIPPER_OPEN_M, preclose_m))
+    q_f = ex.gripper(0.0)
+    if np.max(q_f) < ex.cfg.empty_close_m:
+        return robot.PhaseResult(False, "grasp_empty")
+    scene_lib.hold_object(ex.scene, False)
+    return robot.PhaseResult(True, "")
+
+
 def motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:
     """envs.robot's motion settings for the expert: collision-aware IK; a finger opening above
     0.5 mm after closing counts as something grasped (a mug or bowl rim is 3-6 mm thick, so each
@@ -482,7 +537,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
     ex.log.next_t = float(scene.data.time)
     grasp_chk = None
     phys = None
-    r = robot.grasp(ex, chosen.T_world_tcp_grasp)
+    r = grasp_two_stage(ex, chosen.T_world_tcp_grasp, chosen.preclose_m)
     if r.success:
         r = robot.lift(ex)
     if r.success:
@@ -571,6 +626,7 @@ def save_demo(path: str | os.PathLike, demo: Demo) -> pathlib.Path:
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, **_demo_arrays(demo))
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; demos are shared files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -267,18 +267,12 @@ def observe_trial(args) -> dict:
        "images" (list of (camera, depth)) or None, "render_s"}.
     """
     spec, wcfg = args
-    import dataclasses as dc
-
     from envs import policy_env
 
     t0 = time.perf_counter()
     scene, T, name = build_trial_scene(spec)
     rcfg = _render_cfg(wcfg)
-    try:
-        obs, why = policy_env.observe(scene, rcfg, _render_seed(spec))
-    except RuntimeError:  # no GL context: rays see the same geoms
-        obs, why = policy_env.observe(scene, dc.replace(rcfg, backend="raycast"),
-                                      _render_seed(spec))
+    obs, why = policy_env.observe(scene, rcfg, _render_seed(spec))
     out = {"index": spec.index, "T_world_obj_start": T, "object_name": name,
            "cloud": None if obs is None else np.asarray(obs.points_world, np.float32),
            "reason": why, "images": None, "render_s": time.perf_counter() - t0}
@@ -316,7 +310,9 @@ def execute_trial(args) -> dict:
         path = policy_env.ensure_parent(
             pathlib.Path(wcfg.mcap_dir) / f"{spec.task}_{spec.pose_mode}_{spec.index:04d}.mcap")
         writer = episode_log.EpisodeWriter(path, task=spec.task, seed=spec.seed,
-                                           metadata={"trial": spec.index, "object": name})
+                                           metadata={"trial": spec.index, "object": name,
+                                                     "object_category": spec.task,
+                                                     "pose_mode": spec.pose_mode})
     try:
         if writer is not None:
             policy_env.log_observation(writer, scene, obs.get("images"), obs["cloud"])

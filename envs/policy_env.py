@@ -17,8 +17,10 @@ runs it in the MuJoCo scene of `envs.scene` and executes the result with `envs.r
    grasp is tried. If no pair passes, the lowest-energy pair is used (`fallback` in the record),
    so selection never makes an episode fail by itself. With selection off, the lowest-energy
    start of each stage is used, as in the reference.
-4. Execution: `envs.robot` phases grasp, lift (grasp check `envs.tasks.check_grasp`), place and
-   release, then `envs.tasks.check_place_physical`. The teleport place check
+4. Execution: grasp with a two-stage close (`envs.demonstrator.grasp_two_stage`; the first
+   stage closes to the observed feature's width, `preclose_opening`), `envs.robot` lift (grasp
+   check `envs.tasks.check_grasp`), place (mugs come in along the peg) and release, then
+   `envs.tasks.check_place_physical`. The teleport place check
    (`envs.tasks.check_place_teleport`, the reference's) is run on the predicted object place
    pose before execution, with the state restored afterwards, so it is evaluated whether or not
    the grasp works.
@@ -203,16 +205,61 @@ def hand_hits_environment(T_world_tcp: np.ndarray, boxes: Sequence[HandBox],
 
 
 def cloud_points_in_hand(T_world_tcp: np.ndarray, cloud_world: np.ndarray,
-                         boxes: Sequence[HandBox]) -> int:
+                         boxes: Sequence[HandBox], tolerance_m: float = 0.0) -> int:
     """Number of cloud points inside a palm/finger box at T_world_tcp (the gap between the
-    fingers is not a box, so points there do not count)."""
+    fingers is not a box, so points there do not count).
+
+    Args:
+      T_world_tcp: (4, 4) hand pose.
+      cloud_world: (N, 3) metres.
+      boxes: `hand_boxes(model)`.
+      tolerance_m: the boxes are shrunk by this much (points within it of a box face, e.g. a
+        surface the finger tips just touch, do not count).
+    """
     T_tcp_world = np.linalg.inv(T_world_tcp)
     p_tcp = cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
     inside = np.zeros(len(p_tcp), bool)
     for b in boxes:
         p = (p_tcp - b.T_tcp_box[:3, 3]) @ b.T_tcp_box[:3, :3]
-        inside |= np.all(np.abs(p) <= b.half_m, axis=1)
+        inside |= np.all(np.abs(p) <= b.half_m - tolerance_m, axis=1)
     return int(inside.sum())
+
+
+def preclose_opening(T_world_tcp: np.ndarray, cloud_world: np.ndarray, boxes: Sequence[HandBox],
+                     gap_m: float = 0.003, slab_m: float = 0.003) -> float:
+    """Each finger's opening for a gentle first closing stage, from the observed cloud.
+
+    The cloud points between the open fingers (within the pads' width along x) near the TCP
+    height (|z| <= slab_m; if there are none, within the pads' height; then the fingers' whole
+    length) give the grasped feature's half extent along the closing axis y; the fingers first
+    close to it plus `gap_m`, then squeeze. Closing at once from fully open lets the 70 N pads
+    tunnel through a thin (3-6 mm) bowl rim in MuJoCo (measured on expert bowl grasps of 3 test
+    instances: 3 of 3 read as empty with one stage; envs/demonstrator.py closes in two stages
+    too). Only points near the TCP height count because a flared wall below the TCP would
+    otherwise widen the estimate (18 mm instead of 6 mm measured), and a long second stage
+    tunnels again.
+
+    Returns:
+      opening per finger, metres, in [0, GRIPPER_OPEN_M] (GRIPPER_OPEN_M: nothing between the
+      pads, so the first stage does nothing).
+    """
+    pads = [b for b in boxes if b.name.endswith("pad")]
+    fingers = [b for b in boxes if "finger" in b.name or b.name.endswith("pad")]
+    if not pads:
+        return robot.GRIPPER_OPEN_M
+    half_x = max(b.half_m[0] for b in pads)
+    pad_z = max(b.half_m[2] for b in pads)
+    z_lo = min(b.T_tcp_box[2, 3] - b.half_m[2] for b in fingers)  # the fingers' extent along z
+    z_hi = max(b.T_tcp_box[2, 3] + b.half_m[2] for b in fingers)
+    inner = min(abs(b.T_tcp_box[1, 3]) - b.half_m[1] for b in pads)  # pad face |y|, open
+    T_tcp_world = np.linalg.inv(T_world_tcp)
+    p = cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
+    between = (np.abs(p[:, 0]) <= half_x) & (np.abs(p[:, 1]) < inner)
+    for lo, hi in ((-slab_m, slab_m), (-pad_z, pad_z), (z_lo, z_hi)):
+        m = between & (p[:, 2] >= lo) & (p[:, 2] <= hi)
+        if np.any(m):
+            return float(np.clip(np.max(np.abs(p[m, 1])) + gap_m, 0.0, robot.GRIPPER_OPEN_M))
+    return robot.GRIPPER_OPEN_M
 
 
 # ----------------------------------------------------------------------------------------------
@@ -228,6 +275,9 @@ class SelectConfig:
       enabled: False takes the lowest-energy start of each stage (the reference's rule).
       collision_margin_m: hand boxes closer than this to table/rack/shelf count as colliding.
       max_cloud_in_hand: cloud points allowed inside the palm/finger boxes (sensor noise).
+      hand_cloud_tolerance_m: the boxes are shrunk by this for the cloud test, so that finger
+        tips touching a surface (a shallow bowl's floor, measured 1.4 mm deep in two expert
+        demos that succeeded) are not rejected.
       check_ik: require IK solutions of pre-grasp, grasp and place poses.
       table_penetration_m: a placed cloud point below z = -this rejects the place.
       fixture_penetration_m: depth inside a fixture geom that counts as "deep".
@@ -239,6 +289,7 @@ class SelectConfig:
     enabled: bool = True
     collision_margin_m: float = 0.003
     max_cloud_in_hand: int = 2
+    hand_cloud_tolerance_m: float = 0.003
     check_ik: bool = True
     table_penetration_m: float = 0.005
     fixture_penetration_m: float = 0.01
@@ -377,7 +428,8 @@ def select_candidates(
                 or hand_hits_environment(T_pre, boxes, env, cfg.collision_margin_m)):
             rejected["hand_env"] += 1
             continue
-        if cloud_points_in_hand(Tg, cloud_world, boxes) > cfg.max_cloud_in_hand:
+        if (cloud_points_in_hand(Tg, cloud_world, boxes, cfg.hand_cloud_tolerance_m)
+                > cfg.max_cloud_in_hand):
             rejected["hand_cloud"] += 1
             continue
         if cfg.check_ik:
@@ -454,8 +506,9 @@ class EpisodeConfig:
 
     Attributes:
       select: candidate selection.
-      physical: run the full execution (grasp, lift, place, physical check); False runs the
-        teleport check only.
+      physical: run the place motion and the physical check; False stops after the grasp check
+        (the reference's protocol: physical grasp, teleport place check), and failure_stage then
+        describes the teleport pipeline.
       motion_overrides: fields of envs.robot.MotionConfig to override (the IK config always gets
         the scene's collision geoms).
     """
@@ -465,9 +518,18 @@ class EpisodeConfig:
     motion_overrides: tuple[tuple[str, Any], ...] = ()
 
 
+# A finger opening above this after closing counts as something grasped: a mug or bowl rim is
+# 3-6 mm thick, so each finger stops 1.5-3 mm from closed, below envs.robot's default 2 mm
+# (the same value as envs/demonstrator.py; with 2 mm every thin-rim bowl grasp read as empty).
+EMPTY_CLOSE_M = 0.0005
+
+
 def motion_config(scene: scene_lib.Scene, cfg: EpisodeConfig) -> robot.MotionConfig:
-    """The motion settings of an episode: defaults with hand-vs-environment collision IK."""
-    return robot.MotionConfig(ik=robot.ik_config_for_scene(scene), **dict(cfg.motion_overrides))
+    """The motion settings of an episode: defaults with hand-vs-environment collision IK and
+    EMPTY_CLOSE_M, then cfg.motion_overrides."""
+    kw = {"ik": robot.ik_config_for_scene(scene), "empty_close_m": EMPTY_CLOSE_M}
+    kw.update(dict(cfg.motion_overrides))
+    return robot.MotionConfig(**kw)
 
 
 def preplace_offset(scene: scene_lib.Scene, task: str) -> np.ndarray:
@@ -508,8 +570,10 @@ _MOTION_STAGE = {
 
 def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                       sel: Selection, cfg: EpisodeConfig, T_world_obj_start: np.ndarray,
-                      log: robot.TrajectoryLog | None = None) -> robot.Executor:
-    """Teleport check, then grasp, lift (grasp check), place, release and the physical check.
+                      cloud_world: np.ndarray, log: robot.TrajectoryLog | None = None
+                      ) -> robot.Executor:
+    """Teleport check, then grasp, lift (grasp check), place, release and the physical check
+    (the last two only with cfg.physical).
 
     Fills `record` in place and returns the Executor (its log holds the trajectory).
     """
@@ -523,10 +587,11 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
     mcfg = motion_config(scene, cfg)
     ex = robot.Executor(scene, mcfg, log)
     ex.log.next_t = float(scene.data.time)
-    if not cfg.physical:
-        record.timings["execute"] = 0.0
-        return ex
-    r = robot.grasp(ex, sel.T_world_tcp_grasp)
+    from envs import demonstrator  # its two-stage close is the routine that holds thin rims
+
+    preclose = preclose_opening(sel.T_world_tcp_grasp, cloud_world, hand_boxes(scene.model))
+    record.selection["preclose_m"] = preclose
+    r = demonstrator.grasp_two_stage(ex, sel.T_world_tcp_grasp, preclose)
     if r.success:
         r = robot.lift(ex)
     if not r.success and r.reason != "lift_dropped":
@@ -538,6 +603,9 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
         if not g.success:
             record.failure_stage = "grasp_slip" if r.reason == "lift_dropped" else "grasp_miss"
             record.detail = r.reason or g.reason
+        elif not cfg.physical:
+            if not record.place_success_teleport:
+                record.failure_stage, record.detail = "place_miss", tele.reason
         else:
             p = robot.place(ex, sel.T_world_tcp_place, preplace_offset(scene, task))
             if not p.success and p.reason not in ("ik_retreat", "retreat_blocked"):
@@ -601,7 +669,8 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
     if writer is not None:
         writer.log_pose("grasp", sel.T_world_tcp_grasp)
         writer.log_pose("place", sel.T_world_tcp_place)
-    ex = execute_and_check(scene, task, record, sel, cfg, T_world_obj_start)
+    ex = execute_and_check(scene, task, record, sel, cfg, T_world_obj_start,
+                           np.asarray(inputs.cloud_world))
     if writer is not None and ex.log.t:
         writer.log_trajectory(ex.log.samples(), joint_names=robot.ARM_JOINTS,
                               finger_names=robot.FINGER_JOINTS)
@@ -762,7 +831,8 @@ def demo_set_from_records(demos: Sequence[Any]) -> DemoSet:
         Trel.append(np.asarray(T_rel, np.float64))
         Tf.append(np.asarray(_field(d, ("T_world_fixture",), "fixture pose")))
     d0 = demos[0]
-    qg = _field(d0, ("query_pts_gripper_tcp", "query_pts_gripper"), "gripper query points", required=False)
+    qg = _field(d0, ("query_pts_gripper_tcp", "query_pts_gripper"), "gripper query points",
+                required=False)
     qf = _field(d0, ("query_pts_fixture",), "fixture query points", required=False)
     return DemoSet(clouds, np.stack(Tg), np.stack(Trel), np.stack(Tf),
                    None if qg is None else np.asarray(qg, np.float32),
@@ -802,11 +872,18 @@ def targets_from_demos(params, net_cfg, policy_cfg, demos: DemoSet, scene: scene
 
 
 def observe(scene: scene_lib.Scene, render_cfg, seed: int):
-    """The object cloud (envs.render.ObjectCloud) of the scene, or None with the reason."""
+    """(envs.render.ObjectCloud, "") of the scene, or (None, why) when the object is not seen.
+
+    The "gl" backend falls back to "raycast" (same images, slower) when no GL context exists.
+    """
     from envs import render
 
     mujoco.mj_forward(scene.model, scene.data)
-    with render.DepthCameras(scene, render_cfg) as cams:
+    try:
+        cams = render.DepthCameras(scene, render_cfg)
+    except RuntimeError:  # no OpenGL context (MUJOCO_GL unset on a headless machine): rays
+        cams = render.DepthCameras(scene, dataclasses.replace(render_cfg, backend="raycast"))
+    with cams:
         try:
             return render.object_cloud(cams, np.random.default_rng(seed)), ""
         except render.ObjectNotVisible as err:
@@ -848,6 +925,7 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
         writer = episode_log.EpisodeWriter(
             ensure_parent(mcap_path), task=task, seed=int(record.seed),
             metadata={"trial": record.trial, "object": record.object_name,
+                      "object_category": tasks.task_spec(task).category,
                       "pose_mode": record.pose_mode})
     try:
         t0 = time.perf_counter()

@@ -137,7 +137,8 @@ def peg_axis_world(rack_pos_world: Sequence[float] = scene_lib.RACK_POS_WORLD):
     dxy = np.asarray(scene_lib.RACK_PEG_DIR_XY, np.float64)
     dxy = dxy / np.linalg.norm(dxy)
     direction = np.array([dxy[0] * np.cos(el), dxy[1] * np.cos(el), np.sin(el)])
-    origin = np.asarray(rack_pos_world, np.float64) + np.array([0.0, 0.0, scene_lib.RACK_PEG_HEIGHT])
+    origin = np.asarray(rack_pos_world, np.float64) + np.array(
+        [0.0, 0.0, scene_lib.RACK_PEG_HEIGHT])
     return origin, direction
 
 

@@ -6,10 +6,10 @@ A sample is built in four steps:
      plane z = 0 (the object frame's origin is the centre of its bottom) at a random (x, y) within
      `upright_xy_range_m` of the table centre. "arbitrary": a rotation uniform on SO(3); the object
      is held in the air, never intersecting the table: the lowest corner of its posed bounding box
-     is placed at a height drawn from `arbitrary_lift_m` above z = 0 (the box is conservative, so the
-     object itself is at or above that height), and the centre of its box at a random (x, y) within
-     `arbitrary_xy_range_m` of the table centre. Both ranges lie well inside the region the four
-     cameras cover (at the focus point 0.9 m away a 60-degree view spans about +-0.5 m).
+     is placed at a height drawn from `arbitrary_lift_m` above z = 0 (the box is conservative, so
+     the object itself is at or above that height), and the centre of its box at a random (x, y)
+     within `arbitrary_xy_range_m` of the table centre. Both ranges lie well inside the region the
+     four cameras cover (at the focus point 0.9 m away a 60-degree view spans about +-0.5 m).
      "mixed" picks "arbitrary" with probability `p_arbitrary`, else "upright".
   2. Partial cloud (`partial_cloud`). The object's bounding box is projected into each camera and
      `n_rays_per_cam` random pixels are drawn inside the projected 2-D box; their rays are sphere
@@ -80,7 +80,7 @@ class CloudConfig:
       n_points: points in the output cloud (1000, as in the reference).
       n_rays_per_cam: random pixels inside the object's projected box, per camera.
       depth_noise_std_m: std of Gaussian noise along each pixel ray, metres (0 for evaluation).
-      crop_radius_m: keep only hits within this distance of their mean (the reference: 0.2), or None.
+      crop_radius_m: keep only hits within this distance of their mean (reference: 0.2), or None.
       drop_below_table: drop hits with z < 0 (under the table top, which a real camera cannot see).
       min_valid_points: fewer valid hits than this makes the cloud invalid.
       n_steps, hit_eps_m, n_refine: sphere-tracing settings (`raycast.sphere_trace`).
@@ -317,7 +317,7 @@ def _choose_points(key: jax.Array, points: jax.Array, valid: jax.Array, n: int) 
     n_valid = jnp.sum(valid)
     scores = jnp.where(valid, jax.random.uniform(key_perm, valid.shape), -1.0)
     _, idx_without = jax.lax.top_k(scores, n)
-    # Guard the all-invalid case so that the probabilities stay finite (the result is zeroed anyway).
+    # Guard the all-invalid case so the probabilities stay finite (the result is zeroed anyway).
     p = jnp.where(n_valid > 0, valid / jnp.maximum(n_valid, 1), 1.0 / valid.shape[0])
     idx_with = jax.random.choice(key_repl, valid.shape[0], (n,), replace=True, p=p)
     idx = jnp.where(n_valid >= n, idx_without, idx_with)
@@ -374,7 +374,7 @@ def partial_cloud(
 
 
 def _unit(v: jax.Array) -> jax.Array:
-    # Double-where: the norm's gradient is NaN at zero, and a zero SDF gradient can occur on medial points.
+    # Double-where: the norm's gradient is NaN at zero; a zero SDF gradient occurs on medial points.
     sq = jnp.sum(v * v)
     safe = jnp.where(sq > 1e-20, sq, 1.0)
     return jnp.where(sq > 1e-20, v / jnp.sqrt(safe), jnp.zeros_like(v))

@@ -86,7 +86,8 @@ class PolicyConfig:
         if self.n_query_points < 1 or self.n_cloud_points < 1 or self.solve_chunk < 1:
             raise ValueError("n_query_points, n_cloud_points and solve_chunk must be >= 1.")
         if not self.grasp_refine_radius_m > 0:
-            raise ValueError(f"grasp_refine_radius_m must be > 0, got {self.grasp_refine_radius_m}.")
+            raise ValueError(
+                f"grasp_refine_radius_m must be > 0, got {self.grasp_refine_radius_m}.")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> PolicyConfig:

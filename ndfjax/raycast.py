@@ -7,9 +7,9 @@ z-depth). `Camera` holds the same numbers as `cameras.CameraSpec` as JAX arrays,
 cameras can be stacked along a leading axis and vmapped over.
 
 The tracer (`sphere_trace`) runs a fixed number of steps (no data-dependent Python control flow, so
-it jits and vmaps). Each step advances by the SDF value, but at least by `hit_eps`, so that rays that
-graze a surface or meet a conservative (under-estimating) SDF still make progress. As soon as the
-SDF turns negative the surface is bracketed between the last two samples, and a bisection of
+it jits and vmaps). Each step advances by the SDF value, but at least by `hit_eps`, so that rays
+that graze a surface or meet a conservative (under-estimating) SDF still make progress. As soon as
+the SDF turns negative the surface is bracketed between the last two samples, and a bisection of
 `n_refine` halvings refines it: the depth error is at most `hit_eps / 2**n_refine` plus the error of
 the SDF's zero set itself (about 1 micrometre with the defaults). The price of the minimum step is
 that walls thinner than `hit_eps` may be stepped through.
@@ -100,7 +100,7 @@ def pixel_directions_world(cam: cameras_lib.CameraSpec | Camera, uv: jax.Array) 
 def project_points(
     cam: cameras_lib.CameraSpec | Camera, points_world: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """Project world points to continuous pixel coordinates (jnp version of `cameras.project_world`).
+    """Project world points to continuous pixel coordinates (jnp `cameras.project_world`).
 
     Returns:
       uv: (..., 2) pixel coordinates (column, row), pixel centres at integers.
@@ -126,7 +126,7 @@ def ray_box_interval(
       box_lo, box_hi: (3,) box corners.
 
     Returns:
-      t_enter: () ray parameter where the ray enters the box (may be negative if the origin is inside).
+      t_enter: () ray parameter where the ray enters the box (negative if the origin is inside).
       t_exit: () where it leaves.
       hits: () bool, whether the line meets the box at some t_exit >= max(t_enter, 0).
     """

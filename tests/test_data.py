@@ -71,7 +71,7 @@ def test_sample_shapes_finiteness_and_determinism(make_sample_jit):
     assert int(s1.category) == 7 and bool(s1.valid)
     for leaf in jax.tree_util.tree_leaves(s1):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
+    for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not np.array_equal(np.asarray(s1.cloud), np.asarray(s3.cloud))
 
@@ -105,7 +105,7 @@ def test_cloud_on_surface_and_labels_match_occupancy(make_sample_jit):
 
 
 def test_upright_pose_rests_on_table_and_arbitrary_is_above():
-    """Upright: z axis up, origin on z = 0 within the xy range. Arbitrary: the whole box above z = 0."""
+    """Upright: z axis up, origin on z = 0 within the xy range. Arbitrary: whole box above z = 0."""
     params = _params()
     cfg = _CFG
     for i in range(5):
@@ -123,7 +123,7 @@ def test_upright_pose_rests_on_table_and_arbitrary_is_above():
 
 
 def test_camera_subset_only_uses_chosen_cameras():
-    """With one camera enabled, every cloud point is seen by that camera (lies on its visible side)."""
+    """With one camera enabled, every cloud point lies on the side of the object facing it."""
     params = _params()
     T = jnp.eye(4)
     mask = jnp.array([False, True, False, False])
@@ -132,7 +132,7 @@ def test_camera_subset_only_uses_chosen_cameras():
     )
     assert int(n_valid) > 32
     cam = cameras.default_cameras()[1]
-    # Points visible from camera 1 have their outward normal towards it; the capsule normal is radial.
+    # Points seen by camera 1 have their outward normal towards it; the capsule normal is radial.
     cloud = np.asarray(cloud)
     z = np.clip(cloud[:, 2] - 0.09, -0.05, 0.05) + 0.09
     normals = cloud - np.stack([0 * z, 0 * z, z], -1)
@@ -204,7 +204,7 @@ def test_procedural_shapes_samples():
     assert np.all(np.asarray(batch.valid))
     assert len(set(np.asarray(batch.category).tolist())) >= 2, "instances of a bank mix in a batch"
     for b in range(4):
-        params = jax.tree_util.tree_map(lambda x: x[int(batch.category[b])], bank)
+        params = jax.tree_util.tree_map(lambda x, b=b: x[int(batch.category[b])], bank)
         T_obj_world = np.linalg.inv(np.asarray(batch.T_world_obj[b], np.float64))
         cloud_obj = np.asarray(batch.cloud[b]) @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
         assert np.max(np.abs(shapes.sdf_np(params, cloud_obj))) < _SURFACE_TOL_M

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ndfjax import fields, occnet, policy, se3
+from ndfjax import fields, occnet, policy
 from ndfjax.pose_opt import PoseOptConfig
 
 _NET = occnet.OccNetConfig.tiny()

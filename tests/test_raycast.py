@@ -134,7 +134,8 @@ def _mujoco_or_skip():
         renderer.close()
     except Exception as exc:  # no EGL / OSMesa context on this machine
         pytest.skip(
-            f"MuJoCo cannot create an OpenGL context (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}"
+            f"MuJoCo cannot create an OpenGL context "
+            f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}"
         )
     return mujoco
 
@@ -196,7 +197,7 @@ def _compare(depth_mj, depth_ours, hit_ours, far_m):
 
 def test_capsule_depth_matches_mujoco_and_mj_ray():
     """A MuJoCo capsule primitive (exact) against the sphere-traced capsule SDF: the depth images
-    agree, and mj_ray along our pixel rays gives our depth (validates the pixel-centre convention)."""
+    agree, and mj_ray along our pixel rays gives our depth (checks the pixel-centre convention)."""
     mujoco = _mujoco_or_skip()
     cam = _small_camera(cameras.default_cameras()[0])
     radius, half_len = 0.04, 0.06
@@ -228,7 +229,8 @@ def test_capsule_depth_matches_mujoco_and_mj_ray():
     depth, hit = np.asarray(depth), np.asarray(hit)
     iou, med, p90, n = _compare(depth_mj, depth, hit, cam.far_m)
     print(
-        f"capsule vs MuJoCo render: IoU {iou:.4f}, median |diff| {med * 1e3:.4f} mm, p90 {p90 * 1e3:.4f} mm, {n} px"
+        f"capsule vs MuJoCo render: IoU {iou:.4f}, median |diff| {med * 1e3:.4f} mm, "
+        f"p90 {p90 * 1e3:.4f} mm, {n} px"
     )
     assert n > 200
     assert iou > 0.97
@@ -239,7 +241,7 @@ def test_capsule_depth_matches_mujoco_and_mj_ray():
     uv = np.stack([cols[pick], rows[pick]], axis=-1)
     dirs = cameras.pixel_directions_cam(cam, uv) @ cam.R_world_cam.T  # z-depth scaled
     geomid = np.zeros(1, np.int32)
-    for (u, v), d in zip(uv, dirs):
+    for (u, v), d in zip(uv, dirs, strict=True):
         dist = mujoco.mj_ray(model, data, cam.position_world, d, None, 1, -1, geomid)
         assert abs(dist - depth[v, u]) < 1e-4, f"pixel {(u, v)}: mj_ray {dist}, ours {depth[v, u]}"
 
@@ -254,7 +256,7 @@ def _shape_vs_mujoco(category, seed, yaw):
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "obj.stl")
         mesh.export(path)
-        # Geom at the identity in a posed body: MuJoCo's mesh re-centring is compensated by the geom frame.
+        # Geom at the identity in a posed body: MuJoCo compensates its mesh re-centring in the geom.
         pos = " ".join(map(str, T_world_obj[:3, 3]))
         quat = " ".join(map(str, _quat_wxyz(T_world_obj[:3, :3])))
         model = _mj_model(
@@ -303,8 +305,8 @@ def _shape_vs_mujoco(category, seed, yaw):
 
 
 def test_mug_depth_matches_mujoco_mesh():
-    """Mug at a yaw that shows the handle to camera 0 (yaw 20 deg): SDF tracing vs MuJoCo's render of
-    shapes.mesh."""
+    """Mug at a yaw that shows the handle to camera 0 (yaw 20 deg): SDF tracing vs MuJoCo's
+    render of shapes.mesh."""
     _shape_vs_mujoco("mug", 0, np.deg2rad(20.0) + 0.3)
 
 

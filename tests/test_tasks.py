@@ -38,8 +38,8 @@ def _site(scene, name):
 
 
 def _mug_on_peg_by_hand(scene, params):
-    """T_world_obj with the handle hole centred on the peg axis, 6 cm out from the pole along the peg, the hole
-    axis along the peg and the handle above the body (from the model's peg sites)."""
+    """T_world_obj with the handle hole centred on the peg axis, 6 cm out from the pole along the
+    peg, the hole axis along the peg, the handle above the body (from the model's peg sites)."""
     base, tip = _site(scene, "rack_peg_base"), _site(scene, "rack_peg_tip")
     d = (tip - base) / np.linalg.norm(tip - base)
     up = np.array([0.0, 0.0, 1.0])

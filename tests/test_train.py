@@ -131,7 +131,7 @@ def test_resume_is_bit_identical(tmp_path):
 
 
 def test_eval_iou_in_unit_interval():
-    cfg = _tiny_cfg(categories=("mug", "bottle"))
+    cfg = _tiny_cfg()
     params = train.init_state(cfg).params
     ious = train.make_eval_fn(cfg)(params)
     names = {f"{c}/{p}" for c in cfg.categories for p in train.EVAL_POSES}
@@ -193,7 +193,7 @@ def test_program_flags_and_time_budget(tmp_path):
     # A budget far below 1000 steps stops early, cleanly, with a checkpoint.
     rc = train_occnet.main(
         ["--preset", "tiny", "--steps", "100000", "--time-budget-s", "8", "--no-progress",
-         "--categories", "mug,bottle", "--out", str(tmp_path / "run")]
+         "--out", str(tmp_path / "run")]
     )
     assert rc == 0
     rec = json.loads((tmp_path / "run/ckpt/state.json").read_text())

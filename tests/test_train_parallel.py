@@ -13,7 +13,7 @@ on 1 device. What it proves:
     an entry whose gradient nearly cancels over the batch can flip sign and move by up to ~2 lr
     per step; those rare entries are bounded by what Adam can move in 3 steps.
 
-A second, slow test runs the program with `--coordinator-address localhost:PORT --num-processes 1
+Both tests are marked slow (run with `-m slow`). A second test runs the program with `--coordinator-address localhost:PORT --num-processes 1
 --process-id 0`, which is as much of multi-host training as one machine can check.
 """
 
@@ -86,6 +86,7 @@ def _env(n_devices: int | None) -> dict:
     return env
 
 
+@pytest.mark.slow  # two compilations of the step in a subprocess: ~2 CPU-minutes
 def test_four_devices_match_one_device():
     proc = subprocess.run(
         [sys.executable, "-c", _SCRIPT, str(_RTOL), str(_ATOL), str(_LR)],

@@ -1,0 +1,104 @@
+"""The main job: one NDF pick-and-place episode per task with the shipped weights and demos.
+
+    python -m experiments.pick_place [--tasks mug bowl bottle] [--preset cpu|gpu] [--seed 0]
+        [--pose upright|arbitrary] [--out-dir results] [--weights DIR] [--demos-root DIR]
+
+For each task: targets from demos/<task>/, one unseen test instance at a random pose, observe
+(4 depth cameras), solve (jitted; the "cpu" preset by default, sized for 2 CPU cores), select,
+execute in MuJoCo, check. Prints what happened and writes results/pick_place_<task>.mcap and
+results/pick_place_<task>.png (experiments/render_episode.py). Headless: set MUJOCO_GL=egl (else
+rendering falls back to ray casting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import time
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class PickPlaceConfig:
+    """The main job's settings.
+
+    Attributes:
+      tasks: tasks to run, one episode each.
+      preset: ndfjax.policy preset ("cpu": 2-core budget; "gpu": the reference's settings).
+      seed: evaluation seed (instance, pose, render, solve key).
+      pose: "upright" or "arbitrary".
+      out_dir: where the MCAP logs and PNGs go.
+      weights: weights folder ("" = shipped ndfjax/weights/occnet).
+      demos_root: folder holding <task>/demo_*.npz ("" = shipped demos/).
+      select: candidate selection on.
+    """
+
+    tasks: tuple[str, ...] = ("mug", "bowl", "bottle")
+    preset: str = "cpu"
+    seed: int = 0
+    pose: str = "upright"
+    out_dir: str = "results"
+    weights: str = ""
+    demos_root: str = ""
+    select: bool = True
+
+
+def main(cfg: PickPlaceConfig) -> list[dict]:
+    from envs import episode_log, evaluation, policy_env
+    from experiments import render_episode
+    from ndfjax import policy, pretrained
+
+    t_start = time.perf_counter()
+    net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
+    policy_cfg = policy.PolicyConfig.preset(cfg.preset)
+    root = pathlib.Path(cfg.demos_root) if cfg.demos_root else (
+        pathlib.Path(__file__).resolve().parent.parent / "demos")
+    out = pathlib.Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    records = []
+    for task in cfg.tasks:
+        t0 = time.perf_counter()
+        targets, _ = evaluation.task_targets(task, str(root / task), params, net_cfg, policy_cfg)
+        t_targets = time.perf_counter() - t0
+        spec = evaluation.make_trials(task, cfg.pose, 1, cfg.seed)[0]
+        scene, T0, name = evaluation.build_trial_scene(spec)
+        rec = policy_env.EpisodeRecord(trial=0, seed=cfg.seed, task=task, pose_mode=cfg.pose,
+                                       object_name=name)
+        rec.timings["targets"] = t_targets
+        mcap = out / f"pick_place_{task}.mcap"
+        ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(enabled=cfg.select))
+        policy_env.run_episode(scene, task, params, net_cfg, policy_cfg, targets, T0,
+                               policy.trial_key(cfg.seed, 0), record=rec, episode_cfg=ecfg,
+                               mcap_path=mcap)
+        png = render_episode.render(episode_log.read_episode(mcap), out / f"pick_place_{task}.png")
+        wall = time.perf_counter() - t0
+        print(f"[{task}] object {name}, start xyz {np.round(T0[:3, 3], 3).tolist()}: "
+              f"grasp {'OK' if rec.grasp_success else 'FAILED'}, place teleport "
+              f"{rec.place_success_teleport}, place physical {rec.place_success_physical}, "
+              f"stage '{rec.failure_stage or 'success'}' {rec.detail}")
+        print(f"[{task}]   chosen grasp start {rec.grasp_index} (energy {rec.grasp_energy:.4g}), "
+              f"place start {rec.place_index} (energy {rec.place_energy:.4g}); selection "
+              f"{rec.selection}" if rec.grasp_index >= 0 else f"[{task}]   no candidate")
+        print(f"[{task}]   times: " + ", ".join(f"{k} {v:.1f} s" for k, v in rec.timings.items())
+              + f"; episode wall {wall:.1f} s; wrote {mcap} and {png}")
+        records.append(rec.to_dict())
+    print(f"total wall time {time.perf_counter() - t_start:.1f} s for {len(cfg.tasks)} tasks")
+    return records
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=["mug", "bowl", "bottle"])
+    p.add_argument("--preset", default="cpu", choices=("cpu", "gpu"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
+    p.add_argument("--out-dir", default="results")
+    p.add_argument("--weights", default="")
+    p.add_argument("--demos-root", default="")
+    p.add_argument("--no-select", action="store_true")
+    a = p.parse_args()
+    main(PickPlaceConfig(tasks=tuple(a.tasks), preset=a.preset, seed=a.seed, pose=a.pose,
+                         out_dir=a.out_dir, weights=a.weights, demos_root=a.demos_root,
+                         select=not a.no_select))
