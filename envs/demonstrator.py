@@ -56,7 +56,7 @@ FINGER_TIP_BEYOND_TCP_M = 0.009  # the finger tips reach this far past the tcp a
 BOTTLE_MIN_NECK_M = 0.022  # neck height that fits the pads (18 mm) with 2 mm to spare each side
 BOTTLE_MAX_BODY_DIAMETER_M = 0.07  # a body grasp leaves >= 5 mm per finger of the 8 cm opening
 EMPTY_CLOSE_M = 0.0005
-# Closing in one go drives the pads at ~1 m/s into a 3-6 mm rim; on sloped bowl walls they then
+# Closing in one go drives the pads at ~0.7 m/s into a 3-6 mm rim; on sloped bowl walls they then
 # tunnel through the thin convex wall pieces (seen in 8 of 18 bowl episodes). The expert first
 # closes to this gap from the surface, then squeezes.
 PRECLOSE_GAP_M = 0.003
@@ -456,18 +456,20 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POI
 def grasp_two_stage(ex: robot.Executor, T_world_tcp_grasp: np.ndarray,
                     preclose_m: float) -> robot.PhaseResult:
     """envs.robot.grasp with a two-stage close: open, pre-grasp, straight approach, close to
-    `preclose_m` per finger, then fully (the 70 N squeeze), release the hold.
+    `preclose_m` per finger, then fully (the gripper's squeeze, up to 70 N per finger), release
+    the hold.
 
     Failure reasons as envs.robot.grasp: "ik_pregrasp", "ik_grasp", "ik_lift",
     "pregrasp_blocked", "grasp_blocked", "grasp_empty".
     """
     T_grasp = np.asarray(T_world_tcp_grasp, np.float64)
-    ex.gripper_ctrl = robot.GRIPPER_OPEN_M
+    open_m = robot.GRIPPER_OPEN_M
+    ex.gripper_ctrl = open_m
     T_pre = T_grasp.copy()
     T_pre[:3, 3] -= ex.cfg.pregrasp_offset_m * T_grasp[:3, 2]
     T_lifted = T_grasp.copy()
     T_lifted[2, 3] += ex.cfg.lift_height_m
-    q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_grasp, T_lifted], robot.GRIPPER_OPEN_M)
+    q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_grasp, T_lifted], open_m)
     if q_pre is None:
         return robot.PhaseResult(False, "ik_pregrasp")
     if n_ok < 2:
