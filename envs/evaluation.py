@@ -270,9 +270,14 @@ def observe_trial(args) -> dict:
     from envs import policy_env
 
     t0 = time.perf_counter()
-    scene, T, name = build_trial_scene(spec)
-    rcfg = _render_cfg(wcfg)
-    obs, why = policy_env.observe(scene, rcfg, _render_seed(spec))
+    try:
+        scene, T, name = build_trial_scene(spec)
+        obs, why = policy_env.observe(scene, _render_cfg(wcfg), _render_seed(spec))
+    except Exception as err:  # one broken trial (e.g. an unloadable mesh) must not end the run
+        return {"index": spec.index, "T_world_obj_start": np.full((4, 4), np.nan),
+                "object_name": spec.mesh_path or f"test-{spec.instance_seed}", "cloud": None,
+                "reason": f"error: {type(err).__name__}: {err}", "images": None,
+                "render_s": time.perf_counter() - t0}
     out = {"index": spec.index, "T_world_obj_start": T, "object_name": name,
            "cloud": None if obs is None else np.asarray(obs.points_world, np.float32),
            "reason": why, "images": None, "render_s": time.perf_counter() - t0}
@@ -290,10 +295,23 @@ def execute_trial(args) -> dict:
     spec, wcfg, obs, sol, targets = args
     from envs import policy_env
 
-    scene, T, name = build_trial_scene(spec)
     rec = policy_env.EpisodeRecord(trial=spec.index, seed=spec.seed, task=spec.task,
-                                   pose_mode=spec.pose_mode, object_name=name)
+                                   pose_mode=spec.pose_mode, object_name=obs["object_name"])
     rec.timings["render"] = float(obs["render_s"])
+    if obs["reason"].startswith("error:"):
+        rec.failure_stage, rec.detail = "error", obs["reason"]
+        return rec.to_dict()
+    try:
+        return _execute(spec, wcfg, obs, sol, targets, rec)
+    except Exception as err:  # recorded, so that one trial's crash does not end the run
+        rec.failure_stage, rec.detail = "error", f"error: {type(err).__name__}: {err}"
+        return rec.to_dict()
+
+
+def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) -> dict:
+    from envs import policy_env
+
+    scene, T, name = build_trial_scene(spec)
     if obs["cloud"] is None:
         rec.failure_stage, rec.detail = "no_cloud", obs["reason"]
     ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(**wcfg.select),
@@ -434,7 +452,9 @@ def load_policy(cfg: EvalConfig):
         over["grasp_refine"] = cfg.grasp_refine
     if cfg.solve_chunk is not None:
         over["solve_chunk"] = cfg.solve_chunk
-    return params, net_cfg, policy.PolicyConfig.preset(cfg.preset, **over)
+    policy_cfg = policy.PolicyConfig.preset(cfg.preset, **over)
+    # With MCAP logs, record the energy of every start at every iteration (for the plots).
+    return params, net_cfg, policy_cfg.with_trajectory(bool(cfg.log_mcap))
 
 
 def task_targets(task: str, demos_dir: str, params, net_cfg, policy_cfg):

@@ -44,8 +44,9 @@ from envs import robot, tasks
 from envs import scene as scene_lib
 
 # Failure stages of an episode, in pipeline order ("" = success of the physical pipeline).
+# "error": an exception in a trial (recorded by envs/evaluation.py, which goes on).
 FAILURE_STAGES = ("no_cloud", "optimisation", "ik", "blocked", "grasp_miss", "grasp_slip",
-                  "ik_place", "place_blocked", "place_miss")
+                  "ik_place", "place_blocked", "place_miss", "error")
 
 
 # ----------------------------------------------------------------------------------------------

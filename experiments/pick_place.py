@@ -52,7 +52,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
 
     t_start = time.perf_counter()
     net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
-    policy_cfg = policy.PolicyConfig.preset(cfg.preset)
+    policy_cfg = policy.PolicyConfig.preset(cfg.preset).with_trajectory()  # energy curves
     root = pathlib.Path(cfg.demos_root) if cfg.demos_root else (
         pathlib.Path(__file__).resolve().parent.parent / "demos")
     out = pathlib.Path(cfg.out_dir)

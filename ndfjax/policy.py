@@ -114,6 +114,12 @@ class PolicyConfig:
             raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
         return dataclasses.replace(base, **overrides)
 
+    def with_trajectory(self, on: bool = True) -> PolicyConfig:
+        """The same settings, recording (or not) every start's energy at every iteration."""
+        return dataclasses.replace(
+            self, grasp_opt=dataclasses.replace(self.grasp_opt, record_trajectory=on),
+            place_opt=dataclasses.replace(self.place_opt, record_trajectory=on))
+
 
 class Targets(NamedTuple):
     """What the demonstrations teach (a pytree of arrays; pass it as a traced argument).

@@ -126,3 +126,15 @@ def test_records_do_not_depend_on_worker_count():
     assert [_strip(r) for r in recs1] == [_strip(r) for r in recs2]
     assert all(r["place_success_teleport"] in (True, False) or r["failure_stage"] == "no_cloud"
                for r in recs1)
+
+
+def test_a_broken_trial_is_recorded_as_error_and_the_run_goes_on(tmp_path):
+    bad = tmp_path / "not_a_mesh.obj"
+    bad.write_text("this is not a mesh\n")
+    spec = evaluation.make_trials("mug", "upright", 1, seed=0, meshes=[str(bad)])[0]
+    wcfg = evaluation.WorkerConfig(n_cloud_points=64, render_backend="raycast",
+                                   render_downscale=8)
+    obs = evaluation.observe_trial((spec, wcfg))
+    assert obs["cloud"] is None and obs["reason"].startswith("error:")
+    rec = evaluation.execute_trial((spec, wcfg, obs, None, None))
+    assert rec["failure_stage"] == "error" and not rec["success_physical"]
