@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import pathlib
 import tempfile
+import textwrap
 
 import numpy as np
 
@@ -95,8 +96,9 @@ def _draw_points(ax, ep: Episode, stage: str, q: QueryRecord) -> None:
     ax.set_zlabel("z [m]", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.set_title(f"{stage}: query points, world frame (colour = start, as in the curves)",
-                 fontsize=10)
-    ax.legend(loc="upper left", fontsize=7, markerscale=2, framealpha=0.8)
+                 fontsize=10, y=1.03)
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, 1.0), fontsize=7, markerscale=2,
+              framealpha=0.8)
 
 
 def _draw_energies(ax, stage: str, q: QueryRecord) -> None:
@@ -141,8 +143,9 @@ def _outcome_text(ep: Episode) -> str:
                   f"failure reason: {o.get('failure_reason') or '-'}"]
         timings = o.get("timings") or {}
         if timings:
-            lines.append("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()
-                                                 if v is not None))
+            lines += textwrap.wrap("timings: " + ", ".join(
+                f"{k} {v:.2f} s" for k, v in timings.items() if v is not None), 88,
+                subsequent_indent="  ")
     if ep.joint_t.size:
         lines.append(f"trajectory: {ep.joint_t.size} joint states, "
                      f"{ep.joint_t[0]:.2f}-{ep.joint_t[-1]:.2f} s sim time")
@@ -167,12 +170,22 @@ def render(ep: Episode, out: str | pathlib.Path) -> pathlib.Path:
     stages = [s for s in ("grasp", "place") if s in ep.queries] or ["grasp"]
     n_cams = len(ep.cameras)
     n_rows = len(stages) + 1
-    fig = plt.figure(figsize=(15, 5.2 * len(stages) + 3.6), constrained_layout=True)
-    grid = fig.add_gridspec(n_rows, 2, height_ratios=[5.2] * len(stages) + [3.6],
-                            width_ratios=[1.15, 1])
+    # Explicit margins, not constrained_layout: that engine mis-measures 3D axes (their labels
+    # and legend), which clipped the 3D panels at the left edge and left a wide empty gap before
+    # the energy curves. The 3D cell is about as wide as it is tall (a 3D box fills a square), so
+    # it uses its whole width; the energy curves take the rest.
+    row_h, text_h, width = 6.6, 3.4, 15.0
+    height = row_h * len(stages) + text_h + 1.0
+    fig = plt.figure(figsize=(width, height))
+    grid = fig.add_gridspec(n_rows, 2, height_ratios=[row_h] * len(stages) + [text_h],
+                            width_ratios=[1.1, 1], left=0.005, right=0.985,
+                            top=1.0 - 0.9 / height, bottom=0.15 / height, wspace=0.1,
+                            hspace=0.28)
     for row, stage in enumerate(stages):
         q = ep.queries.get(stage, QueryRecord())
-        _draw_points(fig.add_subplot(grid[row, 0], projection="3d"), ep, stage, q)
+        ax3d = fig.add_subplot(grid[row, 0], projection="3d")
+        _draw_points(ax3d, ep, stage, q)
+        ax3d.set_box_aspect((1, 1, 1), zoom=1.0)  # the cube fills the cell, labels inside
         _draw_energies(fig.add_subplot(grid[row, 1]), stage, q)
     ax_text = fig.add_subplot(grid[-1, 0])
     ax_text.axis("off")
