@@ -96,8 +96,8 @@ def _draw_points(ax, ep: Episode, stage: str, q: QueryRecord) -> None:
     ax.set_zlabel("z [m]", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.set_title(f"{stage}: query points, world frame (colour = start, as in the curves)",
-                 fontsize=10, y=1.03)
-    ax.legend(loc="upper left", bbox_to_anchor=(0.0, 1.0), fontsize=7, markerscale=2,
+                 fontsize=10)
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, 0.94), fontsize=7, markerscale=2,
               framealpha=0.8)
 
 
