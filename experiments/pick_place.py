@@ -33,6 +33,9 @@ class PickPlaceConfig:
       weights: weights folder ("" = shipped ndfjax/weights/occnet).
       demos_root: folder holding <task>/demo_*.npz ("" = shipped demos/).
       select: candidate selection on.
+      max_ik_checks: IK feasibility checks allowed per episode in the selection (24: with 8
+        surviving place starts, 12 were used up by the first grasp's unreachable places on the
+        shelf, bowl seed 0, so no second grasp was ever tried).
     """
 
     tasks: tuple[str, ...] = ("mug", "bowl", "bottle")
@@ -43,6 +46,7 @@ class PickPlaceConfig:
     weights: str = ""
     demos_root: str = ""
     select: bool = True
+    max_ik_checks: int = 24
 
 
 def main(cfg: PickPlaceConfig) -> list[dict]:
@@ -68,7 +72,8 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
                                        object_name=name)
         rec.timings["targets"] = t_targets
         mcap = out / f"pick_place_{task}.mcap"
-        ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(enabled=cfg.select))
+        ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(
+            enabled=cfg.select, max_ik_checks=cfg.max_ik_checks))
         policy_env.run_episode(scene, task, params, net_cfg, policy_cfg, targets, T0,
                                policy.trial_key(cfg.seed, 0), record=rec, episode_cfg=ecfg,
                                mcap_path=mcap)

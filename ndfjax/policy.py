@@ -95,9 +95,13 @@ class PolicyConfig:
 
         "gpu": the reference: 500 Adam iterations from the pose_opt default number of starts (10)
           per stage, 500 query points, 1500 cloud points.
-        "cpu": for the 2-core CPU main job: 4 starts x 100 iterations per stage, 150 query points,
-          500 cloud points (about 40x less work per stage than "gpu"; its measured effect on
-          success is in docs/POLICY.md).
+        "cpu": for the 2-core CPU main job (under 5 min for three tasks): grasp 32 starts, the
+          best 8 after 25 iterations run on to 150; place 64 starts, the best 8 run on to 200;
+          150 query points; 1000 cloud points (the network was trained and the demos recorded
+          with 1000: at 500 the k-NN encoder sees a sparser cloud and the expert grasp no longer
+          has the lowest energy); the grasp post-process on (the optimum is centimetres off the
+          rim along the closing axis without it). About 6-9x less descriptor work per stage
+          than "gpu"; measured in docs/POLICY.md.
 
         Args:
           name: one of PRESETS.
@@ -107,9 +111,12 @@ class PolicyConfig:
             base = cls(grasp_opt=PoseOptConfig(n_iters=500), place_opt=PoseOptConfig(n_iters=500),
                        n_query_points=500, n_cloud_points=1500)
         elif name == "cpu":
-            base = cls(grasp_opt=PoseOptConfig(n_starts=4, n_iters=100),
-                       place_opt=PoseOptConfig(n_starts=4, n_iters=100),
-                       n_query_points=150, n_cloud_points=500, solve_chunk=4)
+            base = cls(grasp_opt=PoseOptConfig(n_starts=32, n_iters=150, prune_to=8,
+                                               prune_after=25),
+                       place_opt=PoseOptConfig(n_starts=64, n_iters=200, prune_to=8,
+                                               prune_after=25),
+                       n_query_points=150, n_cloud_points=1000, grasp_refine=True,
+                       solve_chunk=4)
         else:
             raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
         return dataclasses.replace(base, **overrides)

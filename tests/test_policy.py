@@ -141,7 +141,13 @@ def test_load_point_cloud_npy_ply_and_errors(tmp_path):
 def test_preset_and_config_validation():
     gpu, cpu = policy.PolicyConfig.preset("gpu"), policy.PolicyConfig.preset("cpu")
     assert gpu.grasp_opt.n_iters == 500 and gpu.grasp_opt.n_starts == 10
-    assert cpu.grasp_opt.n_iters * cpu.grasp_opt.n_starts < gpu.grasp_opt.n_iters
+    def work(c, o):  # start-iterations x query points of one stage (pruned starts stop early)
+        its = (o.n_starts * o.prune_after + o.n_final * (o.n_iters - o.prune_after)
+               if o.prune_to is not None else o.n_starts * o.n_iters)
+        return its * c.n_query_points
+
+    for stage in ("grasp_opt", "place_opt"):  # "cpu" is several times cheaper than "gpu"
+        assert 4 * work(cpu, getattr(cpu, stage)) < work(gpu, getattr(gpu, stage))
     with pytest.raises(ValueError, match="preset"):
         policy.PolicyConfig.preset("tpu")
     with pytest.raises(ValueError, match="metric"):
