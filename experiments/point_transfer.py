@@ -158,7 +158,8 @@ def main(cfg: PointTransferConfig) -> dict:
     bu, bz = to_slice(x_best)
     ax.scatter([tu], [tz], c="red", s=80, marker="*", label="true handle point")
     ax.scatter([bu], [bz], c="orange", s=80, marker="x", label="transferred point")
-    ax.set_title(f"mug {seed_b}: energy on the slice ({which} weights), error {err_m * 100:.1f} cm")
+    ax.set_title(f"mug {seed_b}: energy on a vertical slice\n({which} weights; transfer error "
+                 f"{err_m * 100:.1f} cm)")
     ax.legend(loc="lower left", fontsize=8)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
