@@ -8,6 +8,8 @@ import pytest
 
 from ndfjax import occnet
 from ndfjax.occnet import OccNetConfig
+from tests.rotations import random_rotation as _random_rotation
+from tests.rotations import rodrigues as _rodrigues
 
 # Descriptors are unit vectors, occupancies in [0, 1]; float32 through ~10 layers (encoder and
 # decoder of the tiny net) with O(1-10) activations: observed errors ~1e-6, 1e-4 leaves margin.
@@ -24,20 +26,6 @@ _N_POINTS, _N_QUERY = 48, 16
 
 _CFG = OccNetConfig.tiny()
 _PARAMS = occnet.init(jax.random.PRNGKey(0), _CFG)
-
-
-def _rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
-
-
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    return q
 
 
 def _transforms() -> list[tuple[str, np.ndarray, np.ndarray]]:

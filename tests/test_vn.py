@@ -7,28 +7,14 @@ import numpy as np
 import pytest
 
 from ndfjax import vn
+from tests.rotations import random_rotation as _random_rotation
+from tests.rotations import rodrigues as _rodrigues
 
 # float32 through 1-3 matmuls on O(1) values: rounding is ~1e-6; 1e-5 leaves margin.
 _TOL_EQUIV = 1e-5
 # float64 central differences with h = 1e-6 on smooth pieces: truncation ~1e-10.
 _TOL_FD = 1e-6
 _C_IN, _C_OUT = 5, 7
-
-
-def _rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation matrix about a unit axis (float64), independent of ndfjax.se3."""
-    a = axis / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
-
-
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Uniform rotation by QR of a Gaussian matrix with the sign fix, det = +1."""
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    return q
 
 
 def _rotations() -> list[np.ndarray]:
