@@ -65,9 +65,10 @@ def _handle_point_world(params, T_world_obj):
     return T_world_obj[:3, :3] @ p_obj + T_world_obj[:3, 3]
 
 
-def transfer_point(params, net_cfg, latent_ref, x_ref, latent_new, cfg: PointTransferConfig,
-                   starts_world):
-    """Multi-start minimisation of the point-descriptor energy; returns (best x, all x, energies)."""
+def transfer_point(
+    params, net_cfg, latent_ref, x_ref, latent_new, cfg: PointTransferConfig, starts_world
+):
+    """Multi-start minimisation of the point-descriptor energy: (best x, all x, energies)."""
 
     @jax.jit
     def solve(params, latent_ref, x_ref, latent_new, starts_world):
@@ -117,8 +118,9 @@ def main(cfg: PointTransferConfig) -> dict:
 
     idx = jax.random.choice(k_starts, cloud_b.shape[0], (cfg.n_starts,), replace=False)
     starts = jnp.asarray(cloud_b)[idx]
-    x_best, xs, es = transfer_point(params, net_cfg, latent_a, jnp.asarray(x_ref, jnp.float32),
-                                    latent_b, cfg, starts)
+    x_best, xs, es = transfer_point(
+        params, net_cfg, latent_a, jnp.asarray(x_ref, jnp.float32), latent_b, cfg, starts
+    )
     err_m = float(np.linalg.norm(x_best - x_true))
 
     # Energy over the vertical plane through the second mug's axis and its true handle point.
@@ -148,8 +150,13 @@ def main(cfg: PointTransferConfig) -> dict:
     ax.set_aspect("equal")
     ax.legend(loc="lower left")
     ax = axes[1]
-    im = ax.imshow(energy_grid, origin="lower", extent=(us[0], us[-1], zs[0], zs[-1]),
-                   cmap="viridis", aspect="equal")
+    im = ax.imshow(
+        energy_grid,
+        origin="lower",
+        extent=(us[0], us[-1], zs[0], zs[-1]),
+        cmap="viridis",
+        aspect="equal",
+    )
     fig.colorbar(im, ax=ax, label="point-descriptor energy (mean |f - f_ref|)")
     near = np.abs((cloud_b - centre) @ np.cross(u_dir, [0, 0, 1.0])) < 0.01
     cu, cz = to_slice(cloud_b[near])
@@ -158,16 +165,24 @@ def main(cfg: PointTransferConfig) -> dict:
     bu, bz = to_slice(x_best)
     ax.scatter([tu], [tz], c="red", s=80, marker="*", label="true handle point")
     ax.scatter([bu], [bz], c="orange", s=80, marker="x", label="transferred point")
-    ax.set_title(f"mug {seed_b}: energy on a vertical slice\n({which} weights; transfer error "
-                 f"{err_m * 100:.1f} cm)")
+    ax.set_title(
+        f"mug {seed_b}: energy on a vertical slice\n({which} weights; transfer error "
+        f"{err_m * 100:.1f} cm)"
+    )
     ax.legend(loc="lower left", fontsize=8)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
-    result = {"weights": which, "mug_ref_seed": seed_a, "mug_new_seed": seed_b,
-              "transfer_error_m": err_m, "best_energy": float(es.min()), "png": str(out)}
+    result = {
+        "weights": which,
+        "mug_ref_seed": seed_a,
+        "mug_new_seed": seed_b,
+        "transfer_error_m": err_m,
+        "best_energy": float(es.min()),
+        "png": str(out),
+    }
     print(json.dumps(result, indent=1))
     return result
 

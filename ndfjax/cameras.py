@@ -1,4 +1,4 @@
-"""The four depth cameras: one definition, shared by the training data pipeline and the MuJoCo scene.
+"""The four depth cameras: one definition, shared by the training data and the MuJoCo scene.
 
 Geometry follows the reference system: four cameras look at a focus point above the table centre
 from 0.9 m away, at yaws 20, 160, 210 and 330 degrees and a pitch of -25 degrees, 640x480 pixels
@@ -77,11 +77,19 @@ def look_at(eye_world, target_world, up_world=(0.0, 0.0, 1.0)) -> np.ndarray:
     return T
 
 
-def orbit_camera(name: str, yaw_deg: float, pitch_deg: float = PITCH_DEG,
-                 distance_m: float = DISTANCE_M, focus_world=FOCUS_POINT_WORLD, **kwargs) -> CameraSpec:
-    """A camera on a sphere around `focus_world`; yaw about world z from +x, negative pitch looks down."""
+def orbit_camera(
+    name: str,
+    yaw_deg: float,
+    pitch_deg: float = PITCH_DEG,
+    distance_m: float = DISTANCE_M,
+    focus_world=FOCUS_POINT_WORLD,
+    **kwargs,
+) -> CameraSpec:
+    """A camera on a sphere around `focus_world`: yaw about z from +x; pitch < 0 looks down."""
     yaw, pitch = np.deg2rad(yaw_deg), np.deg2rad(pitch_deg)
-    offset = distance_m * np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+    offset = distance_m * np.array(
+        [np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)]
+    )
     eye = np.asarray(focus_world, np.float64) + offset
     return CameraSpec(name=name, T_world_cam=look_at(eye, focus_world), **kwargs)
 
@@ -108,7 +116,9 @@ def pixel_directions_cam(cam: CameraSpec, uv: np.ndarray) -> np.ndarray:
     return np.stack([x, y, -np.ones_like(x)], axis=-1)
 
 
-def depth_to_points_world(cam: CameraSpec, depth_m: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+def depth_to_points_world(
+    cam: CameraSpec, depth_m: np.ndarray, mask: np.ndarray | None = None
+) -> np.ndarray:
     """Back-project a z-depth image to world points.
 
     Args:
@@ -122,8 +132,10 @@ def depth_to_points_world(cam: CameraSpec, depth_m: np.ndarray, mask: np.ndarray
     """
     depth_m = np.asarray(depth_m)
     if depth_m.shape != (cam.height, cam.width):
-        raise ValueError(f"depth image has shape {depth_m.shape}, camera {cam.name!r} is "
-                         f"{cam.height}x{cam.width}")
+        raise ValueError(
+            f"depth image has shape {depth_m.shape}, camera {cam.name!r} is "
+            f"{cam.height}x{cam.width}"
+        )
     keep = np.isfinite(depth_m) & (depth_m > cam.near_m) & (depth_m < 0.999 * cam.far_m)
     if mask is not None:
         keep &= np.asarray(mask, bool)

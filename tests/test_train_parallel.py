@@ -13,8 +13,9 @@ on 1 device. What it proves:
     an entry whose gradient nearly cancels over the batch can flip sign and move by up to ~2 lr
     per step; those rare entries are bounded by what Adam can move in 3 steps.
 
-Both tests are marked slow (run with `-m slow`). A second test runs the program with `--coordinator-address localhost:PORT --num-processes 1
---process-id 0`, which is as much of multi-host training as one machine can check.
+Both tests are marked slow (run with `-m slow`). A second test runs the program with
+`--coordinator-address localhost:PORT --num-processes 1 --process-id 0`, which is as much of
+multi-host training as one machine can check.
 """
 
 from __future__ import annotations
