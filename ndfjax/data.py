@@ -439,6 +439,19 @@ def _camera_subset(key: jax.Array, n_cams: int, cfg: SampleConfig) -> jax.Array:
     return rank < k
 
 
+def _labelled_sample(key_query, params, T_world_obj, cloud, n_valid, cfg, shape_fns) -> Sample:
+    """Adds the labelled occupancy queries to a posed object's cloud."""
+    query, occ = query_points(key_query, params, T_world_obj, cfg, shape_fns)
+    return Sample(
+        cloud=cloud,
+        query=query,
+        occ=occ,
+        T_world_obj=T_world_obj,
+        category=_category(params),
+        valid=n_valid >= cfg.cloud.min_valid_points,
+    )
+
+
 def sample_at_pose(
     key: jax.Array,
     params,
@@ -469,15 +482,7 @@ def sample_at_pose(
     cloud, n_valid = partial_cloud(
         key_cloud, params, T_world_obj, cfg.cloud, cam_mask, rig, shape_fns
     )
-    query, occ = query_points(key_query, params, T_world_obj, cfg, shape_fns)
-    return Sample(
-        cloud=cloud,
-        query=query,
-        occ=occ,
-        T_world_obj=T_world_obj,
-        category=_category(params),
-        valid=n_valid >= cfg.cloud.min_valid_points,
-    )
+    return _labelled_sample(key_query, params, T_world_obj, cloud, n_valid, cfg, shape_fns)
 
 
 def make_sample(
@@ -523,15 +528,7 @@ def make_sample(
         return (i + 1, *attempt(i))
 
     _, T_world_obj, cloud, n_valid = jax.lax.while_loop(cond, body, (jnp.int32(1), *attempt(0)))
-    query, occ = query_points(key_query, params, T_world_obj, cfg, shape_fns)
-    return Sample(
-        cloud=cloud,
-        query=query,
-        occ=occ,
-        T_world_obj=T_world_obj,
-        category=_category(params),
-        valid=n_valid >= cfg.cloud.min_valid_points,
-    )
+    return _labelled_sample(key_query, params, T_world_obj, cloud, n_valid, cfg, shape_fns)
 
 
 def make_batch(
