@@ -354,15 +354,28 @@ class _Obj:
         self.__dict__.update(d)
 
 
-def _map(fn, items: list, workers: int, desc: str) -> list:
-    """Ordered map over items with a progress bar, in `workers` spawned processes (1: here)."""
+def worker_pool(workers: int):
+    """A pool of `workers` spawned processes for phases 1 and 3 (None for workers <= 1).
+
+    Pass it to `evaluate` to share the workers' start-up (imports) between several runs; close
+    it with `pool.close(); pool.join()` or use it as a context manager.
+    """
+    if workers <= 1:
+        return None
+    return multiprocessing.get_context("spawn").Pool(workers)
+
+
+def _map(fn, items: list, workers: int, desc: str, pool=None) -> list:
+    """Ordered map over items with a progress bar: in `pool`, else in `workers` spawned
+    processes (1: here)."""
     from tqdm import tqdm
 
+    if pool is not None:
+        return list(tqdm(pool.imap(fn, items), total=len(items), desc=desc))
     if workers <= 1:
         return [fn(x) for x in tqdm(items, desc=desc)]
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(min(workers, len(items))) as pool:
-        return list(tqdm(pool.imap(fn, items), total=len(items), desc=desc))
+    with worker_pool(min(workers, len(items))) as own:
+        return list(tqdm(own.imap(fn, items), total=len(items), desc=desc))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -391,6 +404,9 @@ class EvalConfig:
       tag: suffix of the result files and table row label (e.g. "noselect").
       render_backend, render_downscale: see WorkerConfig.
       solve_chunk: trials per jitted call (None: the preset's).
+      max_ik_checks: IK feasibility checks allowed per episode in the selection (24, as the
+        main job: with 16 surviving place starts, 12 were often used up by the first grasp).
+      place_frame: PolicyConfig.place_frame override (None: the preset's).
     """
 
     task: str = "mug"
@@ -411,6 +427,8 @@ class EvalConfig:
     render_backend: str = "gl"
     render_downscale: int = 1
     solve_chunk: int | None = None
+    max_ik_checks: int = 24
+    place_frame: str | None = None
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
@@ -452,6 +470,8 @@ def load_policy(cfg: EvalConfig):
         over["grasp_refine"] = cfg.grasp_refine
     if cfg.solve_chunk is not None:
         over["solve_chunk"] = cfg.solve_chunk
+    if cfg.place_frame is not None:
+        over["place_frame"] = cfg.place_frame
     policy_cfg = policy.PolicyConfig.preset(cfg.preset, **over)
     # With MCAP logs, record the energy of every start at every iteration (for the plots).
     return params, net_cfg, policy_cfg.with_trajectory(bool(cfg.log_mcap))
@@ -473,13 +493,14 @@ def task_targets(task: str, demos_dir: str, params, net_cfg, policy_cfg):
 
 
 def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, targets=None,
-             T_world_fixture=None) -> tuple[list[dict], dict, dict]:
+             T_world_fixture=None, pool=None) -> tuple[list[dict], dict, dict]:
     """Runs the three phases.
 
     Args:
       cfg: the run.
       params, net_cfg, policy_cfg: the network and policy (None: `load_policy(cfg)`).
       targets, T_world_fixture: (None: `task_targets` from cfg.demos).
+      pool: a `worker_pool` to use instead of starting cfg.workers processes for each phase.
 
     Returns:
       (records, summary, phase wall times in seconds).
@@ -495,11 +516,12 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
     wcfg = WorkerConfig(n_cloud_points=policy_cfg.n_cloud_points,
                         render_backend=cfg.render_backend,
                         render_downscale=cfg.render_downscale, keep_images=bool(cfg.log_mcap),
-                        select={"enabled": cfg.select}, physical=cfg.physical,
+                        select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks},
+                        physical=cfg.physical,
                         mcap_dir=cfg.log_mcap)
 
     t0 = time.perf_counter()
-    obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe")
+    obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     times["observe"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -510,7 +532,7 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
     t0 = time.perf_counter()
     records = _map(execute_trial, [(s, wcfg, o, p, tgt) for s, o, p in zip(trials, obs, sols,
                                                                            strict=True)],
-                   cfg.workers, "execute")
+                   cfg.workers, "execute", pool)
     times["execute"] = time.perf_counter() - t0
     return records, summarise(records), times
 
@@ -524,9 +546,11 @@ def _row_label(cfg: EvalConfig) -> str:
     parts = [cfg.task, cfg.pose, cfg.preset, "select" if cfg.select else "noselect"]
     if cfg.grasp_refine:
         parts.append("refine")
+    if cfg.place_frame:
+        parts.append(f"{cfg.place_frame}-frame")
     if cfg.meshes:
         parts.append("meshes")
-    if cfg.tag:
+    if cfg.tag and cfg.tag not in parts and f"{cfg.tag}-frame" not in parts:
         parts.append(cfg.tag)
     return " ".join(parts)
 
@@ -556,7 +580,7 @@ def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: di
     js = out / f"{name}.json"
     payload = {"config": dataclasses.asdict(cfg), "summary": summary, "phase_wall_s": times,
                "records": records}
-    js.write_text(json.dumps(payload, indent=1, default=_json_default))
+    _write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
     label = _row_label(cfg)
     fails = ", ".join(f"{k} {v}" for k, v in summary["failures"].items()) or "-"
     row = (f"| {label} | {summary['n']} | {_fmt(summary['grasp'])} | "
@@ -571,9 +595,16 @@ def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: di
                     line.split("|")[1].strip() != label:
                 rows.append(line)
     rows.append(row)
-    table.write_text("# Evaluation results\n\nRates with 95% Wilson intervals; "
-                     "see docs/POLICY.md.\n\n" + TABLE_HEADER + "".join(sorted(rows)))
+    _write_atomic(table, "# Evaluation results\n\nRates with 95% Wilson intervals; "
+                  "see docs/POLICY.md.\n\n" + TABLE_HEADER + "".join(sorted(rows)))
     return js, table
+
+
+def _write_atomic(path: pathlib.Path, text: str) -> None:
+    """Writes a temporary file beside `path` and renames it (no half-written results)."""
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _json_default(o):

@@ -9,11 +9,14 @@ runs it in the MuJoCo scene of `envs.scene` and executes the result with `envs.r
    passes (a) no hand box (palm, fingers, open) at the grasp or the pre-grasp pose inside the
    table, rack or shelf (expanded by `collision_margin_m`); (b) at most `max_cloud_in_hand`
    observed cloud points inside the palm or finger boxes at the grasp pose (points BETWEEN the
-   fingers are the grasp and are allowed); (c) IK converges for the pre-grasp and the grasp pose;
+   fingers are the grasp and are allowed), and at least `min_cloud_between_pads` points between
+   the pads (something to close on); (c) the grasp motion is planned as execution will
+   (pre-grasp, straight approach, straight lift; IK at the poses only without motion settings);
    then, for that grasp, place starts in order of energy, the first that passes (d) the observed
    cloud moved by T_rel stays above the table (no point below z = -`table_penetration_m`) and has
    at most `max_points_in_fixture` points deeper than `fixture_penetration_m` inside a fixture
-   geom; (c) IK converges for the TCP place pose. If no place start passes for a grasp, the next
+   geom; (c) the place motion is planned (pre-place from the lift's end, straight place line,
+   retreat). If no place start passes for a grasp, the next
    grasp is tried. If no pair passes, the lowest-energy pair is used (`fallback` in the record),
    so selection never makes an episode fail by itself. With selection off, the lowest-energy
    start of each stage is used, as in the reference.
@@ -226,6 +229,28 @@ def cloud_points_in_hand(T_world_tcp: np.ndarray, cloud_world: np.ndarray,
     return int(inside.sum())
 
 
+def cloud_points_between_pads(T_world_tcp: np.ndarray, cloud_world: np.ndarray,
+                              boxes: Sequence[HandBox], margin_m: float = 0.01) -> int:
+    """Observed cloud points between the open pads that the closing fingers will meet.
+
+    Points within the pads' width (tcp x) and height (tcp z) and more than `margin_m` inside
+    each open pad face along the closing axis (tcp y). Zero means the fingers close on air
+    (measured: 7 of 18 empty mug grasps of the first GPU evaluation had no point there, or only
+    points at one pad face).
+    """
+    pads = [b for b in boxes if b.name.endswith("pad")]
+    if not pads:
+        return 0
+    half_x = max(b.half_m[0] for b in pads)
+    pad_z = max(b.half_m[2] for b in pads)
+    inner = min(abs(b.T_tcp_box[1, 3]) - b.half_m[1] for b in pads)
+    T_tcp_world = np.linalg.inv(T_world_tcp)
+    p = cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
+    m = ((np.abs(p[:, 0]) <= half_x) & (np.abs(p[:, 2]) <= pad_z)
+         & (np.abs(p[:, 1]) < inner - margin_m))
+    return int(m.sum())
+
+
 def preclose_opening(T_world_tcp: np.ndarray, cloud_world: np.ndarray, boxes: Sequence[HandBox],
                      gap_m: float = 0.003, slab_m: float = 0.003) -> float:
     """Each finger's opening for a gentle first closing stage, from the observed cloud.
@@ -276,10 +301,17 @@ class SelectConfig:
       enabled: False takes the lowest-energy start of each stage (the reference's rule).
       collision_margin_m: hand boxes closer than this to table/rack/shelf count as colliding.
       max_cloud_in_hand: cloud points allowed inside the palm/finger boxes (sensor noise).
+      min_cloud_between_pads: fewer observed points than this between the pads
+        (`cloud_points_between_pads`) reject the grasp: nothing to close on.
+      between_pads_margin_m: how far inside each open pad face those points must be.
       hand_cloud_tolerance_m: the boxes are shrunk by this for the cloud test, so that finger
         tips touching a surface (a shallow bowl's floor, measured 1.4 mm deep in two expert
         demos that succeeded) are not rejected.
       check_ik: require IK solutions of pre-grasp, grasp and place poses.
+      check_motion: with check_ik and the episode's motion settings given, plan the motions as
+        execution will (`envs.robot.plan_entry`): pre-grasp, then straight lines to the grasp and
+        up by the lift height; pre-place (from the end of that lift), then straight lines to the
+        place and back by the retreat. A candidate passes only if every line is found.
       table_penetration_m: a placed cloud point below z = -this rejects the place.
       fixture_penetration_m: depth inside a fixture geom that counts as "deep".
       max_points_in_fixture: deep points allowed (noise, contact).
@@ -290,8 +322,11 @@ class SelectConfig:
     enabled: bool = True
     collision_margin_m: float = 0.003
     max_cloud_in_hand: int = 2
+    min_cloud_between_pads: int = 3
+    between_pads_margin_m: float = 0.01
     hand_cloud_tolerance_m: float = 0.003
     check_ik: bool = True
+    check_motion: bool = True
     table_penetration_m: float = 0.005
     fixture_penetration_m: float = 0.01
     max_points_in_fixture: int = 5
@@ -306,7 +341,7 @@ class Selection(NamedTuple):
       grasp_index, place_index: chosen starts.
       T_world_tcp_grasp, T_world_tcp_place, T_rel, T_world_obj_place: (4, 4) chosen poses.
       fallback: no pair passed every check; the lowest-energy pair was used.
-      rejected: counts by reason ("hand_env", "hand_cloud", "ik_grasp", "place_table",
+      rejected: counts by reason ("hand_env", "hand_cloud", "hand_empty", "ik_grasp", "place_table",
         "place_fixture", "ik_place", "nonfinite").
       ik_checks: IK checks run.
     """
@@ -354,6 +389,8 @@ def select_candidates(
     cfg: SelectConfig,
     ik_cfg: robot.IKConfig,
     pregrasp_offset_m: float = 0.10,
+    motion: robot.MotionConfig | None = None,
+    preplace_offset_world: np.ndarray | None = None,
 ) -> Selection:
     """Chooses a grasp and a place start (the rule is in the module docstring).
 
@@ -369,6 +406,9 @@ def select_candidates(
       cfg: selection settings.
       ik_cfg: IK settings of the checks.
       pregrasp_offset_m: pre-grasp distance back along the approach (as the motion routine).
+      motion: the episode's motion settings; with cfg.check_motion, the checks plan the grasp
+        and place motions with them (None: IK at the poses only).
+      preplace_offset_world: (3,) pre-place offset of the place motion (None: motion's).
 
     Returns:
       Selection.
@@ -376,8 +416,8 @@ def select_candidates(
     ge = np.where(np.isfinite(grasp_energy), grasp_energy, np.inf)
     pe = np.where(np.isfinite(place_energy), place_energy, np.inf)
     g_order, p_order = np.argsort(ge, kind="stable"), np.argsort(pe, kind="stable")
-    rejected = {k: 0 for k in ("nonfinite", "hand_env", "hand_cloud", "ik_grasp", "place_table",
-                               "place_fixture", "ik_place")}
+    rejected = {k: 0 for k in ("nonfinite", "hand_env", "hand_cloud", "hand_empty", "ik_grasp",
+                               "place_table", "place_fixture", "ik_place")}
 
     def result(gi, pi, fallback, n_ik):
         Tg = _orthonormal(T_world_tcp_grasp_all[gi])
@@ -395,10 +435,38 @@ def select_candidates(
     q_home = robot.robot_index(scene.model).q_home
     n_ik = 0
 
+    plan = cfg.check_motion and motion is not None
+    if plan:
+        pre_off = np.asarray(motion.preplace_offset_world if preplace_offset_world is None
+                             else preplace_offset_world, np.float64)
+        plan_cfg = dataclasses.replace(motion.ik, n_random_restarts=cfg.ik_restarts)
+
     def reachable(T):
         nonlocal n_ik
         n_ik += 1
         return robot.solve_ik(scene.model, T, q_home, ik_check_cfg).success
+
+    def grasp_motion(Tg, T_pre):
+        """(feasible, arm configuration after the lift) of the grasp motion."""
+        nonlocal n_ik
+        n_ik += 1
+        T_lift = Tg.copy()
+        T_lift[2, 3] += motion.lift_height_m
+        q, paths, n_ok, _ = robot.plan_entry(scene.model, T_pre, [Tg, T_lift], q_home,
+                                             plan_cfg, robot.GRIPPER_OPEN_M,
+                                             motion.n_entry_candidates)
+        return q is not None and n_ok == 2, (paths[-1].q_knots[-1] if n_ok == 2 else None)
+
+    def place_motion(Tp, q_lifted, finger_m):
+        nonlocal n_ik
+        n_ik += 1
+        T_pre = Tp.copy()
+        T_pre[:3, 3] += pre_off
+        T_retreat = Tp.copy()
+        T_retreat[:3, 3] -= motion.retreat_offset_m * Tp[:3, 2]
+        q, _, n_ok, _ = robot.plan_entry(scene.model, T_pre, [Tp, T_retreat], q_lifted,
+                                         plan_cfg, finger_m, motion.n_entry_candidates)
+        return q is not None and n_ok == 2
 
     # Place starts that pass the cheap geometric test (d), in energy order: grasp-independent.
     places = []
@@ -433,10 +501,20 @@ def select_candidates(
                 > cfg.max_cloud_in_hand):
             rejected["hand_cloud"] += 1
             continue
+        if (cloud_points_between_pads(Tg, cloud_world, boxes, cfg.between_pads_margin_m)
+                < cfg.min_cloud_between_pads):
+            rejected["hand_empty"] += 1
+            continue
         if cfg.check_ik:
-            if n_ik + 2 > cfg.max_ik_checks:
+            if n_ik + (1 if plan else 2) > cfg.max_ik_checks:
                 break
-            if not (reachable(T_pre) and reachable(Tg)):
+            if plan:
+                ok, q_lifted = grasp_motion(Tg, T_pre)
+                finger_m = min(robot.GRIPPER_OPEN_M,
+                               preclose_opening(Tg, cloud_world, boxes) if ok else 0.0)
+            else:
+                ok = reachable(T_pre) and reachable(Tg)
+            if not ok:
                 rejected["ik_grasp"] += 1
                 continue
         for pi in places:
@@ -444,7 +522,8 @@ def select_candidates(
                 return result(gi, pi, False, n_ik)
             if n_ik + 1 > cfg.max_ik_checks:
                 break
-            if reachable(_orthonormal(T_rel_all[pi]) @ Tg):
+            Tp = _orthonormal(_orthonormal(T_rel_all[pi]) @ Tg)
+            if place_motion(Tp, q_lifted, finger_m) if plan else reachable(Tp):
                 return result(gi, pi, False, n_ik)
             rejected["ik_place"] += 1
         if cfg.check_ik and n_ik >= cfg.max_ik_checks:
@@ -474,6 +553,10 @@ class EpisodeRecord:
       selection: {"enabled", "fallback", "rejected" {reason: n}, "ik_checks"}.
       teleport_reason, physical_reason: the place checks' reasons ("" on success).
       timings: seconds per step ("render", "solve", "select", "teleport", "execute", ...).
+      poses: 4x4 nested lists, world frame: "T_world_obj_start", the chosen "T_world_tcp_grasp",
+        "T_world_tcp_place" and "T_world_obj_place", and the object's pose at the end of the
+        episode, "T_world_obj_final" (enough to replay the execution:
+        `python -m experiments.replay_trial`).
     """
 
     trial: int
@@ -496,6 +579,7 @@ class EpisodeRecord:
     teleport_reason: str = ""
     physical_reason: str = ""
     timings: dict = dataclasses.field(default_factory=dict)
+    poses: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -525,10 +609,21 @@ class EpisodeConfig:
 EMPTY_CLOSE_M = 0.0005
 
 
+# Free moves at 0.3 of the joint speed limits (envs.robot's default 0.6): replaying the 9 physical
+# place misses of bottles (upright, second GPU evaluation) at 0.3, 4 succeeded (the bottle had
+# turned or slipped in the hand during the fast transport); 16 of 16 successful bottle and 16 of
+# 16 successful mug trials still succeeded. No gain on bowls (2 of 14 either way).
+POLICY_SPEED_SCALE = 0.3
+
+
 def motion_config(scene: scene_lib.Scene, cfg: EpisodeConfig) -> robot.MotionConfig:
-    """The motion settings of an episode: defaults with hand-vs-environment collision IK and
-    EMPTY_CLOSE_M, then cfg.motion_overrides."""
-    kw = {"ik": robot.ik_config_for_scene(scene), "empty_close_m": EMPTY_CLOSE_M}
+    """The motion settings of an episode: defaults with hand-vs-environment collision IK,
+    EMPTY_CLOSE_M, POLICY_SPEED_SCALE, and release where the place line is blocked (a mug's
+    handle meets the peg before the predicted pose; replaying the 20 upright-mug `place_blocked`
+    trials of the second GPU evaluation, 5 then hung on the peg; the physical check decides),
+    then cfg.motion_overrides."""
+    kw = {"ik": robot.ik_config_for_scene(scene), "empty_close_m": EMPTY_CLOSE_M,
+          "release_when_blocked": True, "speed_scale": POLICY_SPEED_SCALE}
     kw.update(dict(cfg.motion_overrides))
     return robot.MotionConfig(**kw)
 
@@ -571,13 +666,20 @@ _MOTION_STAGE = {
 
 def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                       sel: Selection, cfg: EpisodeConfig, T_world_obj_start: np.ndarray,
-                      cloud_world: np.ndarray, log: robot.TrajectoryLog | None = None
-                      ) -> robot.Executor:
+                      cloud_world: np.ndarray, log: robot.TrajectoryLog | None = None,
+                      on_phase=None, preclose_m: float | None = None) -> robot.Executor:
     """Teleport check, then grasp, lift (grasp check), place, release and the physical check
     (the last two only with cfg.physical).
 
     Fills `record` in place and returns the Executor (its log holds the trajectory).
+    `on_phase(name, scene)`, if given, is called after each phase that ran: "grasp", "lift",
+    "place" (released, retreated) and "settled" (after the physical check's physics).
+    `preclose_m` overrides the first closing stage's opening (default: from the cloud).
     """
+    def phase_done(name):
+        if on_phase is not None:
+            on_phase(name, scene)
+
     t0 = time.perf_counter()
     tele = tasks.check_place_teleport(scene, task, sel.T_world_obj_place)
     record.place_success_teleport = bool(tele.success)
@@ -590,11 +692,14 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
     ex.log.next_t = float(scene.data.time)
     from envs import demonstrator  # its two-stage close is the routine that holds thin rims
 
-    preclose = preclose_opening(sel.T_world_tcp_grasp, cloud_world, hand_boxes(scene.model))
+    preclose = (preclose_opening(sel.T_world_tcp_grasp, cloud_world, hand_boxes(scene.model))
+                if preclose_m is None else float(preclose_m))
     record.selection["preclose_m"] = preclose
     r = demonstrator.grasp_two_stage(ex, sel.T_world_tcp_grasp, preclose)
+    phase_done("grasp")
     if r.success:
         r = robot.lift(ex)
+        phase_done("lift")
     if not r.success and r.reason != "lift_dropped":
         record.failure_stage = _MOTION_STAGE.get(r.reason, "ik")
         record.detail = r.reason
@@ -609,7 +714,10 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                 record.failure_stage, record.detail = "place_miss", tele.reason
         else:
             p = robot.place(ex, sel.T_world_tcp_place, preplace_offset(scene, task))
-            if not p.success and p.reason not in ("ik_retreat", "retreat_blocked"):
+            phase_done("place")
+            released = p.reason == "place_blocked_released"
+            if not p.success and p.reason not in ("ik_retreat", "retreat_blocked") and \
+                    not released:
                 record.failure_stage = _MOTION_STAGE.get(p.reason, "ik_place")
                 record.detail = p.reason
                 record.place_success_physical = False
@@ -617,14 +725,19 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                 if scene_lib.is_held(scene):
                     scene_lib.hold_object(scene, False)
                 phys = tasks.check_place_physical(scene, task)
+                phase_done("settled")
                 record.place_success_physical = bool(phys.success)
                 record.physical_reason = phys.reason
+                if released:
+                    record.detail = "place_blocked_released"
                 if not phys.success:
                     record.failure_stage = "place_miss"
-                    record.detail = phys.reason
+                    record.detail = phys.reason + (" (place_blocked_released)" if released
+                                                   else "")
     record.success_teleport = bool(record.grasp_success and record.place_success_teleport)
     record.success_physical = bool(record.grasp_success and record.place_success_physical)
     record.timings["execute"] = time.perf_counter() - t0
+    record.poses["T_world_obj_final"] = scene_lib.get_object_pose(scene).tolist()
     record.timings["ik"] = ex.ik_s
     record.timings["physics"] = ex.physics_s
     record.timings["sim"] = float(scene.data.time)
@@ -660,13 +773,18 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
     mcfg = motion_config(scene, cfg)
     sel = select_candidates(scene, task, np.asarray(inputs.T_world_tcp_grasp), ge,
                             np.asarray(inputs.T_rel), pe, np.asarray(inputs.cloud_world),
-                            T_world_obj_start, cfg.select, mcfg.ik, mcfg.pregrasp_offset_m)
+                            T_world_obj_start, cfg.select, mcfg.ik, mcfg.pregrasp_offset_m,
+                            motion=mcfg, preplace_offset_world=preplace_offset(scene, task))
     record.timings["select"] = time.perf_counter() - t0
     record.grasp_index, record.place_index = sel.grasp_index, sel.place_index
     record.grasp_energy = float(ge[sel.grasp_index])
     record.place_energy = float(pe[sel.place_index])
     record.selection = {"enabled": cfg.select.enabled, "fallback": sel.fallback,
                         "rejected": dict(sel.rejected), "ik_checks": sel.ik_checks}
+    record.poses.update({"T_world_obj_start": np.asarray(T_world_obj_start).tolist(),
+                         "T_world_tcp_grasp": sel.T_world_tcp_grasp.tolist(),
+                         "T_world_tcp_place": sel.T_world_tcp_place.tolist(),
+                         "T_world_obj_place": sel.T_world_obj_place.tolist()})
     if writer is not None:
         writer.log_pose("grasp", sel.T_world_tcp_grasp)
         writer.log_pose("place", sel.T_world_tcp_place)

@@ -792,6 +792,10 @@ class MotionConfig:
         n_entry_candidates: pre-grasp / pre-place IK solutions tried so that the straight lines
             that follow (approach and lift; place and retreat) are feasible from one of them.
         log_hz: rate of the trajectory log.
+        release_when_blocked: when the straight place line is blocked (the held object met the
+            fixture before the place pose), stop there, open and retreat instead of failing
+            (`place` then returns reason "place_blocked_released"); the caller's place check
+            decides whether the object ended where it should.
     """
 
     ik: IKConfig = dataclasses.field(default_factory=IKConfig)
@@ -811,6 +815,7 @@ class MotionConfig:
     n_entry_candidates: int = 4
     in_hand_tol_m: float = 0.002
     log_hz: float = 50.0
+    release_when_blocked: bool = False
 
 
 class TrajectoryLog:
@@ -936,37 +941,19 @@ class Executor:
     def plan_entry(
         self, T_start: np.ndarray, T_line_goals: Sequence[np.ndarray], finger_m: float
     ) -> tuple[np.ndarray | None, list[CartesianPath], int]:
-        """Finds an IK solution of T_start from which straight lines through T_line_goals work.
+        """`plan_entry` from the current arm configuration with this executor's settings.
 
         Returns:
-            (q_start, paths, n_ok): q_start None when T_start has no IK solution; paths the line
-            plans of the chosen start; n_ok the number of lines that succeeded for the best start
-            (== len(T_line_goals) on success).
+            (q_start, paths, n_ok) as `plan_entry`.
         """
         t0, c0 = time.perf_counter(), time.process_time()
-        m = self.scene.model
-        cands = itertools.islice(
-            iter_ik_solutions(m, T_start, self.q_arm(), self.cfg.ik, finger_m),
-            self.cfg.n_entry_candidates,
-        )
-        best: tuple[np.ndarray | None, list[CartesianPath], int] = (None, [], -1)
-        for q_start in cands:
-            paths: list[CartesianPath] = []
-            q, T = q_start, tcp_pose(m, q_start, finger_m)
-            for T_goal in T_line_goals:
-                path = plan_cartesian_line(m, q, T, T_goal, self.cfg.ik, finger_opening_m=finger_m)
-                self.ik_iters += path.iters
-                if not path.success:
-                    break
-                paths.append(path)
-                q, T = path.q_knots[-1], T_goal
-            if len(paths) > best[2]:
-                best = (q_start, paths, len(paths))
-            if len(paths) == len(T_line_goals):
-                break
+        q_start, paths, n_ok, iters = plan_entry(
+            self.scene.model, T_start, T_line_goals, self.q_arm(), self.cfg.ik, finger_m,
+            self.cfg.n_entry_candidates)
+        self.ik_iters += iters
         self.ik_s += time.perf_counter() - t0
         self.ik_cpu_s += time.process_time() - c0
-        return best
+        return q_start, paths, n_ok
 
     def _step(self, q_cmd: np.ndarray) -> None:
         d = self.scene.data
@@ -1040,6 +1027,48 @@ class PhaseResult(NamedTuple):
 
 
 _OK = PhaseResult(True, "")
+
+
+def plan_entry(
+    model: mujoco.MjModel,
+    T_start: np.ndarray,
+    T_line_goals: Sequence[np.ndarray],
+    q_from: np.ndarray,
+    ik_cfg: IKConfig,
+    finger_m: float,
+    n_candidates: int,
+) -> tuple[np.ndarray | None, list[CartesianPath], int, int]:
+    """Finds an IK solution of T_start from which straight lines through T_line_goals work.
+
+    Tries up to `n_candidates` distinct IK solutions of T_start (`iter_ik_solutions` from
+    q_from first) and plans the lines from each in turn. The motion routines (`grasp`, `place`)
+    and the policy's candidate selection both use it, so a selected candidate is one whose motion
+    execution will find.
+
+    Returns:
+        (q_start, paths, n_ok, ik_iters): q_start None when T_start has no IK solution; paths
+        the line plans of the best start; n_ok the number of lines that succeeded for it
+        (== len(T_line_goals) on success); ik_iters the IK steps spent on lines.
+    """
+    cands = itertools.islice(iter_ik_solutions(model, T_start, q_from, ik_cfg, finger_m),
+                             n_candidates)
+    best: tuple[np.ndarray | None, list[CartesianPath], int] = (None, [], -1)
+    iters = 0
+    for q_start in cands:
+        paths: list[CartesianPath] = []
+        q, T = q_start, tcp_pose(model, q_start, finger_m)
+        for T_goal in T_line_goals:
+            path = plan_cartesian_line(model, q, T, T_goal, ik_cfg, finger_opening_m=finger_m)
+            iters += path.iters
+            if not path.success:
+                break
+            paths.append(path)
+            q, T = path.q_knots[-1], T_goal
+        if len(paths) > best[2]:
+            best = (q_start, paths, len(paths))
+        if len(paths) == len(T_line_goals):
+            break
+    return best[0], best[1], max(best[2], 0), iters
 
 
 def _offset_along_z(T: np.ndarray, dist_m: float) -> np.ndarray:
@@ -1131,7 +1160,8 @@ def place(
             `cfg.preplace_offset_world`.
 
     Failure reasons: "ik_preplace", "preplace_blocked", "ik_place", "place_blocked",
-    "ik_retreat", "retreat_blocked".
+    "ik_retreat", "retreat_blocked"; with `cfg.release_when_blocked`, a blocked place line gives
+    "place_blocked_released" (opened where it stopped, retreated) instead of "place_blocked".
     """
     T_place = _check_pose(T_world_tcp_place, "T_world_tcp_place")
     off = np.asarray(
@@ -1149,10 +1179,15 @@ def place(
         return PhaseResult(False, "ik_retreat")
     if ex.move_joints(q_pre, ex.cfg.speed_scale) > ex.cfg.track_tol_rad:
         return PhaseResult(False, "preplace_blocked")
-    if ex.move_joints(paths[0].q_knots[1:], ex.cfg.line_speed_scale) > ex.cfg.track_tol_rad:
+    blocked = (ex.move_joints(paths[0].q_knots[1:], ex.cfg.line_speed_scale)
+               > ex.cfg.track_tol_rad)
+    if blocked and not ex.cfg.release_when_blocked:
         return PhaseResult(False, "place_blocked")
+    if blocked:  # hold the arm where it stopped instead of pressing on towards the goal
+        ex.scene.data.ctrl[ex.idx.arm_ctrl] = ex.q_arm()
     ex.gripper(min(GRIPPER_OPEN_M, ex.finger_opening() + ex.cfg.release_extra_m))
-    return move_line(ex, _offset_along_z(ex.T_world_tcp(), -ex.cfg.retreat_offset_m), "ik_retreat")
+    r = move_line(ex, _offset_along_z(ex.T_world_tcp(), -ex.cfg.retreat_offset_m), "ik_retreat")
+    return PhaseResult(False, "place_blocked_released") if blocked and r.success else r
 
 
 class MotionResult(NamedTuple):

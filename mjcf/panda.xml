@@ -41,6 +41,11 @@
     (ctrl 0) on any object wider than ~6 mm squeezes with the full 70 N per finger, like the real
     hand's force-controlled grasp (with kp = 4000 a mug rim got only 8 N and the mug swung out).
     Finger armature 0.2 kg keeps this stiff servo stable at 2 ms.
+  * Pad contacts are stiff (solref 0.004 1 = two timesteps, solimp 0.95 0.99 0.5 mm, solmix 100 so
+    the pads' values govern their contacts): with MuJoCo's default softness the 70 N squeeze sank
+    a pad 6-8 mm into a mug's 4 mm wall pieces and through them (the fingers closed on "nothing").
+    Replaying the 18 empty upright-mug grasps of the second GPU evaluation with these values, 8
+    then succeeded end to end and 10 held it through the lift; the pads now sink 0.1-0.3 mm.
   * Joint velocity limits [2] are not enforced by MuJoCo; they are stored in the custom numeric
     panda_velocity_limits for the motion planner.
 -->
@@ -68,6 +73,7 @@
       </default>
       <default class="pad">
         <geom type="box" size="0.01 0.004 0.009" friction="1.8 0.02 0.0001" condim="4"
+              solref="0.004 1" solimp="0.95 0.99 0.0005" solmix="100"
               rgba="0.35 0.35 0.4 1"/>
       </default>
     </default>

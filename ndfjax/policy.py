@@ -20,10 +20,15 @@ Method (as the reference Neural Descriptor Fields system, see docs/POLICY.md):
   since the object moves rigidly with the hand, the TCP place pose is T_rel @ T_world_tcp_grasp.
 
 Place query frame. The fixture's query points are given in the fixture frame, whose origin (e.g.
-the rack's base on the table) can be far from the query points. The optimiser draws initial
-translations around the cloud centre, so the place pose is optimised for a query frame p at the
-centroid of the fixture query points (`Targets.T_fixture_p`, a pure translation) and converted
-back: T_hat_fixture = T_hat_p @ inv(T_fixture_p).
+the rack's base on the table) can be far from the object. The optimiser draws initial
+translations around the cloud centre and turns each start about its frame's origin, so the place
+pose is optimised for a query frame p (`Targets.T_fixture_p`, a pure translation of the fixture
+frame) and converted back: T_hat_fixture = T_hat_p @ inv(T_fixture_p). `PolicyConfig.place_frame`
+picks p's origin: "object" (default), the mean over demos of where the object's cloud centre was
+at placement, in the fixture frame, so that at the solution p's origin lies at the test cloud's
+centre (up to shape variation), inside the initial translation box, and rotations turn the
+fixture about the object; or "query", the centroid of the query points (for the rack, 15-16 cm
+from the mug's centre: outside the +-5 cm box, and a small turn there moves the object far).
 
 Grasp post-process (optional, `PolicyConfig.grasp_refine`, after the reference): the TCP is moved
 along its closing axis (tcp y) onto the mean of the cloud points within `grasp_refine_radius_m`,
@@ -45,7 +50,8 @@ from ndfjax import fields, occnet, pose_opt, se3
 from ndfjax.occnet import OccNetConfig
 from ndfjax.pose_opt import PoseOptConfig
 
-PRESETS = ("gpu", "cpu")
+PRESETS = ("gpu", "cpu", "reference")
+PLACE_FRAMES = ("object", "query")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +71,7 @@ class PolicyConfig:
       grasp_refine_radius_m: radius of the cloud neighbourhood of the grasp point, metres.
       grasp_refine_min_points: fewer neighbours than this leave the grasp unchanged.
       solve_chunk: trials per jitted batched call in `solve_trials` (bounds memory).
+      place_frame: origin of the place query frame, "object" or "query" (module docstring).
     """
 
     layers: str = "all"
@@ -77,12 +84,16 @@ class PolicyConfig:
     grasp_refine_radius_m: float = 0.02
     grasp_refine_min_points: int = 5
     solve_chunk: int = 16
+    place_frame: str = "object"
 
     def __post_init__(self):
         if self.layers not in occnet.LAYER_CHOICES:
             raise ValueError(f"layers must be one of {occnet.LAYER_CHOICES}, got {self.layers!r}.")
         if self.metric not in fields.METRICS:
             raise ValueError(f"metric must be one of {fields.METRICS}, got {self.metric!r}.")
+        if self.place_frame not in PLACE_FRAMES:
+            raise ValueError(f"place_frame must be one of {PLACE_FRAMES}, got "
+                             f"{self.place_frame!r}.")
         if self.n_query_points < 1 or self.n_cloud_points < 1 or self.solve_chunk < 1:
             raise ValueError("n_query_points, n_cloud_points and solve_chunk must be >= 1.")
         if not self.grasp_refine_radius_m > 0:
@@ -93,23 +104,34 @@ class PolicyConfig:
     def preset(cls, name: str, **overrides) -> PolicyConfig:
         """Named settings.
 
-        "gpu": the reference: 500 Adam iterations from the pose_opt default number of starts (10)
-          per stage, 500 query points, 1500 cloud points.
+        "gpu": the evaluation's: grasp 128 starts, the best 16 after 25 iterations run on to 300;
+          place 256 starts, the best 16 after 25 run on to 300; 300 query points; 1000 cloud
+          points (as in training and in the demos); the grasp post-process on; 25 trials per
+          jitted call. About 0.4 s of H100 time per trial (docs/POLICY.md).
         "cpu": for the 2-core CPU main job (under 5 min for three tasks): grasp 32 starts, the
           best 8 after 25 iterations run on to 150; place 64 starts, the best 8 run on to 200;
           150 query points; 1000 cloud points (the network was trained and the demos recorded
           with 1000: at 500 the k-NN encoder sees a sparser cloud and the expert grasp no longer
           has the lowest energy); the grasp post-process on (the optimum is centimetres off the
           rim along the closing axis without it). About 6-9x less descriptor work per stage
-          than "gpu"; measured in docs/POLICY.md.
+          than "reference"; measured in docs/POLICY.md.
+        "reference": the original system's: 10 starts x 500 Adam iterations per stage, 500 query
+          points, 1500 cloud points, no post-process.
 
         Args:
           name: one of PRESETS.
           **overrides: further PolicyConfig fields.
         """
-        if name == "gpu":
+        if name == "reference":
             base = cls(grasp_opt=PoseOptConfig(n_iters=500), place_opt=PoseOptConfig(n_iters=500),
                        n_query_points=500, n_cloud_points=1500)
+        elif name == "gpu":
+            base = cls(grasp_opt=PoseOptConfig(n_starts=128, n_iters=300, prune_to=16,
+                                               prune_after=25),
+                       place_opt=PoseOptConfig(n_starts=256, n_iters=300, prune_to=16,
+                                               prune_after=25),
+                       n_query_points=300, n_cloud_points=1000, grasp_refine=True,
+                       solve_chunk=25)
         elif name == "cpu":
             base = cls(grasp_opt=PoseOptConfig(n_starts=32, n_iters=150, prune_to=8,
                                                prune_after=25),
@@ -328,10 +350,9 @@ def build_targets(
     q_g = q_g[_even_subset(q_g.shape[0], cfg.n_query_points)]
     q_f = q_f[_even_subset(q_f.shape[0], cfg.n_query_points)]
 
-    centroid = q_f.mean(axis=0)
     T_fixture_p = np.eye(4, dtype=np.float32)
-    T_fixture_p[:3, 3] = centroid
-    q_p = q_f - centroid  # (Qp, 3) in the place query frame
+    T_fixture_p[:3, 3] = place_frame_origin(cfg.place_frame, clouds, T_rel, T_fix, q_f)
+    q_p = q_f - T_fixture_p[:3, 3]  # (Qp, 3) in the place query frame
 
     grasp_desc, place_desc, demo_pts = [], [], []
     for i in range(k):
@@ -353,6 +374,28 @@ def build_targets(
         grasp_demo_pts=jnp.asarray(demo_pts[0], jnp.float32),
         place_demo_pts=jnp.asarray(demo_pts[1], jnp.float32),
     )
+
+
+def place_frame_origin(kind: str, demo_clouds_world, T_place_rel, T_world_fixture,
+                       query_pts_fixture) -> np.ndarray:
+    """(3,) origin of the place query frame in the fixture frame (see the module docstring).
+
+    Args:
+      kind: "object" (mean over demos of the placed cloud centre) or "query" (query centroid).
+      demo_clouds_world: K start clouds (N_k, 3).
+      T_place_rel: (K, 4, 4) object motions start -> place.
+      T_world_fixture: (K, 4, 4).
+      query_pts_fixture: (Q, 3) fixture frame.
+    """
+    if kind == "query":
+        return np.asarray(query_pts_fixture, np.float64).mean(axis=0)
+    if kind != "object":
+        raise ValueError(f"place frame must be one of {PLACE_FRAMES}, got {kind!r}.")
+    origins = []
+    for c, T_rel, T_fix in zip(demo_clouds_world, T_place_rel, T_world_fixture, strict=True):
+        placed = np.asarray(T_rel, np.float64) @ np.append(np.asarray(c, np.float64).mean(0), 1)
+        origins.append((np.linalg.inv(np.asarray(T_fix, np.float64)) @ placed)[:3])
+    return np.mean(origins, axis=0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 trial randomisation is deterministic and follows the documented ranges, results files are written
 and updated, and records do not depend on the number of worker processes."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -138,3 +139,46 @@ def test_a_broken_trial_is_recorded_as_error_and_the_run_goes_on(tmp_path):
     assert obs["cloud"] is None and obs["reason"].startswith("error:")
     rec = evaluation.execute_trial((spec, wcfg, obs, None, None))
     assert rec["failure_stage"] == "error" and not rec["success_physical"]
+
+
+def test_run_cells_evaluates_every_cell_with_one_pool(tmp_path):
+    """`--task bottle --pose all` end to end (tiny random network, shipped demos, 2 workers):
+    every cell's JSON is written with one record per trial and the table has a row per cell."""
+    import jax
+
+    from experiments import evaluate as evaluate_cli
+    from ndfjax import occnet, policy
+    from ndfjax.pose_opt import PoseOptConfig
+
+    net = occnet.OccNetConfig.tiny()
+    pcfg = policy.PolicyConfig(grasp_opt=PoseOptConfig(n_starts=2, n_iters=2),
+                               place_opt=PoseOptConfig(n_starts=2, n_iters=2),
+                               n_query_points=16, n_cloud_points=64, solve_chunk=2)
+    cfgs = evaluate_cli.parse_args(["--task", "bottle", "--pose", "all", "--trials", "2",
+                                    "--workers", "2", "--teleport-only", "--render-backend",
+                                    "raycast", "--out-dir", str(tmp_path), "--max-ik-checks", "2"])
+    assert [(c.task, c.pose) for c in cfgs] == [("bottle", "upright"), ("bottle", "arbitrary")]
+    cfgs = [dataclasses.replace(c, render_downscale=8) for c in cfgs]
+    summaries = evaluate_cli.run_cells(cfgs, (occnet.init(jax.random.key(0), net), net, pcfg))
+    assert [s["n"] for s in summaries] == [2, 2]
+    for pose in ("upright", "arbitrary"):
+        data = json.loads((tmp_path / f"eval_bottle_{pose}.json").read_text())
+        assert len(data["records"]) == 2 and data["config"]["max_ik_checks"] == 2
+        assert all(r["failure_stage"] != "error" for r in data["records"]), data["records"]
+    table = (tmp_path / "RESULTS_TABLE.md").read_text()
+    assert "| bottle upright gpu select |" in table and "| bottle arbitrary gpu select |" in table
+    assert not list(tmp_path.glob(".*.partial"))
+    # Replay: the recorded poses executed again give the recorded outcome (deterministic physics).
+    from experiments import replay_trial
+
+    rec = json.loads((tmp_path / "eval_bottle_upright.json").read_text())["records"][0]
+    assert set(rec["poses"]) >= {"T_world_obj_start", "T_world_tcp_grasp", "T_world_tcp_place",
+                                 "T_world_obj_place", "T_world_obj_final"}
+    png = tmp_path / "replay.png"
+    new = replay_trial.main([str(tmp_path / "eval_bottle_upright.json"), "--trial", "0",
+                             "--out", str(png)])
+    assert png.stat().st_size > 1000
+    for k in ("grasp_success", "place_success_teleport", "failure_stage", "detail"):
+        assert new[k] == rec[k], k
+    np.testing.assert_allclose(new["poses"]["T_world_obj_final"], rec["poses"]["T_world_obj_final"],
+                               atol=1e-6)

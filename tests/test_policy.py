@@ -58,8 +58,17 @@ def test_targets_equal_direct_computation():
         place.append(_pose_desc(lat, jnp.asarray(T_q, jnp.float32), jnp.asarray(q_f, jnp.float32)))
     np.testing.assert_allclose(tg.grasp_target, np.mean(grasp, 0), atol=_TOL)
     np.testing.assert_allclose(tg.place_target, np.mean(place, 0), atol=_TOL)
-    # The place query frame is the fixture frame shifted to the query centroid.
-    np.testing.assert_allclose(tg.place_query_pts + tg.T_fixture_p[:3, 3], q_f, atol=1e-6)
+    # The place query frame is the fixture frame shifted to where the demo objects' cloud
+    # centres were at placement (mean over demos, fixture frame); the points are the same.
+    placed = [np.linalg.inv(Tf) @ Tr @ np.append(c.mean(0), 1)
+              for c, Tr, Tf in zip(clouds, T_rel, T_fix, strict=True)]
+    np.testing.assert_allclose(tg.T_fixture_p[:3, 3], np.mean(placed, 0)[:3], atol=1e-5)
+    np.testing.assert_allclose(tg.place_query_pts + tg.T_fixture_p[:3, 3], q_f, atol=1e-5)
+    # "query": the centroid of the query points; the targets do not depend on the frame.
+    cfg_q = dataclasses.replace(_CFG, place_frame="query")
+    tq = policy.build_targets(_PARAMS, _NET, cfg_q, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    np.testing.assert_allclose(tq.T_fixture_p[:3, 3], q_f.mean(0), atol=1e-6)
+    np.testing.assert_allclose(tq.place_target, tg.place_target, atol=_TOL)
 
 
 def test_equivariance_shortcut_gives_the_same_place_target():
@@ -139,15 +148,20 @@ def test_load_point_cloud_npy_ply_and_errors(tmp_path):
 
 
 def test_preset_and_config_validation():
-    gpu, cpu = policy.PolicyConfig.preset("gpu"), policy.PolicyConfig.preset("cpu")
-    assert gpu.grasp_opt.n_iters == 500 and gpu.grasp_opt.n_starts == 10
+    ref, gpu, cpu = (policy.PolicyConfig.preset(n) for n in ("reference", "gpu", "cpu"))
+    assert ref.grasp_opt.n_iters == 500 and ref.grasp_opt.n_starts == 10
+    assert ref.n_cloud_points == 1500 and not ref.grasp_refine
+    # The network was trained and the demos recorded on 1000-point clouds.
+    assert gpu.n_cloud_points == cpu.n_cloud_points == 1000 and gpu.grasp_refine
     def work(c, o):  # start-iterations x query points of one stage (pruned starts stop early)
         its = (o.n_starts * o.prune_after + o.n_final * (o.n_iters - o.prune_after)
                if o.prune_to is not None else o.n_starts * o.n_iters)
         return its * c.n_query_points
 
-    for stage in ("grasp_opt", "place_opt"):  # "cpu" is several times cheaper than "gpu"
+    for stage in ("grasp_opt", "place_opt"):  # "cpu" is several times cheaper than the others
+        assert 4 * work(cpu, getattr(cpu, stage)) < work(ref, getattr(ref, stage))
         assert 4 * work(cpu, getattr(cpu, stage)) < work(gpu, getattr(gpu, stage))
+        assert getattr(gpu, stage).n_starts > getattr(cpu, stage).n_starts
     with pytest.raises(ValueError, match="preset"):
         policy.PolicyConfig.preset("tpu")
     with pytest.raises(ValueError, match="metric"):
@@ -191,12 +205,55 @@ def test_selection_rejects_hand_in_table_and_unreachable(mug_scene):
     T_rel[0, 2, 3] = 0.02
     ik = robot.ik_config_for_scene(scene)
     sel = policy_env.select_candidates(scene, "mug", T_all, energy, T_rel, np.zeros(1), cloud,
-                                       np.eye(4), policy_env.SelectConfig(max_ik_checks=8), ik)
+                                       np.eye(4), policy_env.SelectConfig(max_ik_checks=8, min_cloud_between_pads=0), ik)
     assert sel.grasp_index == 2 and not sel.fallback
     assert sel.rejected["hand_env"] == 1 and sel.rejected["ik_grasp"] == 1
     off = policy_env.select_candidates(scene, "mug", T_all, energy, T_rel, np.zeros(1), cloud,
                                        np.eye(4), policy_env.SelectConfig(enabled=False), ik)
     assert off.grasp_index == 0  # the reference's rule: lowest energy
+
+
+def test_selection_plans_the_grasp_lift_and_place_motions(mug_scene, monkeypatch):
+    """With the motion settings given, a grasp whose lift line fails is rejected (IK at the
+    poses alone would accept it), and the place is planned from pre-place through the place to
+    the retreat, starting where the lift ended."""
+    from envs import policy_env, robot
+
+    scene, _ = mug_scene
+    motion = robot.MotionConfig(ik=robot.ik_config_for_scene(scene))
+    calls = []
+    q_end = np.full(7, 0.123)
+
+    def fake_plan_entry(model, T_start, goals, q_from, ik_cfg, finger_m, n_cand):
+        calls.append((np.array(T_start), [np.array(g) for g in goals], np.array(q_from)))
+        first_grasp = len(calls) == 1
+        path = robot.CartesianPath(np.stack([q_from, q_end]), True, "ok", 3)
+        return np.zeros(7), [path, path], (1 if first_grasp else 2), 0
+
+    monkeypatch.setattr(robot, "plan_entry", fake_plan_entry)
+    cloud = np.random.default_rng(5).normal(size=(50, 3)) * 0.01 + [0.0, 0.0, 0.05]
+    T_a, T_b = _down_grasp([0.0, -0.15, 0.15]), _down_grasp([0.02, -0.15, 0.15])
+    T_rel = np.eye(4)[None]
+    T_rel[0, 2, 3] = 0.02
+    off = np.array([0.0, 0.05, 0.1])
+    sel = policy_env.select_candidates(
+        scene, "mug", np.stack([T_a, T_b]), np.array([0.1, 0.2]), T_rel, np.zeros(1), cloud,
+        np.eye(4), policy_env.SelectConfig(max_ik_checks=8, min_cloud_between_pads=0), motion.ik,
+        motion.pregrasp_offset_m, motion=motion, preplace_offset_world=off)
+    assert sel.grasp_index == 1 and not sel.fallback and sel.rejected["ik_grasp"] == 1
+    assert len(calls) == 3  # grasp a (lift fails), grasp b, place of b
+    T_start, (T_goal, T_lift), _ = calls[1]
+    np.testing.assert_allclose(T_goal, T_b, atol=1e-9)
+    np.testing.assert_allclose(T_lift[:3, 3], T_b[:3, 3] + [0, 0, motion.lift_height_m],
+                               atol=1e-9)
+    np.testing.assert_allclose(T_start[:3, 3], T_b[:3, 3] - 0.10 * T_b[:3, 2], atol=1e-9)
+    T_pre, (T_place, T_retreat), q_from = calls[2]
+    np.testing.assert_allclose(T_place, T_rel[0] @ T_b, atol=1e-9)
+    np.testing.assert_allclose(T_pre[:3, 3], T_place[:3, 3] + off, atol=1e-9)
+    np.testing.assert_allclose(T_retreat[:3, 3],
+                               T_place[:3, 3] - motion.retreat_offset_m * T_place[:3, 2],
+                               atol=1e-9)
+    np.testing.assert_allclose(q_from, q_end)  # the place is planned from the lift's end
 
 
 def test_selection_rejects_hand_through_cloud_and_place_into_table(mug_scene):
@@ -215,8 +272,29 @@ def test_selection_rejects_hand_through_cloud_and_place_into_table(mug_scene):
     sel = policy_env.select_candidates(
         scene, "mug", _down_grasp([0.0, -0.15, 0.2])[None], np.zeros(1), T_rel,
         np.array([0.0, 1.0]), cloud, np.eye(4),
-        policy_env.SelectConfig(check_ik=False), robot.ik_config_for_scene(scene))
+        policy_env.SelectConfig(check_ik=False, min_cloud_between_pads=0),
+        robot.ik_config_for_scene(scene))
     assert sel.place_index == 1 and sel.rejected["place_table"] == 1
+
+
+def test_selection_rejects_grasps_that_close_on_air(mug_scene):
+    from envs import policy_env, robot
+
+    scene, _ = mug_scene
+    boxes = policy_env.hand_boxes(scene.model)
+    T_air, T_wall = _down_grasp([0.0, -0.15, 0.2]), _down_grasp([0.05, -0.15, 0.2])
+    # A 4 mm thick wall across the closing axis (world y here) at the second grasp's TCP.
+    g = np.random.default_rng(7).uniform(-1, 1, size=(200, 3)) * [0.03, 0.002, 0.03]
+    cloud = g + [0.05, -0.15, 0.2]
+    assert policy_env.cloud_points_between_pads(T_air, cloud, boxes) == 0
+    assert policy_env.cloud_points_between_pads(T_wall, cloud, boxes) > 10
+    # Points only at one open pad face (38 mm from the TCP) do not count.
+    assert policy_env.cloud_points_between_pads(T_wall, cloud + [0, 0.038, 0], boxes) == 0
+    sel = policy_env.select_candidates(
+        scene, "mug", np.stack([T_air, T_wall]), np.array([0.0, 1.0]), np.eye(4)[None],
+        np.zeros(1), cloud, np.eye(4), policy_env.SelectConfig(check_ik=False),
+        robot.ik_config_for_scene(scene))
+    assert sel.grasp_index == 1 and sel.rejected["hand_empty"] == 1
 
 
 def _synthetic_demo(task, seed, render_cfg):

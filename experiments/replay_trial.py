@@ -1,0 +1,140 @@
+"""Replay one evaluation trial's execution from its results file (no network, no GPU).
+
+    python -m experiments.replay_trial results/eval_bottle_upright.json --trial 0 \
+        [--out results/replay_bottle_upright_0000.png] [--mcap PATH.mcap]
+
+The trial's scene is rebuilt from the file's config (task, pose, seed, trial index: the same
+instance and start pose), and the chosen grasp and place poses stored in the record (`poses`,
+with the recorded first closing stage `selection.preclose_m`) are executed and checked as in the
+evaluation; the physics is deterministic, so the outcome repeats. The cloud is rendered again
+(1000 points) only for the MCAP log.
+Prints the original and the replayed outcome, and writes a PNG with one frame per phase (grasp,
+lift, place, settled) and optionally an MCAP log. Headless machines: MUJOCO_GL=egl.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+import numpy as np
+
+from envs import evaluation, policy_env
+
+
+def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalConfig, dict]:
+    """(EvalConfig, record) of trial `trial` in an evaluation results file."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise SystemExit(f"{path} does not exist; run python -m experiments.evaluate first")
+    payload = json.loads(path.read_text())
+    cfg = evaluation.EvalConfig(**{**payload["config"],
+                                   "meshes": tuple(payload["config"].get("meshes", ()))})
+    recs = {r["trial"]: r for r in payload["records"]}
+    if trial not in recs:
+        raise SystemExit(f"{path} has no trial {trial}; it has trials 0..{len(recs) - 1}")
+    rec = recs[trial]
+    missing = [k for k in ("T_world_tcp_grasp", "T_world_tcp_place", "T_world_obj_place")
+               if k not in rec.get("poses", {})]
+    if missing:
+        raise SystemExit(f"trial {trial} of {path} has no chosen poses ({missing}): it failed "
+                         f"before selection ({rec['failure_stage']}: {rec['detail']}), or the "
+                         "file was written before poses were recorded; rerun the evaluation")
+    return cfg, rec
+
+
+def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = ""):
+    """Re-executes a recorded trial; returns (new record, [(phase, RGB image)])."""
+    from envs import demonstrator, episode_log, robot
+
+    spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes)[
+        rec["trial"]]
+    scene, T0, name = evaluation.build_trial_scene(spec)
+    if not np.allclose(T0, rec["poses"]["T_world_obj_start"], atol=1e-9):
+        raise SystemExit("the rebuilt start pose differs from the recorded one: the file comes "
+                         "from another version of the trial randomisation")
+    wcfg = evaluation.WorkerConfig(n_cloud_points=1000, render_backend=cfg.render_backend)
+    obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg), evaluation._render_seed(spec))
+    if obs is None:
+        raise SystemExit(f"the object is not visible in the rebuilt scene: {why}")
+    cloud = np.asarray(obs.points_world)
+    P = {k: np.asarray(v, np.float64) for k, v in rec["poses"].items()}
+    T_rel = P["T_world_obj_place"] @ np.linalg.inv(T0)
+    sel = policy_env.Selection(rec["grasp_index"], rec["place_index"], P["T_world_tcp_grasp"],
+                               P["T_world_tcp_place"], T_rel, P["T_world_obj_place"], False, {},
+                               0)
+    new = policy_env.EpisodeRecord(trial=rec["trial"], seed=cfg.seed, task=cfg.task,
+                                   pose_mode=cfg.pose, object_name=name)
+    frames = [("start", demonstrator.render_rgb(scene, cfg.task))]
+    ecfg = policy_env.EpisodeConfig(physical=cfg.physical)
+    log = robot.TrajectoryLog() if mcap_path else None
+    policy_env.execute_and_check(scene, cfg.task, new, sel, ecfg, T0, cloud, log,
+                                 on_phase=lambda n, s: frames.append(
+                                     (n, demonstrator.render_rgb(s, cfg.task))),
+                                 preclose_m=rec["selection"].get("preclose_m"))
+    if mcap_path:
+        with episode_log.EpisodeWriter(policy_env.ensure_parent(mcap_path), task=cfg.task,
+                                       seed=cfg.seed, metadata={"trial": rec["trial"],
+                                                                "object": name}) as w:
+            policy_env.log_observation(w, scene, None, cloud)
+            w.log_pose("grasp", sel.T_world_tcp_grasp)
+            w.log_pose("place", sel.T_world_tcp_place)
+            if log.t:
+                w.log_trajectory(log.samples(), joint_names=robot.ARM_JOINTS,
+                                 finger_names=robot.FINGER_JOINTS)
+            w.log_outcome(policy_env.outcome_dict(new))
+    return new, frames
+
+
+def save_frames(frames, path: pathlib.Path, title: str) -> pathlib.Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 2.8))
+    for ax, (name, img) in zip(np.atleast_1d(axes), frames, strict=True):
+        ax.imshow(img)
+        ax.set_title(name, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.partial.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def _outcome(r: dict) -> str:
+    return (f"grasp {r['grasp_success']}, place teleport {r['place_success_teleport']}, "
+            f"physical {r['place_success_physical']}, failure {r['failure_stage'] or '-'}"
+            f"{' (' + r['detail'] + ')' if r['detail'] else ''}")
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("results", help="results/eval_<task>_<pose>.json")
+    p.add_argument("--trial", type=int, required=True)
+    p.add_argument("--out", default="", help="PNG path (default results/replay_<cell>_<trial>.png)")
+    p.add_argument("--mcap", default="", help="also write an MCAP log here")
+    a = p.parse_args(argv)
+    cfg, rec = load_trial(a.results, a.trial)
+    new, frames = replay(cfg, rec, a.mcap)
+    d = new.to_dict()
+    print(f"recorded: {_outcome(rec)}")
+    print(f"replayed: {_outcome(d)}")
+    final = np.asarray(d["poses"].get("T_world_obj_final", np.full((4, 4), np.nan)))
+    print(f"object final position {np.round(final[:3, 3], 3).tolist()} m, "
+          f"tilt {np.degrees(np.arccos(np.clip(final[2, 2], -1, 1))):.0f} deg")
+    out = pathlib.Path(a.out or f"results/replay_{cfg.task}_{cfg.pose}_{a.trial:04d}.png")
+    save_frames(frames, out, f"{cfg.task} {cfg.pose} trial {a.trial} ({new.object_name}): "
+                f"{_outcome(d)}")
+    print(f"wrote {out}" + (f" and {a.mcap}" if a.mcap else ""))
+    return d
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The evaluation on the GPU machine (16 CPU cores beside the GPU), files back under $OUT.
+# Usage (repo root there, carry [".whl", ".gl"]):
+#   bash scripts/gpu_eval.sh TIME_S "RUN1" ["RUN2" ...]
+# each RUN is the flags of one `python -m experiments.evaluate` call, e.g.
+#   bash scripts/gpu_eval.sh 580 "--task all --pose all" "--task mug --pose all --tag noselect --no-select"
+# The runs share TIME_S. Results go to $OUT/results.tar.gz (eval_*.json, RESULTS_TABLE.md: at
+# most 8 files come back, so they travel as one) and the log to $OUT/eval_log.txt.
+set -uo pipefail
+t0=$(date +%s)
+if ls .gl/*.deb >/dev/null 2>&1; then  # EGL/GL loaders (docs: the device README)
+  for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+fi
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+  --target .site .whl/*.whl || exit 1
+export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache  # one compilation serves every run
+total=$1; shift
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+python -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); \
+r = mujoco.Renderer(m, 48, 64); print('EGL rendering works')" || echo "EGL failed: ray casting"
+workers=$(( $(nproc) - 1 ))
+mkdir -p "$OUT/results"
+for run in "$@"; do
+  left=$(( total - ($(date +%s) - t0) - 15 ))
+  echo "evaluate $run with $workers workers for at most $left s"
+  # shellcheck disable=SC2086
+  timeout "$left" python -m experiments.evaluate $run --workers "$workers" \
+    --out-dir "$OUT/results" >> "$OUT/eval_log.txt" 2>&1
+  echo "rc $?, $(( $(date +%s) - t0 )) s so far"
+  tar -czf "$OUT/results.tar.gz" -C "$OUT" results
+done
+tr "\r" "\n" < "$OUT/eval_log.txt" | grep -v "it/s\]\|s/it\]" | grep -v '^ \|^{\|^}' | tail -n 60
+rm -rf "$OUT/results"
+echo "done, $(( $(date +%s) - t0 )) s in all"
