@@ -103,7 +103,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     if a.mesh and a.task == "all":
         p.error("--mesh needs one --task (the category of the meshes)")
     cfg = evaluation.EvalConfig(
-        task=TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials, seed=a.seed, workers=a.workers,
+        task=TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials, seed=a.seed,
+        workers=a.workers,
         preset=a.preset, select=not a.no_select, grasp_refine=True if a.grasp_refine else None,
         physical=not a.teleport_only, meshes=tuple(a.mesh), demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,

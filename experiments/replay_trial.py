@@ -55,7 +55,8 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = ""):
         raise SystemExit("the rebuilt start pose differs from the recorded one: the file comes "
                          "from another version of the trial randomisation")
     wcfg = evaluation.WorkerConfig(n_cloud_points=1000, render_backend=cfg.render_backend)
-    obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg), evaluation._render_seed(spec))
+    obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg),
+                                  evaluation._render_seed(spec))
     if obs is None:
         raise SystemExit(f"the object is not visible in the rebuilt scene: {why}")
     cloud = np.asarray(obs.points_world)

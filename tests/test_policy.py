@@ -205,7 +205,9 @@ def test_selection_rejects_hand_in_table_and_unreachable(mug_scene):
     T_rel[0, 2, 3] = 0.02
     ik = robot.ik_config_for_scene(scene)
     sel = policy_env.select_candidates(scene, "mug", T_all, energy, T_rel, np.zeros(1), cloud,
-                                       np.eye(4), policy_env.SelectConfig(max_ik_checks=8, min_cloud_between_pads=0), ik)
+                                       np.eye(4),
+                                       policy_env.SelectConfig(max_ik_checks=8,
+                                                               min_cloud_between_pads=0), ik)
     assert sel.grasp_index == 2 and not sel.fallback
     assert sel.rejected["hand_env"] == 1 and sel.rejected["ik_grasp"] == 1
     off = policy_env.select_candidates(scene, "mug", T_all, energy, T_rel, np.zeros(1), cloud,
