@@ -841,8 +841,8 @@ def outcome_dict(record: EpisodeRecord) -> dict:
     return {"grasp_success": bool(record.grasp_success),
             "place_success_teleport": record.place_success_teleport,
             "place_success_physical": record.place_success_physical,
-            "failure_reason": record.failure_stage + (f": {record.detail}" if record.detail
-                                                      else ""),
+            "failure_reason": (record.failure_stage + (f": {record.detail}" if record.detail
+                                                       else "")) if record.failure_stage else "",
             "timings": timings,
             "metadata": {"object": record.object_name, "pose_mode": record.pose_mode,
                          "grasp_index": record.grasp_index, "place_index": record.place_index,
@@ -850,7 +850,8 @@ def outcome_dict(record: EpisodeRecord) -> dict:
                          "success_teleport": record.success_teleport,
                          "success_physical": record.success_physical,
                          "teleport_reason": record.teleport_reason,
-                         "physical_reason": record.physical_reason}}
+                         "physical_reason": record.physical_reason,
+                         "detail": record.detail}}
 
 
 def ensure_parent(path: str | pathlib.Path) -> pathlib.Path:

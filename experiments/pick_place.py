@@ -1,6 +1,7 @@
 """The main job: one NDF pick-and-place episode per task with the shipped weights and demos.
 
-    python -m experiments.pick_place [--tasks mug bowl bottle] [--preset cpu|gpu] [--seed 0]
+    python -m experiments.pick_place [--tasks mug bowl bottle] [--preset cpu|gpu|reference]
+        [--seed 0]
         [--pose upright|arbitrary] [--out-dir results] [--weights DIR] [--demos-root DIR]
 
 For each task: targets from demos/<task>/, one unseen test instance at a random pose, observe
@@ -26,7 +27,7 @@ class PickPlaceConfig:
 
     Attributes:
       tasks: tasks to run, one episode each.
-      preset: ndfjax.policy preset ("cpu": 2-core budget; "gpu": the reference's settings).
+      preset: ndfjax.policy preset ("cpu": 2-core budget; "gpu": the evaluation's; "reference").
       seed: evaluation seed (instance, pose, render, solve key).
       pose: "upright" or "arbitrary".
       out_dir: where the MCAP logs and PNGs go.
@@ -96,7 +97,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", default=["mug", "bowl", "bottle"])
-    p.add_argument("--preset", default="cpu", choices=("cpu", "gpu"))
+    p.add_argument("--preset", default="cpu", choices=("cpu", "gpu", "reference"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
     p.add_argument("--out-dir", default="results")

@@ -140,7 +140,9 @@ def _outcome_text(ep: Episode) -> str:
         lines += [f"grasp success: {_flag(o.get('grasp_success'))}",
                   f"place success (teleport): {_flag(o.get('place_success_teleport'))}",
                   f"place success (physical): {_flag(o.get('place_success_physical'))}",
-                  f"failure reason: {o.get('failure_reason') or '-'}"]
+                  f"failure reason: {o.get('failure_reason') or '-'}"
+                  + (f" (note: {note})" if (note := (o.get("metadata") or {}).get("detail"))
+                     and not o.get("failure_reason") else "")]
         timings = o.get("timings") or {}
         if timings:
             lines += textwrap.wrap("timings: " + ", ".join(
