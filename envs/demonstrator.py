@@ -455,35 +455,12 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POI
 
 def grasp_two_stage(ex: robot.Executor, T_world_tcp_grasp: np.ndarray,
                     preclose_m: float) -> robot.PhaseResult:
-    """envs.robot.grasp with a two-stage close: open, pre-grasp, straight approach, close to
-    `preclose_m` per finger, then fully (the gripper's squeeze, up to 70 N per finger), release
-    the hold.
+    """`envs.robot.grasp` with a two-stage close: first to `preclose_m` per finger, then fully
+    (the gripper's squeeze, up to 70 N per finger), then the hold is released.
 
-    Failure reasons as envs.robot.grasp: "ik_pregrasp", "ik_grasp", "ik_lift",
-    "pregrasp_blocked", "grasp_blocked", "grasp_empty".
+    Failure reasons as envs.robot.grasp.
     """
-    T_grasp = np.asarray(T_world_tcp_grasp, np.float64)
-    open_m = robot.GRIPPER_OPEN_M
-    ex.gripper_ctrl = open_m
-    T_pre = T_grasp.copy()
-    T_pre[:3, 3] -= ex.cfg.pregrasp_offset_m * T_grasp[:3, 2]
-    T_lifted = T_grasp.copy()
-    T_lifted[2, 3] += ex.cfg.lift_height_m
-    q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_grasp, T_lifted], open_m)
-    if q_pre is None:
-        return robot.PhaseResult(False, "ik_pregrasp")
-    if n_ok < 2:
-        return robot.PhaseResult(False, ("ik_grasp", "ik_lift")[n_ok])
-    if ex.move_joints(q_pre, ex.cfg.speed_scale) > ex.cfg.track_tol_rad:
-        return robot.PhaseResult(False, "pregrasp_blocked")
-    if ex.move_joints(paths[0].q_knots[1:], ex.cfg.line_speed_scale) > ex.cfg.track_tol_rad:
-        return robot.PhaseResult(False, "grasp_blocked")
-    ex.gripper(min(robot.GRIPPER_OPEN_M, preclose_m))
-    q_f = ex.gripper(0.0)
-    if np.max(q_f) < ex.cfg.empty_close_m:
-        return robot.PhaseResult(False, "grasp_empty")
-    scene_lib.hold_object(ex.scene, False)
-    return robot.PhaseResult(True, "")
+    return robot.grasp(ex, T_world_tcp_grasp, preclose_m)
 
 
 def motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:

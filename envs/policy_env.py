@@ -20,7 +20,7 @@ runs it in the MuJoCo scene of `envs.scene` and executes the result with `envs.r
    grasp is tried. If no pair passes, the lowest-energy pair is used (`fallback` in the record),
    so selection never makes an episode fail by itself. With selection off, the lowest-energy
    start of each stage is used, as in the reference.
-4. Execution: grasp with a two-stage close (`envs.demonstrator.grasp_two_stage`; the first
+4. Execution: grasp with a two-stage close (`envs.robot.grasp` with `preclose_m`; the first
    stage closes to the observed feature's width, `preclose_opening`), `envs.robot` lift (grasp
    check `envs.tasks.check_grasp`), place (mugs come in along the peg) and release, then
    `envs.tasks.check_place_physical`. The teleport place check
@@ -690,12 +690,10 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
     mcfg = motion_config(scene, cfg)
     ex = robot.Executor(scene, mcfg, log)
     ex.log.next_t = float(scene.data.time)
-    from envs import demonstrator  # its two-stage close is the routine that holds thin rims
-
     preclose = (preclose_opening(sel.T_world_tcp_grasp, cloud_world, hand_boxes(scene.model))
                 if preclose_m is None else float(preclose_m))
     record.selection["preclose_m"] = preclose
-    r = demonstrator.grasp_two_stage(ex, sel.T_world_tcp_grasp, preclose)
+    r = robot.grasp(ex, sel.T_world_tcp_grasp, preclose)  # two-stage close: holds thin rims
     phase_done("grasp")
     if r.success:
         r = robot.lift(ex)

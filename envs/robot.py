@@ -1100,11 +1100,20 @@ def move_line(ex: Executor, T_world_tcp: np.ndarray, reason: str) -> PhaseResult
     return _OK
 
 
-def grasp(ex: Executor, T_world_tcp_grasp: np.ndarray) -> PhaseResult:
+def grasp(ex: Executor, T_world_tcp_grasp: np.ndarray,
+          preclose_m: float | None = None) -> PhaseResult:
     """Open, go to the pre-grasp pose, approach in a straight line, close, release the hold.
 
-    Failure reasons: "ik_pregrasp", "pregrasp_blocked", "ik_grasp", "grasp_blocked",
-    "grasp_empty" (the fingers closed fully).
+    Args:
+        ex: executor.
+        T_world_tcp_grasp: (4, 4) grasp pose of the TCP.
+        preclose_m: if given, a two-stage close: first to this opening per finger (e.g. the
+            grasped feature's half-width plus a few mm), then fully (the 70 N squeeze). Closing
+            at once from fully open can make the pads tunnel through a thin (3-6 mm) rim.
+
+    Failure reasons: "ik_pregrasp", "pregrasp_blocked", "ik_grasp", "ik_lift" (the lift that
+    follows would have no straight path), "grasp_blocked", "grasp_empty" (the fingers closed
+    fully).
     """
     T_grasp = _check_pose(T_world_tcp_grasp, "T_world_tcp_grasp")
     ex.gripper_ctrl = GRIPPER_OPEN_M
@@ -1123,6 +1132,8 @@ def grasp(ex: Executor, T_world_tcp_grasp: np.ndarray) -> PhaseResult:
         return PhaseResult(False, "pregrasp_blocked")
     if ex.move_joints(paths[0].q_knots[1:], ex.cfg.line_speed_scale) > ex.cfg.track_tol_rad:
         return PhaseResult(False, "grasp_blocked")
+    if preclose_m is not None:
+        ex.gripper(min(GRIPPER_OPEN_M, preclose_m))
     q_f = ex.gripper(0.0)
     if np.max(q_f) < ex.cfg.empty_close_m:
         return PhaseResult(False, "grasp_empty")
