@@ -220,13 +220,35 @@ def cloud_points_in_hand(T_world_tcp: np.ndarray, cloud_world: np.ndarray,
       tolerance_m: the boxes are shrunk by this much (points within it of a box face, e.g. a
         surface the finger tips just touch, do not count).
     """
-    T_tcp_world = np.linalg.inv(T_world_tcp)
-    p_tcp = cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
+    p_tcp = _in_tcp(T_world_tcp, cloud_world)
     inside = np.zeros(len(p_tcp), bool)
     for b in boxes:
         p = (p_tcp - b.T_tcp_box[:3, 3]) @ b.T_tcp_box[:3, :3]
         inside |= np.all(np.abs(p) <= b.half_m - tolerance_m, axis=1)
     return int(inside.sum())
+
+
+class _PadGap(NamedTuple):
+    """The space between the open pads, tcp frame: |x| <= half_x, |z| <= half_z, |y| < inner."""
+
+    half_x: float
+    half_z: float
+    inner: float
+
+
+def _pad_gap(boxes: Sequence[HandBox]) -> _PadGap | None:
+    """The open pads' gap (None: no pad boxes)."""
+    pads = [b for b in boxes if b.name.endswith("pad")]
+    if not pads:
+        return None
+    return _PadGap(max(b.half_m[0] for b in pads), max(b.half_m[2] for b in pads),
+                   min(abs(b.T_tcp_box[1, 3]) - b.half_m[1] for b in pads))
+
+
+def _in_tcp(T_world_tcp: np.ndarray, cloud_world: np.ndarray) -> np.ndarray:
+    """(N, 3) cloud points in the TCP frame."""
+    T_tcp_world = np.linalg.inv(T_world_tcp)
+    return cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
 
 
 def cloud_points_between_pads(T_world_tcp: np.ndarray, cloud_world: np.ndarray,
@@ -238,16 +260,12 @@ def cloud_points_between_pads(T_world_tcp: np.ndarray, cloud_world: np.ndarray,
     (measured: 7 of 18 empty mug grasps of the first GPU evaluation had no point there, or only
     points at one pad face).
     """
-    pads = [b for b in boxes if b.name.endswith("pad")]
-    if not pads:
+    gap = _pad_gap(boxes)
+    if gap is None:
         return 0
-    half_x = max(b.half_m[0] for b in pads)
-    pad_z = max(b.half_m[2] for b in pads)
-    inner = min(abs(b.T_tcp_box[1, 3]) - b.half_m[1] for b in pads)
-    T_tcp_world = np.linalg.inv(T_world_tcp)
-    p = cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
-    m = ((np.abs(p[:, 0]) <= half_x) & (np.abs(p[:, 2]) <= pad_z)
-         & (np.abs(p[:, 1]) < inner - margin_m))
+    p = _in_tcp(T_world_tcp, cloud_world)
+    m = ((np.abs(p[:, 0]) <= gap.half_x) & (np.abs(p[:, 2]) <= gap.half_z)
+         & (np.abs(p[:, 1]) < gap.inner - margin_m))
     return int(m.sum())
 
 
@@ -269,19 +287,15 @@ def preclose_opening(T_world_tcp: np.ndarray, cloud_world: np.ndarray, boxes: Se
       opening per finger, metres, in [0, GRIPPER_OPEN_M] (GRIPPER_OPEN_M: nothing between the
       pads, so the first stage does nothing).
     """
-    pads = [b for b in boxes if b.name.endswith("pad")]
-    fingers = [b for b in boxes if "finger" in b.name or b.name.endswith("pad")]
-    if not pads:
+    gap = _pad_gap(boxes)
+    if gap is None:
         return robot.GRIPPER_OPEN_M
-    half_x = max(b.half_m[0] for b in pads)
-    pad_z = max(b.half_m[2] for b in pads)
+    fingers = [b for b in boxes if "finger" in b.name or b.name.endswith("pad")]
     z_lo = min(b.T_tcp_box[2, 3] - b.half_m[2] for b in fingers)  # the fingers' extent along z
     z_hi = max(b.T_tcp_box[2, 3] + b.half_m[2] for b in fingers)
-    inner = min(abs(b.T_tcp_box[1, 3]) - b.half_m[1] for b in pads)  # pad face |y|, open
-    T_tcp_world = np.linalg.inv(T_world_tcp)
-    p = cloud_world @ T_tcp_world[:3, :3].T + T_tcp_world[:3, 3]
-    between = (np.abs(p[:, 0]) <= half_x) & (np.abs(p[:, 1]) < inner)
-    for lo, hi in ((-slab_m, slab_m), (-pad_z, pad_z), (z_lo, z_hi)):
+    p = _in_tcp(T_world_tcp, cloud_world)
+    between = (np.abs(p[:, 0]) <= gap.half_x) & (np.abs(p[:, 1]) < gap.inner)
+    for lo, hi in ((-slab_m, slab_m), (-gap.half_z, gap.half_z), (z_lo, z_hi)):
         m = between & (p[:, 2] >= lo) & (p[:, 2] <= hi)
         if np.any(m):
             return float(np.clip(np.max(np.abs(p[m, 1])) + gap_m, 0.0, robot.GRIPPER_OPEN_M))
