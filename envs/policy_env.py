@@ -451,8 +451,6 @@ def select_candidates(
 
     plan = cfg.check_motion and motion is not None
     if plan:
-        pre_off = np.asarray(motion.preplace_offset_world if preplace_offset_world is None
-                             else preplace_offset_world, np.float64)
         plan_cfg = dataclasses.replace(motion.ik, n_random_restarts=cfg.ik_restarts)
 
     def reachable(T):
@@ -460,26 +458,21 @@ def select_candidates(
         n_ik += 1
         return robot.solve_ik(scene.model, T, q_home, ik_check_cfg).success
 
-    def grasp_motion(Tg, T_pre):
+    def grasp_motion(Tg):
         """(feasible, arm configuration after the lift) of the grasp motion."""
         nonlocal n_ik
         n_ik += 1
-        T_lift = Tg.copy()
-        T_lift[2, 3] += motion.lift_height_m
-        q, paths, n_ok, _ = robot.plan_entry(scene.model, T_pre, [Tg, T_lift], q_home,
-                                             plan_cfg, robot.GRIPPER_OPEN_M,
-                                             motion.n_entry_candidates)
+        T_pre, lines = robot.grasp_waypoints(Tg, motion)
+        q, paths, n_ok, _ = robot.plan_entry(scene.model, T_pre, lines, q_home, plan_cfg,
+                                             robot.GRIPPER_OPEN_M, motion.n_entry_candidates)
         return q is not None and n_ok == 2, (paths[-1].q_knots[-1] if n_ok == 2 else None)
 
     def place_motion(Tp, q_lifted, finger_m):
         nonlocal n_ik
         n_ik += 1
-        T_pre = Tp.copy()
-        T_pre[:3, 3] += pre_off
-        T_retreat = Tp.copy()
-        T_retreat[:3, 3] -= motion.retreat_offset_m * Tp[:3, 2]
-        q, _, n_ok, _ = robot.plan_entry(scene.model, T_pre, [Tp, T_retreat], q_lifted,
-                                         plan_cfg, finger_m, motion.n_entry_candidates)
+        T_pre, lines = robot.place_waypoints(Tp, motion, preplace_offset_world)
+        q, _, n_ok, _ = robot.plan_entry(scene.model, T_pre, lines, q_lifted, plan_cfg,
+                                         finger_m, motion.n_entry_candidates)
         return q is not None and n_ok == 2
 
     # Place starts that pass the cheap geometric test (d), in energy order: grasp-independent.
@@ -523,7 +516,7 @@ def select_candidates(
             if n_ik + (1 if plan else 2) > cfg.max_ik_checks:
                 break
             if plan:
-                ok, q_lifted = grasp_motion(Tg, T_pre)
+                ok, q_lifted = grasp_motion(Tg)
                 finger_m = min(robot.GRIPPER_OPEN_M,
                                preclose_opening(Tg, cloud_world, boxes) if ok else 0.0)
             else:

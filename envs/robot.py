@@ -1078,6 +1078,31 @@ def _offset_along_z(T: np.ndarray, dist_m: float) -> np.ndarray:
     return out
 
 
+def grasp_waypoints(T_world_tcp_grasp: np.ndarray, cfg: MotionConfig
+                    ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(pre-grasp pose, [grasp pose, lifted pose]) of `grasp`'s motion: the pre-grasp
+    `cfg.pregrasp_offset_m` back along the approach (tcp z), the lift `cfg.lift_height_m` up."""
+    T_grasp = np.asarray(T_world_tcp_grasp, np.float64)
+    T_lifted = T_grasp.copy()
+    T_lifted[2, 3] += cfg.lift_height_m
+    return _offset_along_z(T_grasp, -cfg.pregrasp_offset_m), [T_grasp, T_lifted]
+
+
+def place_waypoints(T_world_tcp_place: np.ndarray, cfg: MotionConfig,
+                    preplace_offset_world: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(pre-place pose, [place pose, retreat pose]) of `place`'s motion: the pre-place offset
+    in the world (default `cfg.preplace_offset_world`), the retreat `cfg.retreat_offset_m` back
+    along tcp z."""
+    T_place = np.asarray(T_world_tcp_place, np.float64)
+    off = np.asarray(
+        cfg.preplace_offset_world if preplace_offset_world is None else preplace_offset_world
+    )
+    T_pre = T_place.copy()
+    T_pre[:3, 3] += off
+    return T_pre, [T_place, _offset_along_z(T_place, -cfg.retreat_offset_m)]
+
+
 def move_to_pose(ex: Executor, T_world_tcp: np.ndarray, reason: str) -> PhaseResult:
     """Free joint-space move to a TCP pose (IK with restarts). Fails with `reason`."""
     res = ex.ik(T_world_tcp, ex.q_arm())
@@ -1117,9 +1142,7 @@ def grasp(ex: Executor, T_world_tcp_grasp: np.ndarray,
     """
     T_grasp = _check_pose(T_world_tcp_grasp, "T_world_tcp_grasp")
     ex.gripper_ctrl = GRIPPER_OPEN_M
-    T_pre = _offset_along_z(T_grasp, -ex.cfg.pregrasp_offset_m)
-    T_lifted = T_grasp.copy()
-    T_lifted[2, 3] += ex.cfg.lift_height_m
+    T_pre, (_, T_lifted) = grasp_waypoints(T_grasp, ex.cfg)
     # Choose a pre-grasp configuration from which the approach and the lift are both feasible.
     q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_grasp, T_lifted], GRIPPER_OPEN_M)
     if q_pre is None:
@@ -1175,12 +1198,7 @@ def place(
     "place_blocked_released" (opened where it stopped, retreated) instead of "place_blocked".
     """
     T_place = _check_pose(T_world_tcp_place, "T_world_tcp_place")
-    off = np.asarray(
-        ex.cfg.preplace_offset_world if preplace_offset_world is None else preplace_offset_world
-    )
-    T_pre = T_place.copy()
-    T_pre[:3, 3] += off
-    T_retreat = _offset_along_z(T_place, -ex.cfg.retreat_offset_m)
+    T_pre, (_, T_retreat) = place_waypoints(T_place, ex.cfg, preplace_offset_world)
     q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_place, T_retreat], ex.finger_opening())
     if q_pre is None:
         return PhaseResult(False, "ik_preplace")

@@ -107,7 +107,8 @@ class PolicyConfig:
         "gpu": the evaluation's: grasp 128 starts, the best 16 after 25 iterations run on to 300;
           place 256 starts, the best 16 after 25 run on to 300; 300 query points; 1000 cloud
           points (as in training and in the demos); the grasp post-process on; 25 trials per
-          jitted call. About 0.4 s of H100 time per trial (docs/POLICY.md).
+          jitted call. 0.24-0.29 s per trial in the batched solve on an H200 / H100
+          (docs/POLICY.md).
         "cpu": for the 2-core CPU main job (under 5 min for three tasks): grasp 32 starts, the
           best 8 after 25 iterations run on to 150; place 64 starts, the best 8 run on to 200;
           150 query points; 1000 cloud points (the network was trained and the demos recorded
