@@ -24,6 +24,15 @@ Randomisation (the reference's, in metric units):
   * Arbitrary: mug roll, pitch, yaw each U[-pi/3, pi/3] then a random yaw about world z; bowl and
     bottle roll and pitch U[-pi/3, pi/3] then a random yaw. The object is held in the air, its
     lowest point U[0.02, 0.06] m above the table (the reference also holds it until grasped).
+  * Any (ours; neither the paper nor its code evaluates it): orientation uniform on SO(3), the
+    lowest point ANY_DROP_M above the table, then the object is released and falls onto the
+    table, where it comes to rest in a stable pose (on its side, upside down, upright):
+    `envs.scene.settle_object`, at most ANY_SETTLE_MAX_S of physics. Only then is it observed
+    and grasped. Demonstrations stay upright, as in the paper.
+
+Seeds (docs/EVALUATION.md): seed 0 is the development seed (replays, tuning, ablations); test
+seeds 1, 2 and 3 are for reporting only. Each (cell, seed) run writes its own JSON; the report
+(`experiments.eval_report`) pools seeds.
 """
 
 from __future__ import annotations
@@ -40,10 +49,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-POSE_MODES = ("upright", "arbitrary")
-METRICS = ("grasp", "place_teleport", "place_physical", "overall_teleport", "overall_physical")
+POSE_MODES = ("upright", "arbitrary", "any")
+METRICS = ("grasp", "place_teleport", "place_physical", "overall_teleport", "overall_physical",
+           "place_teleport_lax", "overall_teleport_lax")
+DEV_SEED = 0
+TEST_SEEDS = (1, 2, 3)
 TABLE_XY_HALF_M = 0.10
 ARBITRARY_LIFT_M = (0.02, 0.06)
+ANY_DROP_M = 0.02  # lowest point above the table when the object is let go ("any" poses)
+ANY_SETTLE_MAX_S = 4.0  # at most this much physics for it to come to rest
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 # Metric size ranges of external meshes per category: (size_axis, low, high) in metres.
 MESH_SIZE_RANGES = {"mug": ("height", 0.07, 0.13), "bowl": ("diameter", 0.10, 0.20),
                     "bottle": ("height", 0.15, 0.30)}
@@ -76,36 +91,72 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def summarise(records: Sequence[dict]) -> dict:
-    """Success rates with 95% Wilson intervals and failure counts of episode records.
+_FLAG_OF_METRIC = {
+    "grasp": "grasp_success", "place_teleport": "place_success_teleport",
+    "place_physical": "place_success_physical", "overall_teleport": "success_teleport",
+    "overall_physical": "success_physical", "place_teleport_lax": "place_success_teleport_lax",
+    "overall_teleport_lax": "success_teleport_lax",
+}
 
-    Every rate is over all trials (a stage not reached counts as a failure).
 
-    Returns:
-      {"n": n, metric: {"k", "rate", "ci95"}, "failures": {stage: count}}.
-    """
+def _rates(records: Sequence[dict]) -> dict:
     n = len(records)
-    flags = {
-        "grasp": [bool(r["grasp_success"]) for r in records],
-        "place_teleport": [bool(r["place_success_teleport"]) for r in records],
-        "place_physical": [bool(r["place_success_physical"]) for r in records],
-        "overall_teleport": [bool(r["success_teleport"]) for r in records],
-        "overall_physical": [bool(r["success_physical"]) for r in records],
-    }
     out: dict[str, Any] = {"n": n}
     for m in METRICS:
-        k = int(sum(flags[m]))
+        field = _FLAG_OF_METRIC[m]
+        if records and not all(field in r for r in records):
+            # Records written before this field existed: not measured (None), not a failure.
+            out[m] = {"k": None, "rate": None, "ci95": [0.0, 1.0]}
+            continue
+        k = int(sum(bool(r[field]) for r in records))
         out[m] = {"k": k, "rate": (k / n) if n else None, "ci95": list(wilson_interval(k, n))}
-    failures: dict[str, int] = {}
+    return out
+
+
+def _count(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        if v:
+            out[v] = out.get(v, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def object_key(record: dict) -> str:
+    """The object a record is about: the mesh file, else `test-<procedural seed>`."""
+    if record.get("mesh_path"):
+        return str(record["mesh_path"])
+    return str(record.get("object_name", "?")).split("@")[0]
+
+
+def summarise(records: Sequence[dict]) -> dict:
+    """Success rates with 95% Wilson intervals, failure counts and breakdowns of records.
+
+    Every rate is over all trials (a stage not reached counts as a failure). Records of several
+    seeds are pooled (the intervals count every trial); `per_seed` gives each seed's rates, so
+    the spread between seeds shows.
+
+    Returns:
+      {"n": n, metric: {"k", "rate", "ci95"}, "failures": {stage: count},
+       "teleport_failures": {reason: count}, "seeds": [...],
+       "per_seed": {seed: {"n", metric: {...}}}, "per_object": {object: {"n", metric: {...},
+       "failures": {...}}}, "errors": n, "first_error": str}.
+    """
+    out = _rates(records)
+    out["failures"] = _count(r["failure_stage"] for r in records)
+    out["teleport_failures"] = _count(r["teleport_reason"] for r in records
+                                      if r["place_success_teleport"] is False)
+    seeds = sorted({int(r["seed"]) for r in records})
+    out["seeds"] = seeds
+    out["per_seed"] = {str(sd): _rates([r for r in records if int(r["seed"]) == sd])
+                       for sd in seeds}
+    groups: dict[str, list] = {}
     for r in records:
-        if r["failure_stage"]:
-            failures[r["failure_stage"]] = failures.get(r["failure_stage"], 0) + 1
-    out["failures"] = dict(sorted(failures.items()))
-    tele = {}
-    for r in records:
-        if r["place_success_teleport"] is False and r["teleport_reason"]:
-            tele[r["teleport_reason"]] = tele.get(r["teleport_reason"], 0) + 1
-    out["teleport_failures"] = dict(sorted(tele.items()))
+        groups.setdefault(object_key(r), []).append(r)
+    out["per_object"] = {k: {**_rates(v), "failures": _count(r["failure_stage"] for r in v)}
+                         for k, v in sorted(groups.items())}
+    errors = [r for r in records if r["failure_stage"] == "error"]
+    out["errors"] = len(errors)
+    out["first_error"] = errors[0]["detail"] if errors else ""
     return out
 
 
@@ -120,10 +171,11 @@ class TrialSpec(NamedTuple):
     Attributes:
       index: trial index (0..trials-1).
       task: "mug", "bowl" or "bottle".
-      pose_mode: "upright" or "arbitrary".
+      pose_mode: one of POSE_MODES.
       seed: the evaluation seed.
       instance_seed: ndfjax.shapes seed of the instance (-1 for an external mesh).
       mesh_path: external mesh file, or "".
+      up_axis: which axis of the mesh file points up.
     """
 
     index: int
@@ -132,11 +184,45 @@ class TrialSpec(NamedTuple):
     seed: int
     instance_seed: int
     mesh_path: str
+    up_axis: str = "z"
+
+
+def expand_meshes(paths: Sequence[str]) -> tuple[str, ...]:
+    """Mesh files from files, folders (their mesh files, recursively) and glob patterns,
+    sorted within each argument, duplicates removed.
+
+    Raises:
+      ValueError: an argument names nothing, or a folder/pattern holds no mesh file.
+    """
+    import glob
+
+    out: list[str] = []
+    for p in paths:
+        if os.path.isfile(p):
+            found = [p]
+        elif os.path.isdir(p):
+            found = sorted(str(f) for f in pathlib.Path(p).rglob("*")
+                           if f.is_file() and f.suffix.lower() in MESH_SUFFIXES)
+            if not found:
+                raise ValueError(f"folder {p!r} holds no mesh file ({', '.join(MESH_SUFFIXES)})")
+        elif any(c in p for c in "*?["):
+            found = sorted(f for f in glob.glob(p, recursive=True)
+                           if os.path.isfile(f) and pathlib.Path(f).suffix.lower()
+                           in MESH_SUFFIXES)
+            if not found:
+                raise ValueError(f"pattern {p!r} matches no mesh file")
+        else:
+            raise ValueError(f"mesh {p!r} is neither a file, a folder nor a glob pattern")
+        out.extend(f for f in found if f not in out)
+    return tuple(out)
 
 
 def make_trials(task: str, pose_mode: str, n: int, seed: int,
-                meshes: Sequence[str] = ()) -> list[TrialSpec]:
-    """n trials: test-split instances (or the given mesh files, in turn)."""
+                meshes: Sequence[str] = (), up_axis: str = "z") -> list[TrialSpec]:
+    """n trials: test-split instances (or the given mesh files, in turn).
+
+    Seed s draws its own block of test instances (disjoint blocks for seeds 0-3 at n <= 10,000).
+    """
     from envs.scene import TASKS
 
     if task not in TASKS:
@@ -145,11 +231,13 @@ def make_trials(task: str, pose_mode: str, n: int, seed: int,
         raise ValueError(f"unknown pose {pose_mode!r}; choose one of {POSE_MODES}")
     if n < 1:
         raise ValueError(f"trials must be >= 1, got {n}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
     for m in meshes:
         if not os.path.isfile(m):
             raise ValueError(f"mesh file {m!r} does not exist")
     if meshes:
-        return [TrialSpec(i, task, pose_mode, seed, -1, str(meshes[i % len(meshes)]))
+        return [TrialSpec(i, task, pose_mode, seed, -1, str(meshes[i % len(meshes)]), up_axis)
                 for i in range(n)]
     from ndfjax import shapes
 
@@ -172,7 +260,8 @@ def trial_asset(spec: TrialSpec):
 
         axis, lo, hi = MESH_SIZE_RANGES[spec.task]
         size = float(_rng(spec, 3).uniform(lo, hi))
-        inst = mesh_io.load_mesh_instance(spec.mesh_path, spec.task, size, size_axis=axis)
+        inst = mesh_io.load_mesh_instance(spec.mesh_path, spec.task, size, size_axis=axis,
+                                          up_axis=spec.up_axis)
         asset = scene_lib.ObjectAsset(np.asarray(inst.mesh.vertices, np.float64),
                                       np.asarray(inst.mesh.faces, np.int32), tuple(inst.pieces),
                                       name=inst.name)
@@ -193,14 +282,30 @@ def _rot(axis: int, a: float) -> np.ndarray:
     return R
 
 
+def uniform_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) rotation uniform on SO(3) (a normalised 4-d Gaussian is a uniform unit
+    quaternion)."""
+    w, x, y, z = (q := rng.normal(size=4)) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
 def sample_start_pose(spec: TrialSpec, vertices_obj: np.ndarray) -> np.ndarray:
-    """T_world_obj (4, 4) of a trial's start (see the module docstring)."""
+    """T_world_obj (4, 4) of a trial's start (see the module docstring); for "any" poses the
+    pose the object is dropped from (`build_trial_scene` lets it come to rest)."""
     rng = _rng(spec, 0)
     xy = rng.uniform(-TABLE_XY_HALF_M, TABLE_XY_HALF_M, 2)
     T = np.eye(4)
     if spec.pose_mode == "upright":
         T[:3, :3] = _rot(2, rng.uniform(-np.pi, np.pi))
         T[:2, 3] = xy
+        return T
+    if spec.pose_mode == "any":
+        R = uniform_rotation(rng)
+        T[:3, :3] = R
+        T[:2, 3] = xy
+        T[2, 3] = ANY_DROP_M - float(np.min(vertices_obj @ R[2]))
         return T
     lim = np.pi / 3
     roll, pitch = rng.uniform(-lim, lim, 2)
@@ -214,13 +319,17 @@ def sample_start_pose(spec: TrialSpec, vertices_obj: np.ndarray) -> np.ndarray:
 
 
 def build_trial_scene(spec: TrialSpec):
-    """(scene, T_world_obj_start, object name): the scene reset with the object held."""
+    """(scene, T_world_obj_start, object name): the scene reset with the object held at its
+    start pose ("any": where it came to rest after the drop; deterministic on one machine)."""
     from envs import scene as scene_lib
 
     asset, name = trial_asset(spec)
     T = sample_start_pose(spec, asset.vertices)
     scene = scene_lib.build_scene(scene_lib.SceneConfig(task=spec.task), asset)
     scene_lib.reset_to_home(scene, T)
+    if spec.pose_mode == "any":
+        T = scene_lib.settle_object(scene, ANY_SETTLE_MAX_S)
+        scene_lib.reset_to_home(scene, T)
     return scene, T, name
 
 
@@ -296,7 +405,8 @@ def execute_trial(args) -> dict:
     from envs import policy_env
 
     rec = policy_env.EpisodeRecord(trial=spec.index, seed=spec.seed, task=spec.task,
-                                   pose_mode=spec.pose_mode, object_name=obs["object_name"])
+                                   pose_mode=spec.pose_mode, object_name=obs["object_name"],
+                                   instance_seed=spec.instance_seed, mesh_path=spec.mesh_path)
     rec.timings["render"] = float(obs["render_s"])
     if obs["reason"].startswith("error:"):
         rec.failure_stage, rec.detail = "error", obs["reason"]
@@ -390,7 +500,8 @@ class EvalConfig:
     Attributes:
       task, pose: what to evaluate.
       trials: number of trials.
-      seed: evaluation seed (instances, poses, renders, solves).
+      seed: evaluation seed (instances, poses, renders, solves): DEV_SEED for development,
+        TEST_SEEDS for reported numbers (docs/EVALUATION.md).
       workers: processes for phases 1 and 3.
       preset: ndfjax.policy preset, "gpu" or "cpu".
       select: candidate selection on (False: lowest energy, the reference's rule).
@@ -407,6 +518,7 @@ class EvalConfig:
       max_ik_checks: IK feasibility checks allowed per episode in the selection (24, as the
         main job: with 16 surviving place starts, 12 were often used up by the first grasp).
       place_frame: PolicyConfig.place_frame override (None: the preset's).
+      up_axis: which axis of the external mesh files points up ("z", "y", "-x", ...).
     """
 
     task: str = "mug"
@@ -429,6 +541,7 @@ class EvalConfig:
     solve_chunk: int | None = None
     max_ik_checks: int = 24
     place_frame: str | None = None
+    up_axis: str = "z"
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
@@ -512,7 +625,7 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
     if targets is None:
         targets, T_world_fixture = task_targets(cfg.task, cfg.demos, params, net_cfg, policy_cfg)
     times["setup"] = time.perf_counter() - t0
-    trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes)
+    trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes, cfg.up_axis)
     wcfg = WorkerConfig(n_cloud_points=policy_cfg.n_cloud_points,
                         render_backend=cfg.render_backend,
                         render_downscale=cfg.render_downscale, keep_images=bool(cfg.log_mcap),
@@ -542,65 +655,55 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
 # ----------------------------------------------------------------------------------------------
 
 
-def _row_label(cfg: EvalConfig) -> str:
-    parts = [cfg.task, cfg.pose, cfg.preset, "select" if cfg.select else "noselect"]
-    if cfg.grasp_refine:
+def row_label(cfg: dict) -> str:
+    """The table label of a run (its config as a dict): task, pose, preset, selection, options
+    and tag, without the seed (runs that differ only in their seed are pooled)."""
+    parts = [cfg["task"], cfg["pose"], cfg["preset"], "select" if cfg["select"] else "noselect"]
+    if cfg.get("grasp_refine"):
         parts.append("refine")
-    if cfg.place_frame:
-        parts.append(f"{cfg.place_frame}-frame")
-    if cfg.meshes:
+    if cfg.get("place_frame"):
+        parts.append(f"{cfg['place_frame']}-frame")
+    if cfg.get("meshes"):
         parts.append("meshes")
-    if cfg.tag and cfg.tag not in parts and f"{cfg.tag}-frame" not in parts:
-        parts.append(cfg.tag)
+    tag = cfg.get("tag", "")
+    if tag and tag not in parts and f"{tag}-frame" not in parts:
+        parts.append(tag)
     return " ".join(parts)
 
 
-def _fmt(m: dict) -> str:
-    lo, hi = m["ci95"]
-    return f"{m['rate']:.2f} [{lo:.2f}, {hi:.2f}]" if m["rate"] is not None else "-"
-
-
-TABLE_HEADER = ("| run | n | grasp | place (teleport) | overall (teleport) | place (physical) | "
-                "overall (physical) | failures |\n|---|---|---|---|---|---|---|---|\n")
+def result_path(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None) -> pathlib.Path:
+    """results/eval_<task>_<pose>[_<tag>]_s<seed>.json of a run."""
+    out = pathlib.Path(out_dir if out_dir is not None else cfg.out_dir)
+    name = f"eval_{cfg.task}_{cfg.pose}" + (f"_{cfg.tag}" if cfg.tag else "") + f"_s{cfg.seed}"
+    return out / f"{name}.json"
 
 
 def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: dict,
-                  out_dir: str | pathlib.Path | None = None) -> tuple[pathlib.Path, pathlib.Path]:
-    """Writes results/eval_<task>_<pose>[_<tag>].json and updates results/RESULTS_TABLE.md.
-
-    The Markdown table has one row per run label (task, pose, preset, selection, tag); a rerun
-    replaces its row.
+                  out_dir: str | pathlib.Path | None = None) -> pathlib.Path:
+    """Writes one run's results/eval_<task>_<pose>[_<tag>]_s<seed>.json (config, summary, phase
+    wall times, every record), atomically. `experiments.eval_report` pools runs into tables
+    and figures.
 
     Returns:
-      (json path, table path).
+      The JSON path.
     """
-    out = pathlib.Path(out_dir if out_dir is not None else cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    name = f"eval_{cfg.task}_{cfg.pose}" + (f"_{cfg.tag}" if cfg.tag else "")
-    js = out / f"{name}.json"
+    js = result_path(cfg, out_dir)
+    js.parent.mkdir(parents=True, exist_ok=True)
+    if js.is_file():
+        try:
+            old = row_label(json.loads(js.read_text())["config"])
+        except (ValueError, KeyError):
+            old = None
+        if old is not None and old != row_label(dataclasses.asdict(cfg)):
+            raise ValueError(f"{js} holds another run ({old}); give this one a --tag so that it "
+                             "does not overwrite it")
     payload = {"config": dataclasses.asdict(cfg), "summary": summary, "phase_wall_s": times,
                "records": records}
-    _write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
-    label = _row_label(cfg)
-    fails = ", ".join(f"{k} {v}" for k, v in summary["failures"].items()) or "-"
-    row = (f"| {label} | {summary['n']} | {_fmt(summary['grasp'])} | "
-           f"{_fmt(summary['place_teleport'])} | {_fmt(summary['overall_teleport'])} | "
-           f"{_fmt(summary['place_physical'])} | {_fmt(summary['overall_physical'])} | "
-           f"{fails} |\n")
-    table = out / "RESULTS_TABLE.md"
-    rows = []
-    if table.is_file():
-        for line in table.read_text().splitlines(keepends=True):
-            if line.startswith("| ") and not line.startswith("| run ") and \
-                    line.split("|")[1].strip() != label:
-                rows.append(line)
-    rows.append(row)
-    _write_atomic(table, "# Evaluation results\n\nRates with 95% Wilson intervals; "
-                  "see docs/POLICY.md.\n\n" + TABLE_HEADER + "".join(sorted(rows)))
-    return js, table
+    write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
+    return js
 
 
-def _write_atomic(path: pathlib.Path, text: str) -> None:
+def write_atomic(path: pathlib.Path, text: str) -> None:
     """Writes a temporary file beside `path` and renames it (no half-written results)."""
     tmp = path.with_name(f".{path.name}.partial")
     tmp.write_text(text)

@@ -548,12 +548,18 @@ class EpisodeRecord:
     """Outcome of one episode (JSON-ready via `to_dict`).
 
     Attributes:
-      trial: trial index; seed: the evaluation seed; task; pose_mode ("upright"/"arbitrary");
+      trial: trial index; seed: the evaluation seed; task; pose_mode (evaluation.POSE_MODES);
       object_name: instance label (e.g. "test-1000003" or a mesh file name).
+      instance_seed: ndfjax.shapes seed of a procedural object (-1: an external mesh).
+      mesh_path: the external mesh file ("" for a procedural object).
       grasp_success: the grasp check after lifting.
-      place_success_teleport: the reference's teleport check (None: not evaluated).
+      place_success_teleport: the teleport check, upright where the task requires it (None: not
+        evaluated).
+      place_success_teleport_lax: the reference's teleport check (no upright condition).
       place_success_physical: the full execution's check (None: not reached).
+      place_success_physical_lax: the same without the upright condition.
       success_teleport: grasp AND teleport place. success_physical: grasp AND physical place.
+      success_teleport_lax: grasp AND the reference's teleport place.
       failure_stage: "" when the physical pipeline succeeded, else one of FAILURE_STAGES.
       detail: the failing step's own reason (motion phase reason, check reason, error).
       grasp_index, place_index: chosen starts (-1: none). grasp_energy, place_energy: theirs.
@@ -571,10 +577,15 @@ class EpisodeRecord:
     task: str
     pose_mode: str
     object_name: str
+    instance_seed: int = -1
+    mesh_path: str = ""
     grasp_success: bool = False
     place_success_teleport: bool | None = None
+    place_success_teleport_lax: bool | None = None
     place_success_physical: bool | None = None
+    place_success_physical_lax: bool | None = None
     success_teleport: bool = False
+    success_teleport_lax: bool = False
     success_physical: bool = False
     failure_stage: str = ""
     detail: str = ""
@@ -690,6 +701,7 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
     t0 = time.perf_counter()
     tele = tasks.check_place_teleport(scene, task, sel.T_world_obj_place)
     record.place_success_teleport = bool(tele.success)
+    record.place_success_teleport_lax = bool(tele.success_lax)
     record.teleport_reason = tele.reason
     record.timings["teleport"] = time.perf_counter() - t0
 
@@ -732,6 +744,7 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                 phys = tasks.check_place_physical(scene, task)
                 phase_done("settled")
                 record.place_success_physical = bool(phys.success)
+                record.place_success_physical_lax = bool(phys.success_lax)
                 record.physical_reason = phys.reason
                 if released:
                     record.detail = "place_blocked_released"
@@ -740,6 +753,8 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                     record.detail = phys.reason + (" (place_blocked_released)" if released
                                                    else "")
     record.success_teleport = bool(record.grasp_success and record.place_success_teleport)
+    record.success_teleport_lax = bool(record.grasp_success and
+                                       record.place_success_teleport_lax)
     record.success_physical = bool(record.grasp_success and record.place_success_physical)
     record.timings["execute"] = time.perf_counter() - t0
     record.poses["T_world_obj_final"] = scene_lib.get_object_pose(scene).tolist()

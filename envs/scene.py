@@ -580,6 +580,39 @@ def reset_to_home(scene: Scene, T_world_obj: np.ndarray | None = None) -> None:
     mujoco.mj_forward(scene.model, scene.data)
 
 
+def settle_object(scene: Scene, max_s: float, speed_tol: float = 0.005,
+                  rest_s: float = 0.3) -> np.ndarray:
+    """Release the object and let it fall and come to rest; returns its resting pose (4, 4).
+
+    Steps the physics with the hold off (robot holding its commanded pose) until the object's
+    linear speed stays below `speed_tol` m/s and its angular speed below 10 * `speed_tol` rad/s
+    for `rest_s` seconds, or `max_s` seconds have passed (a slowly rolling bottle is then taken
+    where it is). The scene is left in that state, the hold off.
+
+    Args:
+      scene: the scene with an object.
+      max_s: most simulated time, seconds.
+      speed_tol: rest threshold, m/s.
+      rest_s: how long it must stay below the threshold, seconds.
+    """
+    _require_object(scene)
+    if max_s <= 0:
+        raise ValueError(f"max_s must be > 0, got {max_s}")
+    hold_object(scene, False)
+    m, d = scene.model, scene.data
+    dt = m.opt.timestep
+    v = scene.object_qvel_adr
+    still = 0.0
+    for _ in range(int(round(max_s / dt))):
+        mujoco.mj_step(m, d)
+        lin = np.linalg.norm(d.qvel[v:v + 3])
+        ang = np.linalg.norm(d.qvel[v + 3:v + 6])
+        still = still + dt if (lin < speed_tol and ang < 10 * speed_tol) else 0.0
+        if still >= rest_s:
+            break
+    return get_object_pose(scene)
+
+
 # ----------------------------------------------------------------------------------------------
 # Contacts
 

@@ -14,7 +14,10 @@ is assumed from the commanded motion):
     fixture (rack or shelf), the object reset to the predicted place pose with zero velocity,
     TELEPORT_DURATION_S (1 s) of physics; success if the object then touches the fixture and is
     still near it (its height above `TaskSpec.min_height_m`, so an object that slid off and came
-    to rest on the rack's floor plate does not count). The scene's state is restored afterwards.
+    to rest on the rack's floor plate does not count) and, for bowl and bottle, is upright (the
+    same UPRIGHT_MAX_TILT_DEG as the physical check: an upside-down bottle resting on the shelf
+    fails). The scene's state is restored afterwards. The reference's own check has no upright
+    condition; `PlaceCheck.success_lax` is that check, reported beside ours.
   * `check_place_physical`: the full execution's check, after release: PHYSICAL_SETTLE_S (4 s) of
     physics with every contact on; success if the object touches the fixture, touches neither
     table, floor nor robot, is still near the fixture, and, for bowl and bottle, is upright: the
@@ -64,7 +67,7 @@ class TaskSpec:
       name: one of TASKS.
       category: ndfjax.shapes category of its objects.
       fixture: "rack" or "shelf".
-      upright_required: the physical place check also requires an upright object.
+      upright_required: both place checks (teleport and physical) require an upright object.
       min_height_margin_m: the object's centre of mass must stay above the fixture's reference
         height (rack: the peg's height at the pole; shelf: the plate top) minus this margin.
     """
@@ -248,6 +251,8 @@ class PlaceCheck:
       upright: tilt_deg <= UPRIGHT_MAX_TILT_DEG.
       T_world_obj_final: (4, 4) object pose at the end.
       reason: "" on success, else the first failed condition.
+      success_lax: the same criterion without the upright condition (the reference's lax
+        check: for the teleport check, touching the fixture and still near it).
     """
 
     success: bool
@@ -261,6 +266,7 @@ class PlaceCheck:
     upright: bool
     T_world_obj_final: np.ndarray
     reason: str
+    success_lax: bool
 
 
 def _require_object(scene: scene_lib.Scene) -> None:
@@ -365,7 +371,8 @@ def evaluate_place(scene: scene_lib.Scene, task: str, require_upright: bool,
     elif require_upright and not upright:
         reason = "not_upright"
     return PlaceCheck(reason == "", touches_fixture, touches_table, touches_floor, touches_robot,
-                      height_ok, com_z, tilt, upright, T, reason)
+                      height_ok, com_z, tilt, upright, T, reason,
+                      success_lax=reason in ("", "not_upright"))
 
 
 def _step(scene: scene_lib.Scene, duration_s: float) -> None:
@@ -375,9 +382,11 @@ def _step(scene: scene_lib.Scene, duration_s: float) -> None:
 
 def check_place_teleport(scene: scene_lib.Scene, task: str, T_world_obj_place: np.ndarray,
                          duration_s: float = TELEPORT_DURATION_S) -> PlaceCheck:
-    """The reference's place check: only object-fixture contacts, object reset to the predicted
-    place pose (zero velocity, hold released), `duration_s` of physics, then touching the
-    fixture and still near it. The scene's state (physics, contacts, hold) is restored afterwards.
+    """The reference's place check, made honest: only object-fixture contacts, object reset to
+    the predicted place pose (zero velocity, hold released), `duration_s` of physics, then
+    touching the fixture, still near it and, where the task requires it (bowl, bottle), upright
+    as in the physical check. `success_lax` is the reference's criterion (no upright
+    condition). The scene's state (physics, contacts, hold) is restored afterwards.
 
     Args:
       scene: the scene (any state).
@@ -397,7 +406,8 @@ def check_place_teleport(scene: scene_lib.Scene, task: str, T_world_obj_place: n
         scene_lib.set_object_pose(scene, T_world_obj_place)
         scene_lib.hold_object(scene, False)
         _step(scene, duration_s)
-        return evaluate_place(scene, task, require_upright=False, require_free=False)
+        return evaluate_place(scene, task, require_upright=task_spec(task).upright_required,
+                              require_free=False)
     finally:
         m.geom_contype[:] = saved_contype
         m.geom_conaffinity[:] = saved_conaff

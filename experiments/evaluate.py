@@ -1,16 +1,19 @@
 """Evaluate the NDF policy on unseen test instances: success rates with 95% Wilson intervals.
 
-    python -m experiments.evaluate --task mug --pose upright --trials 100 --seed 0 \
+    python -m experiments.evaluate --task mug --pose upright --trials 100 --seeds 1 2 3 \
         [--workers W] [--preset gpu|cpu|reference] [--no-select] [--grasp-refine] \
-        [--log-mcap DIR] [--mesh PATH ...] [--demos DIR] [--weights DIR] [--teleport-only] \
-        [--tag NAME]
-    python -m experiments.evaluate --task all --pose all --trials 100 --workers 14  # six cells
+        [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
+        [--weights DIR] [--teleport-only] [--tag NAME]
+    python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
-Phases: (1) workers build scenes and render clouds, (2) the main process solves all trials in
-batched jitted calls, (3) workers select, execute and check. Writes
-results/eval_<task>_<pose>[_<tag>].json and updates results/RESULTS_TABLE.md; prints the wall time
-of each phase. `all` runs every task and/or pose in one process (one compilation, one worker pool).
-Headless machines: set MUJOCO_GL=egl (else rendering falls back to ray casting).
+Seeds: 0 is the development seed (replays, tuning, ablations); the test seeds 1, 2, 3 (the
+default) are for reported numbers only (docs/EVALUATION.md). Phases: (1) workers build scenes
+and render clouds, (2) the main process solves all trials in batched jitted calls, (3) workers
+select, execute and check. Each (cell, seed) writes results/eval_<task>_<pose>[_<tag>]_s<seed>.json;
+then the report (`experiments.eval_report`) pools the seeds of every run in the folder into
+RESULTS_TABLE.md, eval_summary.png and eval_failures.png. `all` runs every task and/or pose in
+one process (one compilation, one worker pool). Exits with status 1 when any trial ended in an
+error (printing the first). Headless machines: set MUJOCO_GL=egl (else ray casting).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 
 from envs import evaluation
@@ -29,12 +33,13 @@ def main(cfg: evaluation.EvalConfig) -> dict:
     return run_cells([cfg])[0]
 
 
-def run_cells(cfgs: list[evaluation.EvalConfig], policy=None) -> list[dict]:
+def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = True) -> list[dict]:
     """Evaluates several cells (same weights and preset) in one process and one worker pool.
 
     Args:
-      cfgs: the cells.
+      cfgs: the cells (one per task, pose and seed).
       policy: (params, net_cfg, policy_cfg), or None for `evaluation.load_policy(cfgs[0])`.
+      report: rebuild the pooled table and figures of each output folder afterwards.
     """
     t_all = time.perf_counter()
     params, net_cfg, policy_cfg = policy or evaluation.load_policy(cfgs[0])
@@ -51,66 +56,117 @@ def run_cells(cfgs: list[evaluation.EvalConfig], policy=None) -> list[dict]:
             records, summary, times = evaluation.evaluate(cfg, params, net_cfg, policy_cfg,
                                                           *targets[key], pool=pool)
             times["total"] = time.perf_counter() - t0
-            js, table = evaluation.write_results(cfg, records, summary, times)
-            print(f"== {cfg.task} {cfg.pose}")
-            print(json.dumps(summary, indent=1))
+            js = evaluation.write_results(cfg, records, summary, times)
+            brief = {k: v for k, v in summary.items() if k not in ("per_object", "per_seed")}
+            print(f"== {cfg.task} {cfg.pose} seed {cfg.seed}")
+            print(json.dumps(brief, indent=1))
             print("  ".join(f"{phase} {s:.1f} s" for phase, s in times.items()))
-            print(f"wrote {js} and {table}")
+            print(f"wrote {js}")
             summaries.append(summary)
     finally:
         if pool is not None:
             pool.close()
             pool.join()
+    if report:
+        from experiments import eval_report
+
+        for out_dir in sorted({c.out_dir for c in cfgs}):
+            for path in eval_report.write_report(out_dir):
+                print(f"wrote {path}")
     if len(cfgs) > 1:
         print(f"all {len(cfgs)} cells: {time.perf_counter() - t_all:.1f} s wall")
-        for cfg, s in zip(cfgs, summaries, strict=True):
-            print(f"{cfg.task:6s} {cfg.pose:9s} grasp {s['grasp']['rate']:.2f}  overall teleport "
-                  f"{s['overall_teleport']['rate']:.2f}  physical "
-                  f"{s['overall_physical']['rate']:.2f}  failures {s['failures']}")
+    for cfg, s in zip(cfgs, summaries, strict=True):
+        print(f"{cfg.task:6s} {cfg.pose:9s} seed {cfg.seed}: grasp {s['grasp']['rate']:.2f}  "
+              f"overall teleport {s['overall_teleport']['rate']:.2f} (lax "
+              f"{s['overall_teleport_lax']['rate']:.2f})  physical "
+              f"{s['overall_physical']['rate']:.2f}  failures {s['failures']}")
     return summaries
 
 
-def expand(cfg: evaluation.EvalConfig, task: str, pose: str) -> list[evaluation.EvalConfig]:
-    """The cells of `--task` x `--pose` ("all" = every task / pose)."""
+def expand(cfg: evaluation.EvalConfig, task: str, pose: str,
+           seeds=None) -> list[evaluation.EvalConfig]:
+    """The cells of `--task` x `--pose` x `--seeds` ("all" = every task / pose)."""
     tasks = TASKS if task == "all" else (task,)
     poses = evaluation.POSE_MODES if pose == "all" else (pose,)
-    return [dataclasses.replace(cfg, task=t, pose=p) for t in tasks for p in poses]
+    seeds = (cfg.seed,) if seeds is None else tuple(seeds)
+    return [dataclasses.replace(cfg, task=t, pose=p, seed=s)
+            for s in seeds for t in tasks for p in poses]
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        return v
+    parse.__name__ = f"integer >= {lo}"
+    return parse
 
 
 def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="mug", choices=(*TASKS, "all"))
     p.add_argument("--pose", default="upright", choices=(*evaluation.POSE_MODES, "all"))
-    p.add_argument("--trials", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--trials", type=_int_at_least(1), default=100, help="per cell and seed")
+    p.add_argument("--seeds", type=_int_at_least(0), nargs="+",
+                   default=list(evaluation.TEST_SEEDS),
+                   help="evaluation seeds (default: the test seeds 1 2 3; 0 = development)")
+    p.add_argument("--seed", type=_int_at_least(0), default=None,
+                   help="one seed (same as --seeds N)")
+    p.add_argument("--workers", type=_int_at_least(1), default=1)
     p.add_argument("--preset", default="gpu", choices=("gpu", "cpu", "reference"))
     p.add_argument("--no-select", action="store_true", help="lowest energy, no selection")
     p.add_argument("--grasp-refine", action="store_true", help="grasp post-process on")
     p.add_argument("--teleport-only", action="store_true", help="skip the physical execution")
     p.add_argument("--log-mcap", default="", help="folder for one MCAP log per trial")
-    p.add_argument("--mesh", nargs="*", default=[], help="external test meshes (OBJ/STL/PLY)")
+    p.add_argument("--mesh", nargs="*", default=[],
+                   help="external test meshes: files (OBJ/STL/PLY/OFF/GLB), folders, globs")
+    p.add_argument("--up-axis", default="z", choices=("x", "y", "z", "-x", "-y", "-z"),
+                   help="which axis of the mesh files points up")
     p.add_argument("--demos", default="", help="demo folder (default demos/<task>)")
     p.add_argument("--weights", default="", help="weights folder (default shipped)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--tag", default="", help="suffix of the result files")
     p.add_argument("--render-backend", default="gl", choices=("gl", "raycast"))
-    p.add_argument("--solve-chunk", type=int, default=None, help="trials per jitted call")
-    p.add_argument("--max-ik-checks", type=int, default=24, help="per episode, in the selection")
+    p.add_argument("--solve-chunk", type=_int_at_least(1), default=None,
+                   help="trials per jitted call")
+    p.add_argument("--max-ik-checks", type=_int_at_least(1), default=24,
+                   help="per episode, in the selection")
     p.add_argument("--place-frame", default=None, choices=("object", "query"),
                    help="origin of the place query frame (default: the policy's, object)")
     a = p.parse_args(argv)
     if a.mesh and a.task == "all":
         p.error("--mesh needs one --task (the category of the meshes)")
+    try:
+        meshes = evaluation.expand_meshes(a.mesh)
+    except ValueError as err:
+        p.error(f"--mesh: {err}")
+    seeds = [a.seed] if a.seed is not None else a.seeds
     cfg = evaluation.EvalConfig(
-        task=TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials, seed=a.seed,
+        task=TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials, seed=seeds[0],
         workers=a.workers,
         preset=a.preset, select=not a.no_select, grasp_refine=True if a.grasp_refine else None,
-        physical=not a.teleport_only, meshes=tuple(a.mesh), demos=a.demos, weights=a.weights,
+        physical=not a.teleport_only, meshes=meshes, demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
-        solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame)
-    return expand(cfg, a.task, a.pose)
+        solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
+        up_axis=a.up_axis)
+    return expand(cfg, a.task, a.pose, seeds)
+
+
+def exit_status(summaries: list[dict]) -> int:
+    """1 when any trial ended in an error (the first error printed to stderr), else 0."""
+    errors = [(s["errors"], s["first_error"]) for s in summaries if s["errors"]]
+    if not errors:
+        return 0
+    n = sum(e for e, _ in errors)
+    total = sum(s["n"] for s in summaries)
+    print(f"evaluate: {n} of {total} trials ended in an error; the first: {errors[0][1]}",
+          file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":
-    run_cells(parse_args())
+    sys.exit(exit_status(run_cells(parse_args())))

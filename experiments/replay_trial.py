@@ -1,6 +1,6 @@
 """Replay one evaluation trial's execution from its results file (no network, no GPU).
 
-    python -m experiments.replay_trial results/eval_bottle_upright.json --trial 0 \
+    python -m experiments.replay_trial results/eval_bottle_upright_s0.json --trial 0 \
         [--out results/replay_bottle_upright_0000.png] [--mcap PATH.mcap]
 
 The trial's scene is rebuilt from the file's config (task, pose, seed, trial index: the same
@@ -48,8 +48,8 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = ""):
     """Re-executes a recorded trial; returns (new record, [(phase, RGB image)])."""
     from envs import demonstrator, episode_log, robot
 
-    spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes)[
-        rec["trial"]]
+    spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
+                                  cfg.up_axis)[rec["trial"]]
     scene, T0, name = evaluation.build_trial_scene(spec)
     if not np.allclose(T0, rec["poses"]["T_world_obj_start"], atol=1e-9):
         raise SystemExit("the rebuilt start pose differs from the recorded one: the file comes "
@@ -66,7 +66,8 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = ""):
                                P["T_world_tcp_place"], T_rel, P["T_world_obj_place"], False, {},
                                0)
     new = policy_env.EpisodeRecord(trial=rec["trial"], seed=cfg.seed, task=cfg.task,
-                                   pose_mode=cfg.pose, object_name=name)
+                                   pose_mode=cfg.pose, object_name=name,
+                                   instance_seed=spec.instance_seed, mesh_path=spec.mesh_path)
     frames = [("start", demonstrator.render_rgb(scene, cfg.task))]
     ecfg = policy_env.EpisodeConfig(physical=cfg.physical)
     log = robot.TrajectoryLog() if mcap_path else None
@@ -117,7 +118,7 @@ def _outcome(r: dict) -> str:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("results", help="results/eval_<task>_<pose>.json")
+    p.add_argument("results", help="results/eval_<task>_<pose>[_<tag>]_s<seed>.json")
     p.add_argument("--trial", type=int, required=True)
     p.add_argument("--out", default="", help="PNG path (default results/replay_<cell>_<trial>.png)")
     p.add_argument("--mcap", default="", help="also write an MCAP log here")

@@ -4,6 +4,7 @@ and updated, and records do not depend on the number of worker processes."""
 
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ def test_wilson_interval_edges_and_errors():
 def _rec(g, pt, pp, stage="", tele_reason=""):
     return {"grasp_success": g, "place_success_teleport": pt, "place_success_physical": pp,
             "success_teleport": bool(g and pt), "success_physical": bool(g and pp),
-            "failure_stage": stage, "teleport_reason": tele_reason}
+            "failure_stage": stage, "teleport_reason": tele_reason, "seed": 0,
+            "object_name": "test-1000001", "detail": ""}
 
 
 def test_summarise_counts_rates_and_failures():
@@ -70,19 +72,131 @@ def test_trials_are_deterministic_and_in_the_documented_ranges():
         evaluation.make_trials("mug", "sideways", 2, 0)
 
 
-def test_write_results_json_and_table_row_replaced(tmp_path):
-    cfg = evaluation.EvalConfig(task="bowl", pose="upright", trials=2, preset="cpu")
-    recs = [_rec(True, True, True), _rec(False, True, None, "grasp_miss")]
+def test_summarise_lax_per_seed_per_object_and_errors():
+    recs = [dict(_rec(True, False, False, "place_miss", "not_upright"), seed=1,
+                 place_success_teleport_lax=True, success_teleport_lax=True,
+                 object_name="a.obj@0.120m", mesh_path="/m/a.obj"),
+            dict(_rec(True, True, True), seed=2, place_success_teleport_lax=True,
+                 success_teleport_lax=True, object_name="a.obj@0.110m", mesh_path="/m/a.obj"),
+            dict(_rec(False, None, None, "error"), seed=2, detail="error: boom",
+                 place_success_teleport_lax=None, success_teleport_lax=False,
+                 object_name="test-1000004", mesh_path="")]
     s = evaluation.summarise(recs)
-    js, table = evaluation.write_results(cfg, recs, s, {"observe": 1.0}, out_dir=tmp_path)
-    assert json.loads(js.read_text())["summary"]["grasp"]["k"] == 1
-    evaluation.write_results(cfg, recs[:1], evaluation.summarise(recs[:1]), {}, out_dir=tmp_path)
+    assert s["overall_teleport"]["k"] == 1 and s["overall_teleport_lax"]["k"] == 2
+    assert s["seeds"] == [1, 2]
+    assert s["per_seed"]["1"]["n"] == 1 and s["per_seed"]["2"]["overall_physical"]["k"] == 1
+    assert set(s["per_object"]) == {"/m/a.obj", "test-1000004"}
+    assert s["per_object"]["/m/a.obj"]["n"] == 2
+    assert s["per_object"]["/m/a.obj"]["failures"] == {"place_miss": 1}
+    assert s["errors"] == 1 and s["first_error"] == "error: boom"
+    # Records written before the lax fields existed: the lax rate is unknown, not zero.
+    assert evaluation.summarise([_rec(True, True, True)])["overall_teleport_lax"]["rate"] is None
+
+
+def test_any_poses_are_uniform_on_so3_and_dropped_from_just_above_the_table():
+    # E[R_zz] = 0 and E[R_zz^2] = 1/3 for a rotation uniform on SO(3) (the z axis is uniform on
+    # the sphere); 2000 draws: standard errors 0.013 and 0.007, tolerances ~4 of them.
+    trials = evaluation.make_trials("bottle", "any", 2000, seed=5)
+    verts = np.array([[0.03, 0.0, 0.0], [-0.03, 0.0, 0.2], [0.0, 0.03, 0.1]])
+    Ts = np.stack([evaluation.sample_start_pose(t, verts) for t in trials])
+    zz = Ts[:, 2, 2]
+    assert abs(zz.mean()) < 0.05 and abs((zz ** 2).mean() - 1 / 3) < 0.03
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", Ts[:, :3, :3], Ts[:, :3, :3]),
+                               np.broadcast_to(np.eye(3), (2000, 3, 3)), atol=1e-12)
+    low = np.min(np.einsum("nij,vj->nvi", Ts[:, :3, :3], verts)[..., 2], axis=1) + Ts[:, 2, 3]
+    np.testing.assert_allclose(low, evaluation.ANY_DROP_M, atol=1e-12)
+
+
+def test_any_pose_object_comes_to_rest_on_the_table():
+    from envs import scene as scene_lib
+
+    spec = evaluation.make_trials("bottle", "any", 1, seed=0)[0]
+    scene, T, _ = evaluation.build_trial_scene(spec)
+    assert scene_lib.is_held(scene)
+    np.testing.assert_allclose(scene_lib.get_object_pose(scene), T, atol=1e-12)
+    # Released again, it stays where it lies (at rest, touching the table): it moves less than
+    # 5 mm in 0.5 s (a rolling object would cover centimetres), and touches the table.
+    scene_lib.hold_object(scene, False)
+    for _ in range(int(0.5 / scene.model.opt.timestep)):
+        import mujoco
+        mujoco.mj_step(scene.model, scene.data)
+    T2 = scene_lib.get_object_pose(scene)
+    assert np.linalg.norm(T2[:3, 3] - T[:3, 3]) < 0.005
+    assert scene_lib.contacting_geoms(scene, scene.object_geoms, scene.table_geoms)
+
+
+def test_expand_meshes_takes_files_folders_and_globs(tmp_path):
+    (tmp_path / "sub").mkdir()
+    for name in ("b.obj", "a.STL", "sub/c.ply", "notes.txt"):
+        (tmp_path / name).write_text("x")
+    got = evaluation.expand_meshes([str(tmp_path)])
+    assert [pathlib.Path(g).name for g in got] == ["a.STL", "b.obj", "c.ply"]
+    assert evaluation.expand_meshes([str(tmp_path / "*.obj"), str(tmp_path / "b.obj")]) == (
+        str(tmp_path / "b.obj"),)
+    with pytest.raises(ValueError, match="matches no mesh"):
+        evaluation.expand_meshes([str(tmp_path / "*.off")])
+    with pytest.raises(ValueError, match="neither a file"):
+        evaluation.expand_meshes([str(tmp_path / "missing.obj")])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no mesh"):
+        evaluation.expand_meshes([str(tmp_path / "empty")])
+
+
+def test_results_per_seed_and_the_pooled_report(tmp_path):
+    from experiments import eval_report
+
+    recs = [_rec(True, True, True), _rec(False, True, None, "grasp_miss")]
+    for seed in (0, 1, 2):
+        cfg = evaluation.EvalConfig(task="bowl", pose="upright", trials=2, preset="cpu",
+                                    seed=seed)
+        rs = [dict(r, seed=seed) for r in recs]
+        js = evaluation.write_results(cfg, rs, evaluation.summarise(rs), {}, out_dir=tmp_path)
+        assert js.name == f"eval_bowl_upright_s{seed}.json"
+        assert json.loads(js.read_text())["summary"]["grasp"]["k"] == 1
     other = evaluation.EvalConfig(task="bowl", pose="upright", trials=2, preset="cpu",
-                                  select=False)
-    evaluation.write_results(other, recs, s, {}, out_dir=tmp_path)
-    rows = [r for r in table.read_text().splitlines() if r.startswith("| bowl")]
-    assert len(rows) == 2  # the rerun replaced its row; the no-select run has its own
-    assert any("| 1 |" in r for r in rows)
+                                  select=False, seed=1)
+    with pytest.raises(ValueError, match="give this one a --tag"):  # would overwrite seed 1
+        evaluation.write_results(other, recs, evaluation.summarise(recs), {}, out_dir=tmp_path)
+    other = dataclasses.replace(other, tag="noselect")
+    evaluation.write_results(other, recs, evaluation.summarise(recs), {}, out_dir=tmp_path)
+    groups = eval_report.group_runs(eval_report.load_runs(tmp_path))
+    by = {(g.label, g.kind): g for g in groups}
+    test = by[("bowl upright cpu select", "test")]
+    assert sorted(test.seeds) == [1, 2] and test.summary["n"] == 4
+    assert by[("bowl upright cpu select", "dev")].seeds == [0]  # never pooled with test seeds
+    assert by[("bowl upright cpu noselect", "test")].summary["n"] == 2  # tag = its own word
+    written = eval_report.write_report(tmp_path)
+    assert {p.name for p in written} == {"RESULTS_TABLE.md", "eval_summary.png",
+                                         "eval_failures.png"}
+    rows = [r for r in (tmp_path / "RESULTS_TABLE.md").read_text().splitlines()
+            if r.startswith("| bowl")]
+    assert len(rows) == 3 and any("| test 1,2 | 4 |" in r for r in rows)
+    assert all((tmp_path / n).stat().st_size > 1000 for n in ("eval_summary.png",
+                                                               "eval_failures.png"))
+    # The same run twice is an error, not a silent double count.
+    dup = json.loads((tmp_path / "eval_bowl_upright_s1.json").read_text())
+    (tmp_path / "eval_bowl_upright_copy_s1.json").write_text(json.dumps(dup))
+    with pytest.raises(ValueError, match="same run"):
+        eval_report.group_runs(eval_report.load_runs(tmp_path))
+
+
+def test_evaluate_cli_seeds_and_flag_validation(capsys):
+    from experiments import evaluate
+
+    cfgs = evaluate.parse_args(["--task", "all", "--pose", "any", "--trials", "3"])
+    assert [(c.task, c.seed) for c in cfgs] == [(t, s) for s in evaluation.TEST_SEEDS
+                                                for t in ("mug", "bowl", "bottle")]
+    assert {c.pose for c in cfgs} == {"any"}
+    assert [c.seed for c in evaluate.parse_args(["--seed", "0"])] == [0]
+    for bad in (["--workers", "0"], ["--workers", "-3"], ["--max-ik-checks", "-5"],
+                ["--seeds", "-1"], ["--trials", "0"]):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(bad)
+        assert "must be >=" in capsys.readouterr().err
+    ok = {"n": 2, "errors": 0, "first_error": ""}
+    assert evaluate.exit_status([ok]) == 0
+    assert evaluate.exit_status([ok, {"n": 3, "errors": 3, "first_error": "error: x"}]) == 1
+    assert "3 of 5 trials ended in an error; the first: error: x" in capsys.readouterr().err
 
 
 def _stand_in_solution(obs):
@@ -156,26 +270,31 @@ def test_run_cells_evaluates_every_cell_with_one_pool(tmp_path):
                                n_query_points=16, n_cloud_points=64, solve_chunk=2)
     cfgs = evaluate_cli.parse_args(["--task", "bottle", "--pose", "all", "--trials", "2",
                                     "--workers", "2", "--teleport-only", "--render-backend",
-                                    "raycast", "--out-dir", str(tmp_path), "--max-ik-checks", "2"])
-    assert [(c.task, c.pose) for c in cfgs] == [("bottle", "upright"), ("bottle", "arbitrary")]
+                                    "raycast", "--out-dir", str(tmp_path), "--max-ik-checks", "2",
+                                    "--seeds", "1"])
+    assert [(c.task, c.pose) for c in cfgs] == [("bottle", "upright"), ("bottle", "arbitrary"),
+                                                ("bottle", "any")]
     cfgs = [dataclasses.replace(c, render_downscale=8) for c in cfgs]
     summaries = evaluate_cli.run_cells(cfgs, (occnet.init(jax.random.key(0), net), net, pcfg))
-    assert [s["n"] for s in summaries] == [2, 2]
-    for pose in ("upright", "arbitrary"):
-        data = json.loads((tmp_path / f"eval_bottle_{pose}.json").read_text())
+    assert [s["n"] for s in summaries] == [2, 2, 2]
+    for pose in ("upright", "arbitrary", "any"):
+        data = json.loads((tmp_path / f"eval_bottle_{pose}_s1.json").read_text())
         assert len(data["records"]) == 2 and data["config"]["max_ik_checks"] == 2
         assert all(r["failure_stage"] != "error" for r in data["records"]), data["records"]
+        assert all(r["instance_seed"] >= 1_000_000 for r in data["records"])
     table = (tmp_path / "RESULTS_TABLE.md").read_text()
-    assert "| bottle upright gpu select |" in table and "| bottle arbitrary gpu select |" in table
+    for pose in ("upright", "arbitrary", "any"):
+        assert f"| bottle {pose} gpu select | test 1 | 2 |" in table
+    assert (tmp_path / "eval_summary.png").is_file()
     assert not list(tmp_path.glob(".*.partial"))
     # Replay: the recorded poses executed again give the recorded outcome (deterministic physics).
     from experiments import replay_trial
 
-    rec = json.loads((tmp_path / "eval_bottle_upright.json").read_text())["records"][0]
+    rec = json.loads((tmp_path / "eval_bottle_upright_s1.json").read_text())["records"][0]
     assert set(rec["poses"]) >= {"T_world_obj_start", "T_world_tcp_grasp", "T_world_tcp_place",
                                  "T_world_obj_place", "T_world_obj_final"}
     png = tmp_path / "replay.png"
-    new = replay_trial.main([str(tmp_path / "eval_bottle_upright.json"), "--trial", "0",
+    new = replay_trial.main([str(tmp_path / "eval_bottle_upright_s1.json"), "--trial", "0",
                              "--out", str(png)])
     assert png.stat().st_size > 1000
     for k in ("grasp_success", "place_success_teleport", "failure_stage", "detail"):

@@ -122,19 +122,26 @@ def test_upright_on_the_shelf_counts(scenes, task):
     T = tasks.shelf_place_pose(params, yaw_rad=0.7)
     scene_lib.reset_to_home(sc)
     tele = tasks.check_place_teleport(sc, task, T)
-    assert tele.success, tele
+    assert tele.success and tele.success_lax and tele.upright, tele
     _release_at(sc, T)
     phys = tasks.check_place_physical(sc, task)
-    assert phys.success, phys
+    assert phys.success and phys.success_lax, phys
     assert phys.tilt_deg < 5.0
 
 
 @pytest.mark.parametrize("task", ["bowl", "bottle"])
 def test_upside_down_on_the_shelf_fails_the_upright_check(scenes, task):
+    # Both checks fail it for the upright condition alone: the lax (reference) criterion, which
+    # has no upright condition, passes it, so the object really rests on the shelf.
     sc, params = scenes[task]
-    _release_at(sc, _upside_down_on_shelf(params))
+    T = _upside_down_on_shelf(params)
+    scene_lib.reset_to_home(sc)
+    tele = tasks.check_place_teleport(sc, task, T)
+    assert not tele.success and tele.reason == "not_upright", tele
+    assert tele.success_lax and tele.tilt_deg > 90.0, tele
+    _release_at(sc, T)
     phys = tasks.check_place_physical(sc, task)
-    assert not phys.success
+    assert not phys.success and phys.reason == "not_upright"
     assert not phys.upright and phys.tilt_deg > 90.0, phys
 
 
