@@ -3,9 +3,12 @@
 # Usage (repo root there, carry [".whl", ".gl"]):
 #   bash scripts/gpu_eval.sh TIME_S "RUN1" ["RUN2" ...]
 # each RUN is the flags of one `python -m experiments.evaluate` call, e.g.
-#   bash scripts/gpu_eval.sh 580 "--task all --pose all" "--task mug --pose all --tag noselect --no-select"
-# The runs share TIME_S. Results go to $OUT/results.tar.gz (eval_*.json, RESULTS_TABLE.md: at
-# most 8 files come back, so they travel as one) and the log to $OUT/eval_log.txt.
+#   bash scripts/gpu_eval.sh 580 "--task all --pose all --seeds 1" "--task mug --pose any --seeds 2"
+# The runs share TIME_S; a run still going when the time is up is stopped, and the cells it
+# finished are kept (each (cell, seed) writes its own JSON). Results go to $OUT/results.tar.gz
+# (eval_*_s<seed>.json: at most 8 files come back, so they travel as one) and the log to
+# $OUT/eval_log.txt. Locally: tar -xzf results.tar.gz, copy the JSONs into results/, then
+# `python -m experiments.eval_report` pools them.
 set -uo pipefail
 t0=$(date +%s)
 if ls .gl/*.deb >/dev/null 2>&1; then  # EGL/GL loaders (docs: the device README)
@@ -23,6 +26,7 @@ workers=$(( $(nproc) - 1 ))
 mkdir -p "$OUT/results"
 for run in "$@"; do
   left=$(( total - ($(date +%s) - t0) - 15 ))
+  if [ "$left" -lt 30 ]; then echo "no time left for: $run"; continue; fi
   echo "evaluate $run with $workers workers for at most $left s"
   # shellcheck disable=SC2086
   timeout "$left" python -m experiments.evaluate $run --workers "$workers" \
@@ -30,6 +34,7 @@ for run in "$@"; do
   echo "rc $?, $(( $(date +%s) - t0 )) s so far"
   tar -czf "$OUT/results.tar.gz" -C "$OUT" results
 done
-tr "\r" "\n" < "$OUT/eval_log.txt" | grep -v "it/s\]\|s/it\]" | grep -v '^ \|^{\|^}' | tail -n 60
+tr "\r" "\n" < "$OUT/eval_log.txt" | grep -v "it/s\]\|s/it\]" | grep -v '^ \|^{\|^}' | \
+  grep "seed\|wrote\|Error\|error\|all \|s wall" | tail -n 60
 rm -rf "$OUT/results"
 echo "done, $(( $(date +%s) - t0 )) s in all"
