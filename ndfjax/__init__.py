@@ -24,6 +24,7 @@ from ndfjax import (
     raycast,
     se3,
     shapes,
+    torch_ckpt,
     train,
     vn,
 )
@@ -47,5 +48,6 @@ from ndfjax.occnet import (
 from ndfjax.pose_opt import PoseOptConfig, PoseOptResult, optimize_poses
 from ndfjax.pretrained import load_pretrained
 from ndfjax.shapes import CATEGORIES, ShapeParams, sample_params, split_seeds
+from ndfjax.torch_ckpt import load_torch_checkpoint
 
 __version__ = "0.1.0"
