@@ -246,6 +246,8 @@ def repair_mesh(m, path="mesh", max_fill_fraction: float = MAX_FILL_FRACTION):
             "). Export the object as a closed solid; if the file stores it in tiny units, "
             "write more decimals (ndfjax.mesh_io.export_mesh keeps full precision)."
         )
+    used, f = np.unique(f, return_inverse=True)  # drop vertices no triangle uses
+    v, f = v[used], f.reshape(-1, 3)
     counts = _edge_counts(f)
     n_open, n_nonmanifold = int((counts == 1).sum()), int((counts > 2).sum())
     if n_nonmanifold:
