@@ -244,7 +244,8 @@ def test_sizing_keeps_proportions(tmp_path):
         assert f"file in {units}" in inst.sizing
     # A vertex that no triangle uses does not count in the size.
     stray = trimesh.Trimesh(np.vstack([mug.vertices, [5.0, 5.0, 5.0]]), mug.faces, process=False)
-    np.testing.assert_allclose(mesh_io.repair_mesh(stray).extents, [0.12, 0.08, 0.07], rtol=1e-9)
+    np.testing.assert_allclose(np.ptp(mesh_io.repair_mesh(stray).vertices, axis=0),
+                               [0.12, 0.08, 0.07], rtol=1e-9)
     tall = trimesh.creation.box((0.07, 0.07, 0.62))  # 62 cm (or 62 mm): outside in every unit
     path = tmp_path / "tall.stl"
     tall.export(path)
