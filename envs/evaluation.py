@@ -16,8 +16,9 @@ Randomisation (the reference's, in metric units):
     meshes isotropically (mug 0.175-0.35, bowl 0.15-0.325, bottle 0.2-0.35 of the mesh); our
     shape distributions are already metric (mug height 7-13 cm, bowl 10-20 cm across, bottle
     height 15-30 cm, see ndfjax/shapes.py), which is the role those scale ranges play. External
-    meshes (`--mesh`) are scaled to a size drawn from the same metric ranges (mug height, bowl
-    diameter, bottle height).
+    meshes (`--mesh`) keep their native size when it lies in the category's range of the largest
+    dimension (`ndfjax.mesh_io.SIZE_RANGES_M`), else are scaled uniformly into it (proportions
+    kept).
   * Position: the object's origin uniform in a 0.2 x 0.2 m square around the table centre
     (x, y in [-0.1, 0.1] m), in front of the robot, between the rack (+y) and shelf (-y).
   * Upright: a random yaw in [-pi, pi), standing on the table.
@@ -58,10 +59,6 @@ TABLE_XY_HALF_M = 0.10
 ARBITRARY_LIFT_M = (0.02, 0.06)
 ANY_DROP_M = 0.02  # lowest point above the table when the object is let go ("any" poses)
 ANY_SETTLE_MAX_S = 4.0  # at most this much physics for it to come to rest
-MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
-# Metric size ranges of external meshes per category: (size_axis, low, high) in metres.
-MESH_SIZE_RANGES = {"mug": ("height", 0.07, 0.13), "bowl": ("diameter", 0.10, 0.20),
-                    "bottle": ("height", 0.15, 0.30)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -196,6 +193,8 @@ def expand_meshes(paths: Sequence[str]) -> tuple[str, ...]:
     """
     import glob
 
+    from ndfjax.mesh_io import MESH_SUFFIXES
+
     out: list[str] = []
     for p in paths:
         if os.path.isfile(p):
@@ -258,14 +257,15 @@ def trial_asset(spec: TrialSpec):
     if spec.mesh_path:
         from ndfjax import mesh_io
 
-        axis, lo, hi = MESH_SIZE_RANGES[spec.task]
-        size = float(_rng(spec, 3).uniform(lo, hi))
-        inst = mesh_io.load_mesh_instance(spec.mesh_path, spec.task, size, size_axis=axis,
-                                          up_axis=spec.up_axis)
+        # Proportions kept: native size when it lies in the category's range, else the
+        # largest dimension drawn in the range (mesh_io.metric_scale).
+        inst = mesh_io.load_mesh_instance(spec.mesh_path, spec.task, up_axis=spec.up_axis,
+                                          size_u=float(_rng(spec, 3).uniform()))
         asset = scene_lib.ObjectAsset(np.asarray(inst.mesh.vertices, np.float64),
                                       np.asarray(inst.mesh.faces, np.int32), tuple(inst.pieces),
                                       name=inst.name)
-        return asset, f"{inst.name}@{size:.3f}m"
+        largest = float(np.max(inst.mesh.extents))
+        return asset, f"{inst.name}@{largest:.3f}m"
     from ndfjax import shapes
 
     params = shapes.sample_params(spec.task, spec.instance_seed)

@@ -52,7 +52,7 @@ FILE_UNITS = (("m", 1.0), ("mm", 1e-3), ("cm", 1e-2), ("in", 0.0254))
 MAX_FILL_FRACTION = 0.02
 # Vertices closer than this fraction of the bounding-box diagonal are one vertex (seams).
 WELD_TOL_REL = 1e-7
-_MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 
 
 class VoxelGrid(NamedTuple):
@@ -158,9 +158,9 @@ def read_mesh(path):
     if not os.path.isfile(path):
         raise ValueError(f"mesh file {path} does not exist")
     suffix = os.path.splitext(path)[1].lower()
-    if suffix not in _MESH_SUFFIXES:
+    if suffix not in MESH_SUFFIXES:
         raise ValueError(f"mesh file {path}: unknown extension {suffix!r}; use one of "
-                         f"{', '.join(_MESH_SUFFIXES)}")
+                         f"{', '.join(MESH_SUFFIXES)}")
     with open(path, "rb") as f:
         raw = f.read()
     if not raw.strip():
