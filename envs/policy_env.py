@@ -1019,7 +1019,10 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
                 T_world_obj_start: np.ndarray, key, *, record: EpisodeRecord,
                 episode_cfg: EpisodeConfig | None = None, render_cfg=None,
                 mcap_path: str | pathlib.Path | None = None) -> EpisodeRecord:
-    """One whole episode in-process: observe, solve (jitted), select, execute, check, log.
+    """One whole episode in-process: observe, solve, select, execute, check, log.
+
+    The solve is `ndfjax.policy.solve_trial`, i.e. the evaluation's `solve_trials` with one
+    trial: for the same cloud, key and policy config the poses equal the evaluation's.
 
     Args:
       scene: the scene, reset with the object held at T_world_obj_start.
@@ -1037,8 +1040,6 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
     Returns:
       The filled record.
     """
-    import jax.numpy as jnp
-
     from envs import episode_log, render
     from ndfjax import policy
 
@@ -1064,10 +1065,8 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
         else:
             t0 = time.perf_counter()
             T_fix = tasks.T_world_fixture(scene, task)
-            sol = policy.solve_jit(params, net_cfg, policy_cfg, targets,
-                                   jnp.asarray(cloud, jnp.float32),
-                                   jnp.asarray(T_fix, jnp.float32), key)
-            sol = policy.Solution(*[None if x is None else np.asarray(x) for x in sol])
+            # The evaluation's function (policy.solve_trials), so both return the same poses.
+            sol = policy.solve_trial(params, net_cfg, policy_cfg, targets, cloud, T_fix, key)
             record.timings["solve"] = time.perf_counter() - t0
             if writer is not None:
                 log_stages(writer, targets, sol)

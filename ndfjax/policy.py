@@ -70,7 +70,11 @@ class PolicyConfig:
       grasp_refine: apply the grasp post-process (see the module docstring).
       grasp_refine_radius_m: radius of the cloud neighbourhood of the grasp point, metres.
       grasp_refine_min_points: fewer neighbours than this leave the grasp unchanged.
-      solve_chunk: trials per jitted batched call in `solve_trials` (bounds memory).
+      solve_chunk: trials per jitted batched call in `solve_trials` (bounds memory). It is part
+        of the computation: the same cloud and key give bitwise the same poses for the same
+        solve_chunk, whatever the number of trials (the main job's single trial is padded to it),
+        but not across chunk sizes (float rounding of batched vs unbatched kernels, amplified by
+        the optimisation to centimetres).
       place_frame: origin of the place query frame, "object" or "query" (module docstring).
     """
 
@@ -115,7 +119,9 @@ class PolicyConfig:
           with 1000: at 500 the k-NN encoder sees a sparser cloud and the expert grasp no longer
           has the lowest energy); the grasp post-process on (the optimum is centimetres off the
           rim along the closing axis without it). About 6-9x less descriptor work per stage
-          than "reference"; measured in docs/POLICY.md.
+          than "reference"; measured in docs/POLICY.md. One trial per jitted call (solve_chunk 1):
+          the main job solves a single trial, and an evaluation with the same preset then
+          returns the same poses for the same cloud and key.
         "reference": the original system's: 10 starts x 500 Adam iterations per stage, 500 query
           points, 1500 cloud points, no post-process.
 
@@ -139,7 +145,7 @@ class PolicyConfig:
                        place_opt=PoseOptConfig(n_starts=64, n_iters=200, prune_to=8,
                                                prune_after=25),
                        n_query_points=150, n_cloud_points=1000, grasp_refine=True,
-                       solve_chunk=4)
+                       solve_chunk=1)
         else:
             raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
         return dataclasses.replace(base, **overrides)
@@ -510,6 +516,8 @@ def solve(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targe
     )
 
 
+# `solve` jitted for one trial. Not the main job's or the evaluation's path (both go through
+# `solve_trials`, whose vmapped chunk of cfg.solve_chunk rounds differently for chunks > 1).
 solve_jit = jax.jit(solve, static_argnames=("net_cfg", "cfg"))
 
 
@@ -567,6 +575,30 @@ def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets
         if progress is not None:
             progress(start + n_real)
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *outs)
+
+
+def solve_trial(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targets,
+                cloud_world, T_world_fixture, key: jax.Array) -> Solution:
+    """One trial through `solve_trials` (padded to cfg.solve_chunk): the main job's solve.
+
+    The evaluation solves its trials with `solve_trials` too, so for the same cloud, key and
+    config this returns bitwise the poses and energies the evaluation gets for that trial
+    (tests/test_policy.py).
+
+    Args:
+      params, net_cfg, cfg, targets: as in `solve`.
+      cloud_world: (N, 3) observed cloud, world metres.
+      T_world_fixture: (4, 4) fixture pose.
+      key: the trial's PRNG key (e.g. `trial_key(seed, i)`).
+
+    Returns:
+      Solution of NumPy arrays for the one trial (no leading axis).
+    """
+    cloud = np.asarray(cloud_world, np.float32)
+    if cloud.ndim != 2:
+        raise ValueError(f"cloud_world must have shape (N, 3), got {cloud.shape}.")
+    return solution_of_trial(solve_trials(params, net_cfg, cfg, targets, cloud[None],
+                                          T_world_fixture, key[None]), 0)
 
 
 def solution_of_trial(sol: Solution, i: int) -> Solution:

@@ -120,6 +120,31 @@ def test_batched_solve_equals_single_trial_and_shapes():
         sol.T_world_fixture_hat[1, 0]), atol=1e-4)
 
 
+def test_main_job_and_evaluation_return_the_same_poses():
+    """The main job's solve (`solve_trial`, which `policy_env.run_episode` calls) and the
+    evaluation's (`evaluation.solve_phase` -> `solve_trials`) give bitwise the same poses and
+    energies for the same cloud, key and config: both run the same jitted chunk of
+    cfg.solve_chunk trials, and a trial's lanes of the vmapped computation do not mix with the
+    other trials of its chunk (here trial 1 shares a chunk with trial 0, alone it is padded with
+    itself). Bitwise, not a tolerance: any rounding difference grows to centimetres over the
+    optimisation (the issue saw 1.9 cm between solve_jit and solve_trials)."""
+    from envs import evaluation
+
+    rng = np.random.default_rng(4)
+    clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng)
+    cfg = dataclasses.replace(_CFG, grasp_refine=True)
+    tg = policy.build_targets(_PARAMS, _NET, cfg, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    test_clouds = [clouds[0][:40], clouds[1][:40] @ _rand_T(rng)[:3, :3].T, clouds[0][:40] + 0.1]
+    obs = [{"cloud": c, "index": i} for i, c in enumerate(test_clouds)]
+    evaluated = evaluation.solve_phase(obs, _PARAMS, _NET, cfg, tg, T_fix[0], seed=5)
+    for i in (1, 2):
+        one = policy.solve_trial(_PARAMS, _NET, cfg, tg, test_clouds[i], T_fix[0],
+                                 policy.trial_key(5, i))
+        for name in ("T_world_tcp_grasp", "grasp_energy", "T_world_fixture_hat", "T_rel",
+                     "place_energy"):
+            np.testing.assert_array_equal(getattr(one, name), evaluated[i][name], err_msg=name)
+
+
 def test_refine_grasp_centres_on_a_thin_wall():
     # A wall of points at y = 0.01 (TCP frame = world): the TCP moves along y onto it.
     pts = np.stack(np.meshgrid(np.linspace(-0.01, 0.01, 5), [0.01],
@@ -318,9 +343,11 @@ def _synthetic_demo(task, seed, render_cfg):
             "T_world_fixture": tasks.T_world_fixture(scene, task)}, scene
 
 
-def test_small_episode_runs_to_a_well_formed_record(tmp_path):
-    """The whole pipeline on the CPU with a tiny random network: it need not succeed."""
-    from envs import episode_log, policy_env, render
+def test_small_episode_runs_to_a_well_formed_record(tmp_path, monkeypatch):
+    """The whole pipeline on the CPU with a tiny random network: it need not succeed. Its solve is
+    the evaluation's: one `solve_trials` call, whose chosen energies equal those of
+    `evaluation.solve_phase` on the logged cloud with the same key."""
+    from envs import episode_log, evaluation, policy_env, render, tasks
     from envs import scene as scene_lib
     from ndfjax import shapes
 
@@ -337,9 +364,18 @@ def test_small_episode_runs_to_a_well_formed_record(tmp_path):
                                    object_name="test")
     path = tmp_path / "ep.mcap"
     ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(max_ik_checks=4))
+    calls = []
+    solve_trials = policy.solve_trials
+
+    def spy(*args, **kwargs):
+        calls.append(np.shape(args[4]))
+        return solve_trials(*args, **kwargs)
+
+    monkeypatch.setattr(policy, "solve_trials", spy)
     rec = policy_env.run_episode(scene, "mug", _PARAMS, _NET, _CFG, targets, T0,
                                  policy.trial_key(0, 0), record=rec, episode_cfg=ecfg,
                                  render_cfg=rcfg, mcap_path=path)
+    assert calls == [(1, _CFG.n_cloud_points, 3)]
     d = rec.to_dict()
     print(d)
     assert d["failure_stage"] in ("",) + policy_env.FAILURE_STAGES
@@ -352,3 +388,8 @@ def test_small_episode_runs_to_a_well_formed_record(tmp_path):
     assert ep.queries["grasp"].starts_final.shape == (2, 16, 3)
     assert ep.outcome["grasp_success"] == d["grasp_success"]
     assert "grasp" in ep.poses and ep.cloud.shape == (64, 3)
+    # The logged cloud is the float32 cloud the solve saw; the evaluation's solve of it agrees.
+    evaluated = evaluation.solve_phase([{"cloud": ep.cloud, "index": 0}], _PARAMS, _NET, _CFG,
+                                       targets, tasks.T_world_fixture(scene, "mug"), seed=0)[0]
+    assert rec.grasp_energy == float(evaluated["grasp_energy"][rec.grasp_index])
+    assert rec.place_energy == float(evaluated["place_energy"][rec.place_index])
