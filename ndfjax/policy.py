@@ -516,8 +516,8 @@ def solve(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targe
     )
 
 
-# `solve` jitted for one trial. Not the main job's or the evaluation's path (both go through
-# `solve_trials`, whose vmapped chunk of cfg.solve_chunk rounds differently for chunks > 1).
+# `solve` jitted for one trial: `solve_trials` runs it when cfg.solve_chunk is 1, and a vmapped
+# chunk, which rounds differently (other poses), for larger chunks. Prefer `solve_trial`.
 solve_jit = jax.jit(solve, static_argnames=("net_cfg", "cfg"))
 
 
@@ -546,7 +546,8 @@ def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets
     """Solves B trials in jitted chunks of cfg.solve_chunk (the last one padded), on the host.
 
     Every chunk has the same shape, so there is one compilation whatever B is, and each trial's
-    result depends only on its own cloud and key.
+    result depends only on its own cloud and key (and the config, solve_chunk included). With
+    solve_chunk 1 each trial runs the unbatched jitted `solve` (the main job's program).
 
     Args:
       params, net_cfg, cfg, targets: as in `solve`.
@@ -568,8 +569,16 @@ def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets
     outs = []
     for start in range(0, b, c):
         idx = np.minimum(np.arange(start, start + c), b - 1)  # pad with the last trial
-        sol = solve_batch(params, net_cfg, cfg, targets, jnp.asarray(clouds[idx]), T_fix,
-                          keys[idx])
+        if c == 1:
+            # One trial per call: the unbatched program. XLA compiles a vmap over one trial to
+            # a different program, whose rounding differs (with the shipped network and the
+            # "cpu" preset, other poses) and which ran several times slower on 2 CPU cores.
+            sol = solve_jit(params, net_cfg, cfg, targets, jnp.asarray(clouds[start]), T_fix,
+                            keys[start])
+            sol = jax.tree_util.tree_map(lambda x: x[None], sol)
+        else:
+            sol = solve_batch(params, net_cfg, cfg, targets, jnp.asarray(clouds[idx]), T_fix,
+                              keys[idx])
         n_real = min(c, b - start)
         outs.append(jax.tree_util.tree_map(lambda x, n=n_real: np.asarray(x)[:n], sol))
         if progress is not None:

@@ -132,17 +132,23 @@ def test_main_job_and_evaluation_return_the_same_poses():
 
     rng = np.random.default_rng(4)
     clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng)
-    cfg = dataclasses.replace(_CFG, grasp_refine=True)
-    tg = policy.build_targets(_PARAMS, _NET, cfg, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
     test_clouds = [clouds[0][:40], clouds[1][:40] @ _rand_T(rng)[:3, :3].T, clouds[0][:40] + 0.1]
     obs = [{"cloud": c, "index": i} for i, c in enumerate(test_clouds)]
-    evaluated = evaluation.solve_phase(obs, _PARAMS, _NET, cfg, tg, T_fix[0], seed=5)
-    for i in (1, 2):
-        one = policy.solve_trial(_PARAMS, _NET, cfg, tg, test_clouds[i], T_fix[0],
-                                 policy.trial_key(5, i))
-        for name in ("T_world_tcp_grasp", "grasp_energy", "T_world_fixture_hat", "T_rel",
-                     "place_energy"):
-            np.testing.assert_array_equal(getattr(one, name), evaluated[i][name], err_msg=name)
+    names = ("T_world_tcp_grasp", "grasp_energy", "T_world_fixture_hat", "T_rel", "place_energy")
+    for chunk in (2, 1):  # vmapped chunks; one trial per call (the "cpu" preset's, unbatched)
+        cfg = dataclasses.replace(_CFG, grasp_refine=True, solve_chunk=chunk)
+        tg = policy.build_targets(_PARAMS, _NET, cfg, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+        evaluated = evaluation.solve_phase(obs, _PARAMS, _NET, cfg, tg, T_fix[0], seed=5)
+        for i in (1, 2):
+            one = policy.solve_trial(_PARAMS, _NET, cfg, tg, test_clouds[i], T_fix[0],
+                                     policy.trial_key(5, i))
+            for name in names:
+                np.testing.assert_array_equal(getattr(one, name), evaluated[i][name],
+                                              err_msg=f"chunk {chunk} trial {i} {name}")
+    # With one trial per call the program is the unbatched solve_jit's: bitwise equal too.
+    ref = policy.solve_jit(_PARAMS, _NET, cfg, tg, test_clouds[2], T_fix[0], policy.trial_key(5, 2))
+    for name in names:
+        np.testing.assert_array_equal(np.asarray(getattr(ref, name)), evaluated[2][name])
 
 
 def test_refine_grasp_centres_on_a_thin_wall():
@@ -158,7 +164,7 @@ def test_refine_grasp_centres_on_a_thin_wall():
 def test_load_point_cloud_npy_ply_and_errors(tmp_path):
     import trimesh
 
-    pts = np.random.default_rng(4).normal(size=(30, 3)).astype(np.float32)
+    pts = (np.random.default_rng(4).normal(size=(30, 3)) * 0.05).astype(np.float32)  # metres
     with_nan = np.concatenate([pts, np.full((2, 3), np.nan, np.float32)])
     np.save(tmp_path / "c.npy", np.concatenate([with_nan, np.ones((32, 3), np.float32)], 1))
     np.testing.assert_allclose(policy.load_point_cloud(tmp_path / "c.npy"), pts)
