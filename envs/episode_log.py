@@ -38,6 +38,7 @@ from envs.episode_reader import (
     CameraRecord,
     Episode,
     QueryRecord,
+    RgbRecord,
     decode_point_cloud,
     read_episode,
 )
@@ -53,7 +54,10 @@ from envs.episode_writer import (
     Box,
     Cylinder,
     EpisodeWriter,
+    Mesh,
+    Primitive,
     TrajectorySample,
+    body_geometry_from_mujoco,
     failed_path,
     partial_path,
     scene_primitives_from_mujoco,
@@ -70,8 +74,12 @@ __all__ = [
     "Episode",
     "EpisodeLogError",
     "EpisodeWriter",
+    "Mesh",
+    "Primitive",
     "QueryRecord",
+    "RgbRecord",
     "TrajectorySample",
+    "body_geometry_from_mujoco",
     "decode_point_cloud",
     "failed_path",
     "mat_to_quat_xyzw",
@@ -126,12 +134,15 @@ def write_synthetic_episode(path: str | os.PathLike, *, seed: int = 0, n_cameras
                             image_wh: tuple[int, int] = (64, 48), n_cloud: int = 300,
                             n_starts: int = 5, n_query: int = 50, n_iters: int = 40,
                             record_every: int = 10, duration_s: float = 1.0, rate_hz: float = 50.0,
+                            rgb_wh: tuple[int, int] = (80, 60), rgb_hz: float = 5.0,
                             compression: str = "lz4", chunk_size: int = 1 << 20) -> pathlib.Path:
     """Writes a plausible fake episode (a sphere on the table) through EpisodeWriter.
 
     Nothing here is physics; it exercises every logging call with the shapes of a real episode.
-    Realistic size: image_wh=(640, 480), n_cloud=1000, n_starts=10, n_query=500,
-    duration_s=5, rate_hz=50.
+    As in a real episode with candidate selection, the executed start of each stage is not the
+    lowest-energy one (it is the second lowest: `outcome grasp_index / place_index`). Colour
+    frames (`rgb_wh`, `rgb_hz`; rgb_hz=0: none) show a disc that moves with the object. Realistic
+    size: image_wh=(640, 480), n_cloud=1000, n_starts=10, n_query=500, duration_s=5, rate_hz=50.
 
     Returns:
       The final path.
@@ -161,6 +172,7 @@ def write_synthetic_episode(path: str | os.PathLike, *, seed: int = 0, n_cameras
         for cam in cams:
             w.log_depth(cam, _synthetic_depth(cam, center, radius), t=0.0)
         w.log_cloud("/cloud/object", cloud, t=0.0)
+        executed: dict[str, int] = {}
         for k, stage in enumerate(STAGES):
             target = center + rng.normal(scale=0.03, size=(n_query, 3))
             target[:, 2] += 0.06 * (k + 1)
@@ -174,6 +186,7 @@ def write_synthetic_episode(path: str | os.PathLike, *, seed: int = 0, n_cameras
             final_mix = np.clip(1.0 - e_inf[:, :, None] * 3, 0.0, 1.0)  # good starts end close
             final = final_mix * target[None] + (1.0 - final_mix) * init
             best = int(np.argmin(traj[:, -1]))
+            executed[stage] = int(np.argsort(traj[:, -1])[min(1, n_starts - 1)])
             iters = list(range(0, n_iters, record_every))
             iter_best = np.stack([init[best] + (final[best] - init[best]) * (1 - shrink[0, i])
                                   for i in iters])
@@ -181,7 +194,7 @@ def write_synthetic_episode(path: str | os.PathLike, *, seed: int = 0, n_cameras
                                energy_traj=traj, iter_best=iter_best, iter_index=iters, t=0.0)
             T = np.eye(4)
             T[:3, :3] = _rot_z(0.3 + k)
-            T[:3, 3] = final[best].mean(0)
+            T[:3, 3] = final[executed[stage]].mean(0)
             w.log_pose(stage, T, t=0.0)
         n_t = int(round(duration_s * rate_hz))
         samples = []
@@ -195,12 +208,38 @@ def write_synthetic_episode(path: str | os.PathLike, *, seed: int = 0, n_cameras
             T_tcp[2, 3] += 0.12
             samples.append(TrajectorySample(t, q, fingers, T_obj, T_tcp))
         w.log_trajectory(samples, joint_names=joint_names, finger_names=["finger_l", "finger_r"])
+        _log_synthetic_playback(w, samples, rgb_wh, rgb_hz)
         w.log_outcome({"grasp_success": True, "place_success_teleport": True,
                        "place_success_physical": False,
                        "failure_reason": "object slipped off the peg",
+                       "grasp_index": executed["grasp"], "place_index": executed["place"],
                        "timings": {"perception": 0.8, "optimisation": 12.5},
                        "metadata": {"note": "synthetic episode"}})
     return pathlib.Path(path)
+
+
+def _log_synthetic_playback(w: EpisodeWriter, samples: list[TrajectorySample],
+                            rgb_wh: tuple[int, int], rgb_hz: float) -> None:
+    """A hand box following the TCP (/robot/links, /robot/tf), events and colour frames."""
+    w.log_body_geometry({"hand": [Box("hand", np.eye(4), (0.03, 0.1, 0.03), (0.8, 0.8, 0.8))]})
+    for s in samples:
+        w.log_body_poses(["hand"], s.T_world_tcp[None], s.t)
+    t_grasp = samples[len(samples) // 2].t
+    w.log_event("grasp", t_grasp)
+    w.log_event("final", samples[-1].t)
+    if rgb_hz <= 0:
+        return
+    spec = CameraSpec("viewer", _translate([0.0, -1.0, 0.5]), width=rgb_wh[0], height=rgb_wh[1])
+    cols, rows = np.meshgrid(np.arange(rgb_wh[0]), np.arange(rgb_wh[1]))
+    times = sorted({*np.arange(0.0, samples[-1].t, 1.0 / rgb_hz), t_grasp, samples[-1].t})
+    for t in times:
+        s = min(samples, key=lambda x: abs(x.t - t))
+        img = np.zeros((rgb_wh[1], rgb_wh[0], 3), np.uint8)
+        img[rows > rgb_wh[1] // 2] = (150, 110, 70)  # table
+        cx = 0.5 * rgb_wh[0] + 200.0 * s.T_world_obj[0, 3]
+        cy = 0.6 * rgb_wh[1] - 200.0 * s.T_world_obj[2, 3]
+        img[(cols - cx) ** 2 + (rows - cy) ** 2 < (0.08 * rgb_wh[0]) ** 2] = (200, 30, 30)
+        w.log_rgb(spec, img, t, image_format="png")
 
 
 def _translate(p: Sequence[float]) -> np.ndarray:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import io
 import json
 import os
 from collections.abc import Mapping
@@ -68,6 +69,35 @@ class QueryRecord:
     iter_index: np.ndarray | None = None  # (K,) int
 
 
+RECOVER_HINT = "Pass recover=True"
+"""How EpisodeLogError messages name the way out; command lines replace it with their flag."""
+
+
+@dataclasses.dataclass
+class RgbRecord:
+    """The colour images of one camera (EpisodeWriter.log_rgb), decoded.
+
+    Attributes:
+      t: (T,) simulated times, seconds.
+      images: (T, H, W, 3) uint8, row 0 at the top.
+      format: "jpeg" or "png" (of the first image).
+      K: (3, 3) intrinsics, or NaN when no calibration was logged.
+      T_world_cam: (4, 4) camera pose (MuJoCo convention), or None.
+    """
+
+    t: np.ndarray
+    images: np.ndarray
+    format: str
+    K: np.ndarray
+    T_world_cam: np.ndarray | None
+
+    def at(self, t: float) -> np.ndarray:
+        """The image logged nearest to sim time `t` (H, W, 3)."""
+        if not len(self.t):
+            raise ValueError("no images logged")
+        return self.images[int(np.argmin(np.abs(self.t - float(t))))]
+
+
 @dataclasses.dataclass
 class Episode:
     """An episode loaded back from an MCAP file. Times are seconds of simulated time.
@@ -83,6 +113,11 @@ class Episode:
       object_t, T_world_obj: (T,), (T, 4, 4).
       tcp_t, T_world_tcp: (T,), (T, 4, 4).
       scene: list of foxglove.SceneEntity dicts from /scene.
+      rgb: camera name -> RgbRecord (colour images during execution; empty in older files).
+      links: foxglove.SceneEntity dicts from /robot/links (moving bodies, one per frame).
+      link_t, link_names, T_world_links: (T,), [B], (T, B, 4, 4) poses of those frames from
+        /robot/tf (empty in older files).
+      events: event name -> sim time, seconds (/episode/events; "grasp", "final", ...).
       outcome: the ndfjax.Outcome message (without timestamp) or None.
       metadata: the "episode" Metadata record, values JSON-decoded.
       error: the "error" Metadata record of a failed episode, or None.
@@ -104,11 +139,30 @@ class Episode:
     tcp_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     T_world_tcp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
     scene: list[dict] = dataclasses.field(default_factory=list)
+    rgb: dict[str, RgbRecord] = dataclasses.field(default_factory=dict)
+    links: list[dict] = dataclasses.field(default_factory=list)
+    link_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    link_names: list[str] = dataclasses.field(default_factory=list)
+    T_world_links: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0, 4, 4)))
+    events: dict[str, float] = dataclasses.field(default_factory=dict)
     outcome: dict | None = None
     metadata: dict[str, Any] = dataclasses.field(default_factory=dict)
     error: dict | None = None
     truncated: bool = False
     problems: list[str] = dataclasses.field(default_factory=list)
+
+    def executed_index(self, stage: str) -> int | None:
+        """The start of `stage` ("grasp" or "place") the robot executed, or None.
+
+        From the outcome's `grasp_index` / `place_index`; files written before those fields
+        existed carry them in the outcome's metadata (-1 there: none executed).
+        """
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        o = self.outcome or {}
+        key = f"{stage}_index"
+        v = o[key] if key in o else (o.get("metadata") or {}).get(key)
+        return None if v is None or int(v) < 0 else int(v)
 
 
 _NUMPY_TYPES = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}
@@ -141,6 +195,8 @@ class _Builder:
         self.images: dict[str, tuple[dict, int]] = {}
         self.joints: list[tuple[int, list[str], list[float]]] = []
         self.tf: dict[str, list[tuple[int, np.ndarray]]] = {"object": [], "tcp": []}
+        self.rgb: dict[str, list[tuple[int, dict]]] = {}
+        self.links: list[tuple[int, list[str], np.ndarray]] = []
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         if name == "episode":
@@ -161,6 +217,8 @@ class _Builder:
             cam, kind = parts[1], parts[2]
             if kind == "depth":
                 self.images[cam] = (msg, ns)
+            elif kind == "rgb":
+                self.rgb.setdefault(cam, []).append((ns, msg))
             elif kind == "calibration":
                 self.calib[cam] = msg
             elif kind == "tf" and msg["parent_frame_id"] == WORLD_FRAME:
@@ -201,6 +259,15 @@ class _Builder:
                 (ns, pose_from_json(msg["translation"], msg["rotation"])))
         elif topic == "/scene":
             self.ep.scene = list(msg["entities"])
+        elif topic == "/robot/links":
+            self.ep.links = list(msg["entities"])
+        elif topic == "/robot/tf":
+            tfs = msg["transforms"]
+            self.links.append((ns, [m["child_frame_id"] for m in tfs],
+                               np.stack([pose_from_json(m["translation"], m["rotation"])
+                                         for m in tfs]) if tfs else np.zeros((0, 4, 4))))
+        elif topic == "/episode/events":
+            self.ep.events[str(msg["name"])] = ns / 1e9
         elif topic == "/episode/outcome":
             self.ep.outcome = {k: v for k, v in msg.items() if k != "timestamp"}
 
@@ -219,6 +286,16 @@ class _Builder:
             ep.cameras[cam] = CameraRecord(depth_m=np.array(rows[:, :w], np.float32), K=K,
                                            width=w, height=h, T_world_cam=self.cam_tf.get(cam),
                                            t=ns / 1e9)
+        for cam, frames in self.rgb.items():
+            ep.rgb[cam] = self._rgb_record(cam, frames)
+        if self.links:
+            ep.link_names = self.links[0][1]
+            if any(names != ep.link_names for _, names, _ in self.links):
+                ep.problems.append("body frame names change over time on /robot/tf; "
+                                   "T_world_links uses the first set")
+            keep = [k for k in self.links if k[1] == ep.link_names]
+            ep.link_t = np.array([k[0] for k in keep]) / 1e9
+            ep.T_world_links = np.stack([k[2] for k in keep])
         if self.joints:
             ep.joint_names = self.joints[0][1]
             if any(names != ep.joint_names for _, names, _ in self.joints):
@@ -233,6 +310,25 @@ class _Builder:
                 setattr(ep, attr_t, np.array([s[0] for s in samples]) / 1e9)
                 setattr(ep, attr_T, np.stack([s[1] for s in samples]))
         return ep
+
+
+    def _rgb_record(self, cam: str, frames: list[tuple[int, dict]]) -> RgbRecord:
+        from PIL import Image
+
+        images = []
+        for _, msg in frames:
+            with Image.open(io.BytesIO(base64.b64decode(msg["data"]))) as img:
+                images.append(np.asarray(img.convert("RGB")))
+        shapes = {im.shape for im in images}
+        if len(shapes) > 1:
+            raise EpisodeLogError(f"{self.ep.path}: colour images of camera {cam!r} change "
+                                  f"size ({sorted(shapes)})")
+        calib = self.calib.get(cam)
+        K = (np.asarray(calib["K"], np.float64).reshape(3, 3) if calib
+             else np.full((3, 3), np.nan))
+        return RgbRecord(t=np.array([ns for ns, _ in frames]) / 1e9, images=np.stack(images),
+                         format=str(frames[0][1]["format"]), K=K,
+                         T_world_cam=self.cam_tf.get(cam))
 
 
 def _decode(channel: mcap_records.Channel, schema: mcap_records.Schema | None,
@@ -284,7 +380,7 @@ def _check_magic(path: str) -> None:
     if size < 16 or tail != mcap_writer.MCAP0_MAGIC:
         raise EpisodeLogError(
             f"{path}: the MCAP file is truncated (it does not end with the MCAP magic: the write "
-            "was cut short, e.g. a crash or a full disk). Pass recover=True to read its intact "
+            f"was cut short, e.g. a crash or a full disk). {RECOVER_HINT} to read its intact "
             "part.")
 
 
@@ -298,10 +394,10 @@ def _read_indexed(path: str) -> Episode:
         except Exception as err:  # mcap raises McapError, EndOfFile, struct.error, ...
             raise EpisodeLogError(
                 f"{path}: not a complete MCAP file ({type(err).__name__}: {err}); it may be "
-                "truncated or corrupted. Pass recover=True to read its intact part.") from err
+                f"truncated or corrupted. {RECOVER_HINT} to read its intact part.") from err
         if summary is None or not summary.chunk_indexes:
             raise EpisodeLogError(f"{path}: MCAP file has no chunk index; it was not written by "
-                                  "EpisodeWriter or its summary is damaged. Pass recover=True.")
+                                  f"EpisodeWriter or its summary is damaged. {RECOVER_HINT}.")
         try:
             for record in reader.iter_metadata():
                 builder.add_metadata(record.name, record.metadata)
@@ -310,7 +406,7 @@ def _read_indexed(path: str) -> Episode:
                 builder.add_message(channel.topic, schema_name, ns, msg)
         except Exception as err:
             raise EpisodeLogError(
-                f"{path}: damaged data ({type(err).__name__}: {err}). Pass recover=True to read "
+                f"{path}: damaged data ({type(err).__name__}: {err}). {RECOVER_HINT} to read "
                 "the intact records.") from err
     return builder.finish()
 

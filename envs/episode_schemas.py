@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 STAGES = ("grasp", "place")
+IMAGE_FORMATS = ("jpeg", "png")  # CompressedImage formats we write (Foxglove also reads webp, avif)
 WORLD_FRAME = "world"
 # Rotation from the Foxglove/OpenCV optical camera frame (+x right, +y down, +z forward) to the
 # MuJoCo camera frame of ndfjax.cameras (+x right, +y up, looks along -z).
@@ -141,6 +142,12 @@ def _scene_entity() -> dict:
         "texts": _array(text), "models": _array(model)})
 
 
+def _frame_transform() -> dict:
+    return _obj("foxglove.FrameTransform", {
+        "timestamp": _time_schema(), "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"}, "translation": _vec3(), "rotation": _quat()})
+
+
 def _build_schemas() -> dict[str, dict]:
     schemas = {
         "foxglove.RawImage": _obj("foxglove.RawImage", {
@@ -156,10 +163,12 @@ def _build_schemas() -> dict[str, dict]:
             "K": {**_array(_num()), "minItems": 9, "maxItems": 9},
             "R": {**_array(_num()), "minItems": 9, "maxItems": 9},
             "P": {**_array(_num()), "minItems": 12, "maxItems": 12}}),
-        "foxglove.FrameTransform": _obj("foxglove.FrameTransform", {
-            "timestamp": _time_schema(), "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"}, "translation": _vec3(),
-            "rotation": _quat()}),
+        "foxglove.CompressedImage": _obj("foxglove.CompressedImage", {
+            "timestamp": _time_schema(), "frame_id": {"type": "string"}, "data": _b64(),
+            "format": {"type": "string", "enum": list(IMAGE_FORMATS)}}),
+        "foxglove.FrameTransform": _frame_transform(),
+        "foxglove.FrameTransforms": _obj("foxglove.FrameTransforms", {
+            "transforms": _array(_frame_transform())}),
         "foxglove.PointCloud": _obj("foxglove.PointCloud", {
             "timestamp": _time_schema(), "frame_id": {"type": "string"}, "pose": _pose(),
             "point_stride": {"type": "integer", "minimum": 0},
@@ -192,9 +201,16 @@ def _build_schemas() -> dict[str, dict]:
             "place_success_teleport": {"type": ["boolean", "null"]},
             "place_success_physical": {"type": ["boolean", "null"]},
             "failure_reason": {"type": "string"},
+            "grasp_index": {"type": ["integer", "null"]},
+            "place_index": {"type": ["integer", "null"]},
             "timings": {"type": "object", "additionalProperties": {"type": ["number", "null"]}},
             "metadata": {"type": "object"}},
-            description="Result of one episode; timings in seconds of wall-clock time."),
+            description="Result of one episode; grasp_index and place_index are the executed "
+                        "starts (null: none executed); timings in seconds of wall-clock time."),
+        "ndfjax.Event": _obj("ndfjax.Event", {
+            "timestamp": _time_schema(), "name": {"type": "string"}},
+            description="A named instant of the episode (e.g. 'grasp': the fingers have "
+                        "closed; 'final': the end state)."),
     }
     return {name: _root(s) for name, s in schemas.items()}
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import io
 import json
 import os
 import pathlib
@@ -27,6 +28,7 @@ from mcap import writer as mcap_writer
 from envs.episode_schemas import (
     COMPRESSIONS,
     FLOAT32_TYPE,
+    IMAGE_FORMATS,
     R_CAM_OPTICAL,
     SCHEMAS,
     STAGES,
@@ -85,6 +87,28 @@ class Cylinder:
     capsule: bool = False
 
 
+@dataclasses.dataclass(frozen=True)
+class Mesh:
+    """A triangle mesh (Foxglove TriangleListPrimitive with indices).
+
+    Attributes:
+      name: entity id (within a body entity: the geom's name).
+      T_world_mesh: (4, 4) pose of the mesh frame.
+      vertices_m: (V, 3) vertices in the mesh frame, metres.
+      faces: (F, 3) vertex indices of the triangles.
+      color: (r, g, b[, a]).
+    """
+
+    name: str
+    T_world_mesh: np.ndarray
+    vertices_m: np.ndarray
+    faces: np.ndarray
+    color: tuple[float, ...] = (0.7, 0.2, 0.2, 1.0)
+
+
+Primitive = Box | Cylinder | Mesh
+
+
 def scene_primitives_from_mujoco(model, data, geom_ids: Iterable[int]) -> list[Box | Cylinder]:
     """Box/Cylinder primitives for MuJoCo geoms (e.g. Scene.table_geoms | Scene.rack_geoms).
 
@@ -123,16 +147,95 @@ def scene_primitives_from_mujoco(model, data, geom_ids: Iterable[int]) -> list[B
     return prims
 
 
-def _empty_entity(entity_id: str, ns: int, frame_id: str = WORLD_FRAME) -> dict:
+def body_geometry_from_mujoco(model, body_frames: Mapping[int, str],
+                              geom_groups: Sequence[int] = (0, 1, 2)) -> dict[str, list[Primitive]]:
+    """The visible geoms of MuJoCo bodies as primitives in each body's own frame.
+
+    For `EpisodeWriter.log_body_geometry`: each body becomes one entity attached to its frame,
+    so it moves with the body's poses (`log_body_poses`, or /tf for the object). Boxes,
+    cylinders, capsules, spheres and meshes are converted from `model.geom_pos/geom_quat` (the
+    geom in its body's frame; the `T_world_*` field of each primitive then holds T_body_geom);
+    other types are skipped. Only geoms in `geom_groups` are taken (0-2: what the renderer
+    draws, so collision-only pieces of the object are left out).
+
+    Args:
+      model: mujoco.MjModel.
+      body_frames: body id -> the frame name its entity is attached to.
+      geom_groups: geom groups to include.
+
+    Returns:
+      frame name -> primitives (named after the geoms).
+    """
+    import mujoco
+
+    gt = mujoco.mjtGeom
+    out: dict[str, list[Primitive]] = {}
+    for body, frame in body_frames.items():
+        prims: list[Primitive] = []
+        for gid in np.flatnonzero(np.asarray(model.geom_bodyid) == int(body)):
+            gid = int(gid)
+            if int(model.geom_group[gid]) not in geom_groups:
+                continue
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
+            T = np.eye(4)
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, np.asarray(model.geom_quat[gid], np.float64))
+            T[:3, :3], T[:3, 3] = R.reshape(3, 3), model.geom_pos[gid]
+            matid = int(model.geom_matid[gid])
+            rgba = tuple(float(v) for v in (model.mat_rgba[matid] if matid >= 0
+                                            else model.geom_rgba[gid]))
+            size = np.asarray(model.geom_size[gid], np.float64)
+            gtype = int(model.geom_type[gid])
+            if gtype == gt.mjGEOM_BOX:
+                prims.append(Box(name, T, tuple(size), rgba))
+            elif gtype in (gt.mjGEOM_CYLINDER, gt.mjGEOM_CAPSULE):
+                prims.append(Cylinder(name, T, size[0], size[1], rgba,
+                                      capsule=gtype == gt.mjGEOM_CAPSULE))
+            elif gtype == gt.mjGEOM_SPHERE:
+                prims.append(Cylinder(name, T, size[0], 0.0, rgba, capsule=True))
+            elif gtype == gt.mjGEOM_MESH:
+                mid = int(model.geom_dataid[gid])
+                v0, nv = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
+                f0, nf = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
+                prims.append(Mesh(name, T, np.array(model.mesh_vert[v0:v0 + nv], np.float64),
+                                  np.array(model.mesh_face[f0:f0 + nf], np.int64), rgba))
+        out[frame] = prims
+    return out
+
+
+def _empty_entity(entity_id: str, ns: int, frame_id: str = WORLD_FRAME,
+                  frame_locked: bool = False) -> dict:
     return {"timestamp": stamp_json(ns), "frame_id": frame_id, "id": entity_id,
-            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
+            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": frame_locked, "metadata": [],
             "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": [],
             "triangles": [], "texts": [], "models": []}
 
 
-def _primitive_entity(prim: Box | Cylinder, ns: int) -> dict:
+def _primitive_entity(prim: Primitive, ns: int) -> dict:
     ent = _empty_entity(prim.name, ns)
-    if isinstance(prim, Box):
+    _add_primitive(ent, prim)
+    return ent
+
+
+def _mesh_json(prim: Mesh) -> dict:
+    T = check_pose(prim.T_world_mesh, f"Mesh {prim.name!r}")
+    v = check_points(prim.vertices_m, f"Mesh {prim.name!r} vertices_m", (None, 3))
+    f = np.asarray(prim.faces)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer) or (
+            f.size and (f.min() < 0 or f.max() >= v.shape[0])):
+        raise ValueError(f"Mesh {prim.name!r}: faces must be (F, 3) integer indices into the "
+                         f"{v.shape[0]} vertices, got shape {f.shape} dtype {f.dtype}")
+    return {"pose": pose_json(T),
+            "points": [{"x": float(a), "y": float(b), "z": float(c)} for a, b, c in v],
+            "color": rgba_json(prim.color), "colors": [],
+            "indices": [int(i) for i in f.reshape(-1)]}
+
+
+def _add_primitive(ent: dict, prim: Primitive) -> None:
+    """Appends a Box, Cylinder (capsule) or Mesh to a SceneEntity dict."""
+    if isinstance(prim, Mesh):
+        ent["triangles"].append(_mesh_json(prim))
+    elif isinstance(prim, Box):
         T = check_pose(prim.T_world_box, f"Box {prim.name!r}")
         half = np.asarray(prim.half_extents_m, np.float64)
         if half.shape != (3,) or np.any(half <= 0):
@@ -156,8 +259,8 @@ def _primitive_entity(prim: Box | Cylinder, ns: int) -> dict:
                                        "size": {"x": 2 * r, "y": 2 * r, "z": 2 * r},
                                        "color": rgba_json(prim.color)})
     else:
-        raise ValueError(f"scene primitive must be Box or Cylinder, got {type(prim).__name__}")
-    return ent
+        raise ValueError(f"scene primitive must be Box, Cylinder or Mesh, got "
+                         f"{type(prim).__name__}")
 
 
 def _axes_entity(entity_id: str, T_world_x: np.ndarray, ns: int, length_m: float = 0.08,
@@ -271,6 +374,8 @@ class EpisodeWriter:
         self._last_ns: dict[str, int] = {}
         self._max_ns = 0
         self._closed = False
+        self._camera_sizes: dict[str, tuple[int, int]] = {}  # name -> (width, height) logged
+        self._depth_cameras: set[str] = set()
         meta = {"task": task, "seed": self.seed, "ndfjax_version": ndfjax_version(),
                 "time_unit": "nanoseconds of simulated time", "frame": WORLD_FRAME}
         for key, value in (metadata or {}).items():
@@ -395,6 +500,10 @@ class EpisodeWriter:
         name = camera_spec.name
         if not name or "/" in name:
             raise ValueError(f"camera name {name!r} must be non-empty and contain no '/'")
+        if name in self._camera_sizes and name not in self._depth_cameras:
+            raise ValueError(f"camera {name!r} already logs colour images; give the depth "
+                             "camera its own name")
+        self._depth_cameras.add(name)
         depth = np.asarray(depth_m)
         if depth.shape != (camera_spec.height, camera_spec.width):
             raise ValueError(f"depth image for camera {name!r} has shape {depth.shape}, expected "
@@ -402,6 +511,18 @@ class EpisodeWriter:
         if not np.issubdtype(depth.dtype, np.floating):
             raise ValueError(f"depth image for camera {name!r} must be float metres, got "
                              f"dtype {depth.dtype}")
+        optical = self._log_camera(camera_spec, ns)
+        pixels = np.ascontiguousarray(depth, "<f4")
+        self._write(f"/camera/{name}/depth", "foxglove.RawImage", {
+            "timestamp": stamp_json(ns), "frame_id": optical, "width": int(camera_spec.width),
+            "height": int(camera_spec.height), "encoding": "32FC1",
+            "step": 4 * int(camera_spec.width),
+            "data": base64.b64encode(pixels.tobytes()).decode()}, ns)
+
+    def _log_camera(self, camera_spec: CameraSpec, ns: int) -> str:
+        """Camera pose (world -> <cam> -> <cam>_optical) and calibration; returns the optical
+        frame's name."""
+        name = camera_spec.name
         T_world_cam = check_pose(camera_spec.T_world_cam, f"camera {name!r} T_world_cam")
         optical = f"{name}_optical"
         f = float(camera_spec.focal_px)
@@ -417,12 +538,53 @@ class EpisodeWriter:
             "D": [0.0] * 5, "K": [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
             "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
             "P": [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0]}, ns)
-        pixels = np.ascontiguousarray(depth, "<f4")
-        self._write(f"/camera/{name}/depth", "foxglove.RawImage", {
-            "timestamp": stamp_json(ns), "frame_id": optical, "width": int(camera_spec.width),
-            "height": int(camera_spec.height), "encoding": "32FC1",
-            "step": 4 * int(camera_spec.width),
-            "data": base64.b64encode(pixels.tobytes()).decode()}, ns)
+        self._camera_sizes[name] = (int(camera_spec.width), int(camera_spec.height))
+        return optical
+
+    def log_rgb(self, camera_spec: CameraSpec, rgb: np.ndarray, t: float,
+                image_format: str = "jpeg", jpeg_quality: int = 85) -> None:
+        """Logs one colour image as foxglove.CompressedImage on /camera/<name>/rgb.
+
+        The camera's pose and calibration (/camera/<name>/tf, /camera/<name>/calibration) are
+        logged with its first image only: the cameras of a scene do not move. A camera logs
+        either depth or colour images, not both (they would need two calibrations).
+
+        Args:
+          camera_spec: the camera (name, T_world_cam in MuJoCo convention, width, height, fovy).
+          rgb: (H, W, 3) uint8, row 0 at the top.
+          t: simulated time of the image, seconds.
+          image_format: "jpeg" (small, lossy) or "png" (lossless).
+          jpeg_quality: 1-95, JPEG only.
+        """
+        from PIL import Image
+
+        ns = sim_time_ns(t)
+        name = camera_spec.name
+        if not name or "/" in name:
+            raise ValueError(f"camera name {name!r} must be non-empty and contain no '/'")
+        img = np.asarray(rgb)
+        if img.shape != (camera_spec.height, camera_spec.width, 3) or img.dtype != np.uint8:
+            raise ValueError(f"colour image for camera {name!r} must be uint8 (height, width, 3) "
+                             f"= ({camera_spec.height}, {camera_spec.width}, 3), got "
+                             f"{img.dtype} {img.shape}")
+        if image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+        if name in self._depth_cameras:
+            raise ValueError(f"camera {name!r} already logs depth images; give the colour "
+                             "camera its own name")
+        if name not in self._camera_sizes:
+            self._log_camera(camera_spec, ns)
+        elif self._camera_sizes[name] != (camera_spec.width, camera_spec.height):
+            raise ValueError(f"camera {name!r} changed size from {self._camera_sizes[name]} to "
+                             f"{(camera_spec.width, camera_spec.height)}")
+        buf = io.BytesIO()
+        if image_format == "jpeg":
+            Image.fromarray(img).save(buf, format="JPEG", quality=int(jpeg_quality))
+        else:
+            Image.fromarray(img).save(buf, format="PNG")
+        self._write(f"/camera/{name}/rgb", "foxglove.CompressedImage", {
+            "timestamp": stamp_json(ns), "frame_id": f"{name}_optical",
+            "data": base64.b64encode(buf.getvalue()).decode(), "format": image_format}, ns)
 
     def log_cloud(self, topic: str, points: np.ndarray, t: float = 0.0, frame: str = WORLD_FRAME,
                   fields: Mapping[str, np.ndarray] | None = None) -> None:
@@ -573,6 +735,57 @@ class EpisodeWriter:
             self.log_object_pose(s.T_world_obj, s.t)
             self.log_tcp_pose(s.T_world_tcp, s.t)
 
+    def log_body_geometry(self, frames: Mapping[str, Sequence[Primitive]], t: float = 0.0,
+                          topic: str = "/robot/links") -> None:
+        """Logs moving bodies (robot links, the object) as one foxglove.SceneUpdate.
+
+        Each frame name becomes one entity with `frame_id` = that name and `frame_locked` true,
+        holding the primitives (poses in that frame, e.g. from `body_geometry_from_mujoco`).
+        Logged once; Foxglove then draws each entity wherever the frame is at the current time,
+        so the bodies move with the poses logged by `log_body_poses` (or /tf for "object").
+        """
+        ns = sim_time_ns(t)
+        ents = []
+        for frame, prims in frames.items():
+            if not frame or "/" in frame:
+                raise ValueError(f"body frame name {frame!r} must be non-empty, without '/'")
+            ent = _empty_entity(frame, ns, frame_id=frame, frame_locked=True)
+            for prim in prims:
+                _add_primitive(ent, prim)
+            ents.append(ent)
+        self._write(topic, "foxglove.SceneUpdate", {"deletions": [], "entities": ents}, ns)
+
+    def log_body_poses(self, names: Sequence[str], T_world_bodies: np.ndarray, t: float,
+                       topic: str = "/robot/tf") -> None:
+        """Logs world -> <name> of several bodies at one time as one foxglove.FrameTransforms.
+
+        Args:
+          names: (B,) frame names (the `frames` of log_body_geometry).
+          T_world_bodies: (B, 4, 4) poses.
+          t: simulated time, seconds.
+        """
+        ns = sim_time_ns(t)
+        T_all = np.asarray(T_world_bodies, np.float64)
+        names = [str(n) for n in names]
+        if T_all.shape != (len(names), 4, 4):
+            raise ValueError(f"body poses: {len(names)} names but poses of shape {T_all.shape}, "
+                             f"expected ({len(names)}, 4, 4)")
+        transforms = []
+        for name, T in zip(names, T_all, strict=True):
+            pose = pose_json(check_pose(T, f"body pose {name!r}"))
+            transforms.append({"timestamp": stamp_json(ns), "parent_frame_id": WORLD_FRAME,
+                               "child_frame_id": name, "translation": pose["position"],
+                               "rotation": pose["orientation"]})
+        self._write(topic, "foxglove.FrameTransforms", {"transforms": transforms}, ns)
+
+    def log_event(self, name: str, t: float) -> None:
+        """Logs a named instant (e.g. "grasp", "final") on /episode/events (ndfjax.Event)."""
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"event name must be a non-empty string, got {name!r}")
+        ns = sim_time_ns(t)
+        self._write("/episode/events", "ndfjax.Event", {"timestamp": stamp_json(ns),
+                                                        "name": name}, ns)
+
     def log_scene(self, primitives: Sequence[Box | Cylinder], t: float = 0.0,
                   topic: str = "/scene") -> None:
         """Logs static context (table, rack, shelf) as one foxglove.SceneUpdate."""
@@ -584,15 +797,17 @@ class EpisodeWriter:
         self._write(topic, "foxglove.SceneUpdate", {"deletions": [], "entities": ents}, ns)
 
     _OUTCOME_KEYS = ("grasp_success", "place_success_teleport", "place_success_physical",
-                     "failure_reason", "timings", "metadata")
+                     "failure_reason", "grasp_index", "place_index", "timings", "metadata")
 
     def log_outcome(self, outcome: Mapping[str, Any], t: float | None = None) -> None:
         """Logs the episode outcome on /episode/outcome (ndfjax.Outcome).
 
         Args:
           outcome: keys among grasp_success, place_success_teleport, place_success_physical
-            (bool or None if not evaluated), failure_reason (str), timings (name -> seconds),
-            metadata (free-form dict). task and seed come from the writer.
+            (bool or None if not evaluated), failure_reason (str), grasp_index and
+            place_index (the executed starts; None or a negative number: none executed),
+            timings (name -> seconds), metadata (free-form dict). task and seed come from the
+            writer.
           t: simulated time; default: the latest time logged so far.
         """
         unknown = set(outcome) - set(self._OUTCOME_KEYS) - {"task", "seed"}
@@ -612,6 +827,13 @@ class EpisodeWriter:
             msg[key] = None if v is None else bool(v)
         reason = outcome.get("failure_reason", "")
         msg["failure_reason"] = "" if reason is None else str(reason)
+        for key in ("grasp_index", "place_index"):
+            v = outcome.get(key)
+            if v is not None and (isinstance(v, (bool, np.bool_))
+                                  or not isinstance(v, (int, np.integer))):
+                raise ValueError(f"outcome {key} must be an integer start index or None, "
+                                 f"got {v!r}")
+            msg[key] = None if v is None or v < 0 else int(v)
         timings = jsonable(dict(outcome.get("timings") or {}), "timings")
         if any(v is not None and not isinstance(v, (int, float)) for v in timings.values()):
             raise ValueError("outcome timings must map names to seconds (numbers)")

@@ -790,14 +790,18 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
                          "T_world_tcp_grasp": sel.T_world_tcp_grasp.tolist(),
                          "T_world_tcp_place": sel.T_world_tcp_place.tolist(),
                          "T_world_obj_place": sel.T_world_obj_place.tolist()})
+    playback = None
     if writer is not None:
+        from envs import episode_playback
+
         writer.log_pose("grasp", sel.T_world_tcp_grasp)
         writer.log_pose("place", sel.T_world_tcp_place)
-    ex = execute_and_check(scene, task, record, sel, cfg, T_world_obj_start,
-                           np.asarray(inputs.cloud_world))
-    if writer is not None and ex.log.t:
-        writer.log_trajectory(ex.log.samples(), joint_names=robot.ARM_JOINTS,
-                              finger_names=robot.FINGER_JOINTS)
+        playback = episode_playback.PlaybackRecorder(scene.model, mcfg.log_hz)
+    execute_and_check(scene, task, record, sel, cfg, T_world_obj_start,
+                      np.asarray(inputs.cloud_world), log=playback,
+                      on_phase=None if playback is None else playback.on_phase)
+    if writer is not None:
+        log_execution(writer, scene, record, playback)
     return record
 
 
@@ -840,6 +844,26 @@ def log_solution(writer, stage: str, query_pts_q: np.ndarray, T_all: np.ndarray,
                             energy_traj=None if energy_traj is None else np.asarray(energy_traj))
 
 
+def log_execution(writer, scene: scene_lib.Scene, record: EpisodeRecord, playback) -> None:
+    """The executed trajectory, and what a viewer needs to play it back (link poses, events,
+    colour frames: envs/episode_playback.py), from an `episode_playback.PlaybackRecorder` that
+    served as the Executor's log. The wall time taken goes to record.timings["log_playback"];
+    colour frames that cannot be rendered (no OpenGL) are left out with a warning."""
+    import warnings
+
+    from envs import episode_playback
+
+    t0 = time.perf_counter()
+    playback.finish(scene)
+    if playback.t:
+        writer.log_trajectory(playback.samples(), joint_names=robot.ARM_JOINTS,
+                              finger_names=robot.FINGER_JOINTS)
+    why = episode_playback.log_playback(writer, scene, playback)
+    if why:
+        warnings.warn(f"{writer.path}: {why}", RuntimeWarning, stacklevel=2)
+    record.timings["log_playback"] = time.perf_counter() - t0
+
+
 def outcome_dict(record: EpisodeRecord) -> dict:
     """The EpisodeWriter outcome of a record."""
     timings = {k: float(v) for k, v in record.timings.items() if v is not None}
@@ -848,6 +872,7 @@ def outcome_dict(record: EpisodeRecord) -> dict:
             "place_success_physical": record.place_success_physical,
             "failure_reason": (record.failure_stage + (f": {record.detail}" if record.detail
                                                        else "")) if record.failure_stage else "",
+            "grasp_index": record.grasp_index, "place_index": record.place_index,  # executed
             "timings": timings,
             "metadata": {"object": record.object_name, "pose_mode": record.pose_mode,
                          "grasp_index": record.grasp_index, "place_index": record.place_index,

@@ -14,6 +14,11 @@ Cloud pipeline (as in the reference): segment the object's visual mesh geom in e
 back-project with ndfjax.cameras.depth_to_points_world, fuse, crop to a workspace box above the
 table, keep points within `crop_radius_m` (0.2 m) of the cloud mean, subsample to `n_points`.
 
+Colour frames for the episode log and figures: `ColorCamera` renders RGB images (OpenGL only)
+of a CameraSpec, by default `viewer_camera`, a view of the whole workspace (arm, object, fixture)
+that is not one of the model's cameras. It renders from its OWN MjData, posed from a qpos vector,
+so rendering never touches the simulation's state.
+
 Failure: `object_cloud` raises ObjectNotVisible (a ValueError) when no camera sees the object (or,
 with `require_all_cameras`, when any chosen camera sees none of it); per-camera pixel counts are in
 the result, so a partially seen object is explicit, never silently NaN or empty.
@@ -285,3 +290,90 @@ def object_cloud(cams: DepthCameras, rng: np.random.Generator,
     points, replace = subsample(cropped, cfg.n_points, rng)
     return ObjectCloud(points_world=points, images=tuple(images), n_object_pixels=counts,
                        n_points_cropped=int(cropped.shape[0]), with_replacement=replace)
+
+
+# ----------------------------------------------------------------------------------------------
+# Colour frames (episode log, figures)
+# ----------------------------------------------------------------------------------------------
+
+# The viewer looks at the workspace from the front left of the table, high enough to see the
+# gripper above the fixture: the four depth cameras sit low around the object and cut the arm off.
+VIEWER_EYE_WORLD = (0.75, -0.9, 0.8)
+VIEWER_TARGET_WORLD = (-0.1, 0.1, 0.22)
+
+
+def viewer_camera(model: mujoco.MjModel, width: int = 320, height: int = 240,
+                  name: str = "viewer", eye_world=VIEWER_EYE_WORLD,
+                  target_world=VIEWER_TARGET_WORLD) -> cameras_lib.CameraSpec:
+    """A CameraSpec of a free camera at `eye_world` looking at `target_world`.
+
+    Its vertical field of view is the model's free-camera fovy (`model.vis.global_.fovy`), which
+    `ColorCamera` renders it with.
+    """
+    T = cameras_lib.look_at(eye_world, target_world)
+    return cameras_lib.CameraSpec(name, T, width=int(width), height=int(height),
+                                  fovy_deg=float(model.vis.global_.fovy))
+
+
+def _free_camera(spec: cameras_lib.CameraSpec) -> mujoco.MjvCamera:
+    """The MjvCamera (free) that sees what `spec` sees: looks along -z of T_world_cam."""
+    forward = -spec.R_world_cam[:, 2]
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    distance = 1.0
+    cam.lookat[:] = spec.position_world + distance * forward
+    cam.distance = distance
+    cam.azimuth = float(np.degrees(np.arctan2(forward[1], forward[0])))
+    cam.elevation = float(np.degrees(np.arcsin(np.clip(forward[2], -1.0, 1.0))))
+    return cam
+
+
+class ColorCamera:
+    """Renders (H, W, 3) uint8 colour images of one camera from a qpos vector.
+
+    The images come from a private MjData set to the given qpos and forwarded, never from the
+    simulation's MjData. Needs OpenGL (see the module docstring); the model camera of the same
+    name is used if there is one (its fovy), otherwise a free camera at `spec`'s pose with the
+    model's free-camera fovy (`viewer_camera`). Use as a context manager or call close().
+    """
+
+    def __init__(self, model: mujoco.MjModel, spec: cameras_lib.CameraSpec | None = None):
+        self.model = model
+        self.spec = viewer_camera(model) if spec is None else spec
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.spec.name)
+        if cam_id < 0 and not np.isclose(self.spec.fovy_deg, model.vis.global_.fovy):
+            raise ValueError(f"camera {self.spec.name!r} is not in the model, so it renders as a "
+                             f"free camera with the model's fovy {model.vis.global_.fovy} deg, "
+                             f"not {self.spec.fovy_deg}; build it with viewer_camera()")
+        self._camera = self.spec.name if cam_id >= 0 else _free_camera(self.spec)
+        self._data = mujoco.MjData(model)
+        self._option = mujoco.MjvOption()
+        self._option.sitegroup[:] = 0  # sites are markers, not surfaces
+        try:
+            self._renderer = mujoco.Renderer(model, height=self.spec.height,
+                                             width=self.spec.width)
+        except Exception as e:  # the GL error types differ between EGL, OSMesa and GLFW
+            raise RuntimeError(f"{_GL_HELP} (original error: {e!r})") from e
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def render(self, qpos: np.ndarray) -> np.ndarray:
+        """The image of the scene at joint positions `qpos` (nq,), as (H, W, 3) uint8."""
+        if self._renderer is None:
+            raise RuntimeError("ColorCamera was closed")
+        q = np.asarray(qpos, np.float64)
+        if q.shape != (self.model.nq,):
+            raise ValueError(f"qpos must have shape ({self.model.nq},), got {q.shape}")
+        self._data.qpos[:] = q
+        mujoco.mj_forward(self.model, self._data)
+        self._renderer.update_scene(self._data, camera=self._camera, scene_option=self._option)
+        return np.array(self._renderer.render(), np.uint8)

@@ -23,6 +23,8 @@ FOXGLOVE_REQUIRED = {
                                 "rotation"],
     "foxglove.PointCloud": ["timestamp", "frame_id", "pose", "point_stride", "fields", "data"],
     "foxglove.SceneUpdate": ["deletions", "entities"],
+    "foxglove.CompressedImage": ["timestamp", "frame_id", "data", "format"],
+    "foxglove.FrameTransforms": ["transforms"],
 }
 SCENE_ENTITY_REQUIRED = ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata",
                          "arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts",
@@ -126,8 +128,9 @@ def _small_cameras():
     return [CameraSpec(c.name, c.T_world_cam, width=8, height=6) for c in default_cameras()[:2]]
 
 
-def _write_known(path, rng, chunk_size=1 << 20, raise_after_cloud=False):
-    """Writes a small episode and returns what was logged."""
+def _write_known(path, rng, chunk_size=1 << 20, raise_after_cloud=False, playback=False):
+    """Writes a small episode and returns what was logged; with `playback` also colour frames,
+    moving bodies and events (after the trajectory)."""
     cams = _small_cameras()
     logged = {"depth": {}, "queries": {}, "poses": {}}
     logged["cloud"] = rng.normal(size=(40, 3)).astype(np.float32)
@@ -167,6 +170,8 @@ def _write_known(path, rng, chunk_size=1 << 20, raise_after_cloud=False):
                                                           logged["T_tcp"], strict=True)]
         w.log_trajectory(samples, joint_names=[f"j{i}" for i in range(7)],
                          finger_names=["fl", "fr"])
+        if playback:
+            _write_playback(w, rng, logged)
         logged["outcome"] = {"grasp_success": True, "place_success_teleport": False,
                              "place_success_physical": None, "failure_reason": "missed the peg",
                              "timings": {"optimisation": 1.5}, "metadata": {"k": [1, 2]}}
@@ -174,10 +179,26 @@ def _write_known(path, rng, chunk_size=1 << 20, raise_after_cloud=False):
     return logged
 
 
+def _write_playback(w, rng, logged):
+    n_t = len(logged["t"])
+    logged["links"] = np.stack([[_pose(rng), _pose(rng)] for _ in range(n_t)])  # (T, 2, 4, 4)
+    w.log_body_geometry({"l1": [el.Box("b", _pose(rng), (0.1, 0.1, 0.1))],
+                         "l2": [el.Cylinder("c", np.eye(4), 0.02, 0.1, capsule=True)]})
+    for t, T in zip(logged["t"], logged["links"], strict=True):
+        w.log_body_poses(["l1", "l2"], T, t)
+    logged["rgb"] = rng.integers(0, 256, size=(3, 6, 8, 3), dtype=np.uint8)
+    logged["rgb_t"] = [0.0, 0.3, 0.5]
+    rgb_cam = CameraSpec("viewer", _pose(rng), width=8, height=6)
+    for t, img in zip(logged["rgb_t"], logged["rgb"], strict=True):
+        w.log_rgb(rgb_cam, img, t, image_format="png")
+    w.log_event("grasp", 0.3)
+    w.log_event("final", 0.58)
+
+
 @pytest.fixture()
 def known(tmp_path):
     path = tmp_path / "ep.mcap"
-    logged = _write_known(path, np.random.default_rng(0))
+    logged = _write_known(path, np.random.default_rng(0), playback=True)
     return path, logged
 
 
@@ -215,7 +236,17 @@ def test_round_trip_returns_what_was_written(known):
     np.testing.assert_allclose(ep.T_world_obj, logged["T_obj"], atol=_POSE_TOL)
     np.testing.assert_allclose(ep.T_world_tcp, logged["T_tcp"], atol=_POSE_TOL)
     np.testing.assert_array_equal(ep.object_t, logged["t"])
-    assert ep.outcome == {"task": "mug_on_rack", "seed": 7, **logged["outcome"]}
+    assert ep.outcome == {"task": "mug_on_rack", "seed": 7, "grasp_index": None,
+                          "place_index": None, **logged["outcome"]}
+    np.testing.assert_array_equal(ep.rgb["viewer"].images, logged["rgb"])  # PNG is lossless
+    np.testing.assert_array_equal(ep.rgb["viewer"].t, logged["rgb_t"])
+    assert "viewer" not in ep.cameras  # a colour-only camera is not a depth CameraRecord
+    assert ep.link_names == ["l1", "l2"]
+    np.testing.assert_array_equal(ep.link_t, logged["t"])
+    np.testing.assert_allclose(ep.T_world_links, logged["links"], atol=_POSE_TOL)
+    assert [(e["id"], e["frame_id"], e["frame_locked"]) for e in ep.links] == [
+        ("l1", "l1", True), ("l2", "l2", True)]
+    assert ep.events == {"grasp": 0.3, "final": 0.58}
     assert ep.metadata["task"] == "mug_on_rack" and ep.metadata["seed"] == 7
     assert ep.metadata["object_params"] == {"scale": 0.25, "n": 3}
     assert [e["id"] for e in ep.scene] == ["table", "pole"]
@@ -321,7 +352,8 @@ def test_truncated_file_gives_clear_error_and_recovers_a_prefix(tmp_path, fracti
         assert ep.outcome is None and n < len(logged["t"])  # the end of the episode is lost
     else:  # the cut falls in the index/summary (or late data): most of the episode survives
         assert n > 0 and "place" in ep.queries
-        assert ep.outcome in (None, {"task": "mug_on_rack", "seed": 7, **logged["outcome"]})
+        assert ep.outcome in (None, {"task": "mug_on_rack", "seed": 7, "grasp_index": None,
+                                     "place_index": None, **logged["outcome"]})
 
 
 def test_more_of_the_file_recovers_more(tmp_path):
@@ -392,7 +424,8 @@ def test_schemas_are_json_schema_documents_with_foxglove_names_and_fields():
     for name, schema in el.SCHEMAS.items():
         check_schema_document(schema, name)
         assert schema["title"] == name and schema["type"] == "object"
-        assert "timestamp" in schema["properties"] or name == "foxglove.SceneUpdate"
+        assert "timestamp" in schema["properties"] or name in ("foxglove.SceneUpdate",
+                                                                "foxglove.FrameTransforms")
     for name, required in FOXGLOVE_REQUIRED.items():
         assert set(required) <= set(el.SCHEMAS[name]["required"]), name
     entity = el.SCHEMAS["foxglove.SceneUpdate"]["properties"]["entities"]["items"]
@@ -434,7 +467,8 @@ def test_every_message_matches_its_schema_and_times_are_sim_times(known):
             msg = json.loads(message.data)
             validate(msg, el.SCHEMAS[schema.name], channel.topic)
             assert message.publish_time == message.log_time
-            stamp = msg.get("timestamp") or msg["entities"][0]["timestamp"]
+            stamp = (msg.get("timestamp") or (msg.get("transforms") or msg.get("entities"))[0][
+                "timestamp"])
             assert stamp["sec"] * 10**9 + stamp["nsec"] == message.log_time
             per_topic.setdefault(channel.topic, []).append(message.log_time)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -567,4 +601,138 @@ def test_render_without_energy_trajectory_or_outcome(tmp_path):
     with el.EpisodeWriter(path, task="t", seed=0) as w:
         w.log_query_points("grasp", np.zeros((2, 3)), np.ones((3, 2, 3)), np.array([1, 2, 0.5]))
     out = render(el.read_episode(path), tmp_path / "a.png")
+    assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+# ------------------------------------------------------------------------------------------
+# Colour frames, moving bodies, executed starts, older files.
+# ------------------------------------------------------------------------------------------
+
+
+def test_jpeg_frames_decode_to_the_stated_size(tmp_path):
+    cam = CameraSpec("viewer", np.eye(4), width=32, height=24)
+    rows, cols = np.mgrid[0:24, 0:32]
+    img = np.stack([cols * 8, rows * 10, np.full_like(rows, 128)], -1).astype(np.uint8)
+    with el.EpisodeWriter(tmp_path / "a.mcap", task="t", seed=0) as w:
+        w.log_rgb(cam, img, 0.1)
+        w.log_rgb(cam, img[::-1].copy(), 0.2)
+    rgb = el.read_episode(tmp_path / "a.mcap").rgb["viewer"]
+    assert rgb.images.shape == (2, 24, 32, 3) and rgb.images.dtype == np.uint8
+    assert rgb.format == "jpeg"
+    # JPEG is lossy: a smooth gradient comes back within a few grey levels on average.
+    assert np.abs(rgb.images[0].astype(int) - img).mean() < 4
+    np.testing.assert_array_equal(rgb.at(0.19), rgb.images[1])
+    np.testing.assert_allclose(rgb.K, [[cam.focal_px, 0, 15.5], [0, cam.focal_px, 11.5],
+                                       [0, 0, 1]])
+
+
+def test_bad_colour_and_body_input_raises_value_error(tmp_path):
+    cam = CameraSpec("viewer", np.eye(4), width=8, height=6)
+    img = np.zeros((6, 8, 3), np.uint8)
+    with el.EpisodeWriter(tmp_path / "a.mcap", task="t", seed=0) as w:
+        w.log_depth(_small_cameras()[0], np.ones((6, 8), np.float32))
+        cases = [
+            (lambda: w.log_rgb(cam, img.astype(np.float32), 0.0), "uint8"),
+            (lambda: w.log_rgb(cam, img[:, :, :2], 0.0), r"\(6, 8, 3\)"),
+            (lambda: w.log_rgb(cam, img, 0.0, image_format="bmp"), "image_format"),
+            (lambda: w.log_rgb(_small_cameras()[0], img, 0.0), "depth images"),
+            (lambda: w.log_body_poses(["a", "b"], np.stack([np.eye(4)] * 3), 0.0), "3, 4, 4"),
+            (lambda: w.log_body_geometry({"a": [el.Mesh("m", np.eye(4), np.zeros((3, 3)),
+                                                        np.array([[0, 1, 3]]))]}), "indices"),
+            (lambda: w.log_event("", 0.0), "non-empty"),
+            (lambda: w.log_outcome({"grasp_index": 1.5}), "integer start index"),
+        ]
+        for fn, pattern in cases:
+            with pytest.raises(ValueError, match=pattern):
+                fn()
+        w.log_rgb(cam, img, 0.0)
+        with pytest.raises(ValueError, match="changed size"):
+            w.log_rgb(CameraSpec("viewer", np.eye(4), width=4, height=3),
+                      np.zeros((3, 4, 3), np.uint8), 0.1)
+
+
+def test_mesh_entity_holds_the_vertices_and_faces(tmp_path):
+    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64) * 0.1
+    faces = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    with el.EpisodeWriter(tmp_path / "a.mcap", task="t", seed=0) as w:
+        w.log_body_geometry({"object": [el.Mesh("tet", np.eye(4), verts, faces)]})
+    tri = el.read_episode(tmp_path / "a.mcap").links[0]["triangles"][0]
+    np.testing.assert_allclose([[p[k] for k in "xyz"] for p in tri["points"]], verts, atol=1e-8)
+    assert tri["indices"] == faces.reshape(-1).tolist()
+
+
+def test_executed_index_comes_from_the_outcome_or_old_metadata(tmp_path):
+    with el.EpisodeWriter(tmp_path / "new.mcap", task="t", seed=0) as w:
+        w.log_outcome({"grasp_index": 6, "place_index": -1})
+    ep = el.read_episode(tmp_path / "new.mcap")
+    assert (ep.executed_index("grasp"), ep.executed_index("place")) == (6, None)
+    # Before the outcome had these fields, the indices were only in its metadata; no colour
+    # frames, body poses or events either. Such a file still reads.
+    with el.EpisodeWriter(tmp_path / "old.mcap", task="t", seed=0) as w:
+        w.log_joint_state(["a"], [0.0], t=0.0)
+        w._write("/episode/outcome", "ndfjax.Outcome", {
+            "timestamp": {"sec": 0, "nsec": 0}, "task": "t", "seed": 0, "grasp_success": True,
+            "place_success_teleport": None, "place_success_physical": None,
+            "failure_reason": "", "timings": {},
+            "metadata": {"grasp_index": 6, "place_index": 2}}, 0)
+    ep = el.read_episode(tmp_path / "old.mcap")
+    assert (ep.executed_index("grasp"), ep.executed_index("place")) == (6, 2)
+    assert ep.rgb == {} and ep.links == [] and ep.events == {}
+    assert ep.T_world_links.shape == (0, 0, 4, 4) and ep.link_t.shape == (0,)
+    with pytest.raises(ValueError, match="stage"):
+        ep.executed_index("lift")
+
+
+def test_png_labels_the_executed_start_and_the_lowest_energy_one(tmp_path):
+    from experiments.render_episode import figure
+
+    path = el.write_synthetic_episode(tmp_path / "syn.mcap", seed=3, n_cameras=1,
+                                      image_wh=(16, 12), n_starts=4, n_query=10, n_iters=10)
+    ep = el.read_episode(path)
+    fig = figure(ep)
+    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+    legends = [t.get_text() for ax in fig.axes if ax.get_legend()
+               for t in ax.get_legend().get_texts()]
+    titles = [ax.get_title() for ax in fig.axes]
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    for stage in el.STAGES:
+        executed, lowest = ep.executed_index(stage), ep.queries[stage].best_index
+        assert executed is not None and executed != lowest  # the synthetic episode's setup
+        # In the 3D panel and the curves of this stage (and of the other if its index is the same).
+        same = sum(ep.executed_index(s) == executed for s in el.STAGES)
+        assert legends.count(f"executed start #{executed}") == 2 * same
+        same = sum(ep.queries[s].best_index == lowest for s in el.STAGES)
+        assert legends.count(f"lowest energy #{lowest} (not executed)") == 2 * same
+        assert any(f"{stage}: executed start #{executed} (energy" in t for t in texts)
+    assert not any("best start" in t for t in legends + texts)
+    assert any("at the grasp" in t for t in titles) and any("final state" in t for t in titles)
+
+
+def test_png_of_an_episode_without_the_executed_start_says_so(tmp_path):
+    from experiments.render_episode import figure
+
+    path = tmp_path / "a.mcap"
+    with el.EpisodeWriter(path, task="t", seed=0) as w:
+        w.log_query_points("grasp", np.zeros((2, 3)), np.ones((3, 2, 3)), np.array([1, 2, 0.5]))
+    fig = figure(el.read_episode(path))
+    titles = [ax.get_title() for ax in fig.axes]
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    assert any("lowest energy #2 (executed start not logged)" in t for t in titles)
+
+
+def test_render_cli_names_the_recover_flag(tmp_path):
+    from experiments.render_episode import RenderConfig, main
+
+    path = el.write_synthetic_episode(tmp_path / "syn.mcap", n_cameras=1, image_wh=(16, 12),
+                                      n_starts=2, n_query=5, n_iters=5)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(SystemExit, match="--recover") as err:
+        main(RenderConfig(path=str(path), out=str(tmp_path / "a.png")))
+    assert "recover=True" not in str(err.value)
+    out = main(RenderConfig(path=str(path), out=str(tmp_path / "a.png"), recover=True))
     assert out.read_bytes()[:4] == b"\x89PNG"
