@@ -212,7 +212,7 @@ def _colour_shots(ep: Episode) -> list[tuple[str, np.ndarray]]:
     shots = []
     if "grasp" in ep.events:
         t = ep.events["grasp"]
-        shots.append((f"{name} at the grasp (fingers closed), t = {t:.2f} s", rgb.at(t)))
+        shots.append((f"{name} at the grasp, t = {t:.2f} s", rgb.at(t)))
     else:
         shots.append(("no grasp reached", np.full_like(rgb.images[0], 255)))
     t = ep.events.get("final", float(rgb.t[-1]))
