@@ -353,7 +353,11 @@ class ColorCamera:
             self._renderer = mujoco.Renderer(model, height=self.spec.height,
                                              width=self.spec.width)
         except Exception as e:  # the GL error types differ between EGL, OSMesa and GLFW
-            raise RuntimeError(f"{_GL_HELP} (original error: {e!r})") from e
+            raise RuntimeError(f"colour images need OpenGL, and mujoco.Renderer could not "
+                               f"create a context. On a headless machine set MUJOCO_GL=egl "
+                               f"before mujoco is imported (Debian packages: libegl1 "
+                               f"libegl-mesa0 libgl1-mesa-dri libgbm1), or MUJOCO_GL=osmesa "
+                               f"with libosmesa6 (original error: {e!r})") from e
 
     def __enter__(self):
         return self

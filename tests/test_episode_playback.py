@@ -169,19 +169,3 @@ def test_outcome_carries_the_executed_indices_and_channels_are_complete(runs):
     assert counts["/robot/tf"] == counts["/robot/joint_states"] == len(ep.joint_t)
     assert counts["/camera/viewer/rgb"] == len(ep.rgb["viewer"].t)
     assert counts["/robot/links"] == 1 and counts["/camera/viewer/calibration"] == 1
-
-
-def test_viewer_camera_renders_what_its_spec_says(inputs):
-    """The free camera's OpenGL pose (mean of the two eyes) and fovy are the CameraSpec's."""
-    scene, _, _ = _fresh_scene()
-    with render_lib.ColorCamera(scene.model) as cam:
-        img = cam.render(scene.data.qpos)
-        gl = cam._renderer.scene.camera
-        pos = 0.5 * (np.array(gl[0].pos) + np.array(gl[1].pos))
-        np.testing.assert_allclose(pos, cam.spec.position_world, atol=1e-6)  # float32 GL camera
-        np.testing.assert_allclose(gl[0].forward, -cam.spec.R_world_cam[:, 2], atol=1e-6)
-        np.testing.assert_allclose(gl[0].up, cam.spec.R_world_cam[:, 1], atol=1e-6)
-    assert img.shape == (cam.spec.height, cam.spec.width, 3)
-    with pytest.raises(ValueError, match="qpos must have shape"):
-        with render_lib.ColorCamera(scene.model) as cam:
-            cam.render(np.zeros(3))

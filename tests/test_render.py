@@ -1,6 +1,6 @@
 """Tests of envs/render.py: depth back-projection against the known geometry of a box and against
 mujoco.mj_ray, segmentation, the GL and ray-casting backends agreeing, crops, subsampling, and
-the named failure when the object is out of view."""
+the named failure when the object is out of view; the colour camera of the episode logs."""
 
 import dataclasses
 import os
@@ -147,3 +147,39 @@ def test_bad_config():
         render_lib.RenderConfig(backend="vulkan")
     with pytest.raises(ValueError, match="downscale"):
         render_lib.RenderConfig(downscale=0)
+
+
+def test_viewer_camera_renders_what_its_spec_says(scene):
+    """The free camera's OpenGL pose (the mean of the two eyes) is the CameraSpec's."""
+    with render_lib.ColorCamera(scene.model) as cam:
+        cam.render(scene.data.qpos)
+        gl = cam._renderer.scene.camera
+        pos = 0.5 * (np.array(gl[0].pos) + np.array(gl[1].pos))
+        _GL_TOL = 1e-6  # mjvGLCamera holds float32
+        np.testing.assert_allclose(pos, cam.spec.position_world, atol=_GL_TOL)
+        np.testing.assert_allclose(gl[0].forward, -cam.spec.R_world_cam[:, 2], atol=_GL_TOL)
+        np.testing.assert_allclose(gl[0].up, cam.spec.R_world_cam[:, 1], atol=_GL_TOL)
+    assert cam.spec.fovy_deg == scene.model.vis.global_.fovy
+
+
+def test_color_camera_poses_its_own_data_not_the_scene(scene):
+    m, d = scene.model, scene.data
+    qpos0, time0, xpos0 = d.qpos.copy(), float(d.time), d.xpos.copy()
+    q_moved = qpos0.copy()
+    q_moved[:7] += 0.4  # the arm's joints
+    with render_lib.ColorCamera(m, render_lib.viewer_camera(m, 64, 48)) as cam:
+        a = cam.render(qpos0)
+        b = cam.render(q_moved)
+        a2 = cam.render(qpos0)
+    assert a.shape == (48, 64, 3) and a.dtype == np.uint8
+    np.testing.assert_array_equal(a, a2)  # the same state gives the same image
+    assert np.abs(a.astype(int) - b).mean() > 1  # the arm moved in the picture
+    np.testing.assert_array_equal(d.qpos, qpos0)  # the simulation's state is untouched
+    np.testing.assert_array_equal(d.xpos, xpos0)
+    assert d.time == time0
+    with pytest.raises(ValueError, match="qpos must have shape"):
+        with render_lib.ColorCamera(m, render_lib.viewer_camera(m, 8, 6)) as cam:
+            cam.render(np.zeros(3))
+    odd = cameras_lib.CameraSpec("elsewhere", np.eye(4), width=8, height=6, fovy_deg=10.0)
+    with pytest.raises(ValueError, match="viewer_camera"):
+        render_lib.ColorCamera(m, odd)
