@@ -206,12 +206,81 @@ def _edge_counts(faces: np.ndarray) -> np.ndarray:
     return np.unique(edges, axis=0, return_counts=True)[1]
 
 
+def _drop_degenerate(v: np.ndarray, f: np.ndarray, diag: float) -> np.ndarray:
+    """Faces without repeated vertices, zero area or a duplicate (same vertices, any order)."""
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    f = f[area > (1e-12 * diag) ** 2]
+    return f[np.sort(np.unique(np.sort(f, axis=1), axis=0, return_index=True)[1])]
+
+
+def _winding_numbers(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Generalised winding number of each point (P, 3) w.r.t. triangles (F, 3, 3): ~1 inside a
+    consistently oriented closed surface, ~0 outside (solid angles, Van Oosterom-Strackee)."""
+    out = np.zeros(len(points))
+    for i0 in range(0, len(tris), 4096):  # chunks bound the (P, chunk, 3, 3) temporary
+        r = tris[None, i0:i0 + 4096] - points[:, None, None, :]
+        a, b, c = r[..., 0, :], r[..., 1, :], r[..., 2, :]
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
+               + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
+        out += 2.0 * np.arctan2(det, den).sum(1)
+    return out / (4 * np.pi)
+
+
+def _drop_internal_sheets(v: np.ndarray, f: np.ndarray, diag: float) -> np.ndarray:
+    """Removes internal walls: pieces of surface with the object's inside on both sides.
+
+    The faces are split into sheets (connected across edges that exactly two faces share); a
+    sheet is dropped when points just off both of its sides lie inside the rest of the mesh
+    (|winding number| > 0.5). Only meshes with edges shared by more than two faces are touched.
+    """
+    edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, inv, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    if not np.any(counts > 2):
+        return f
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    face_of_slot = np.repeat(np.arange(len(f)), 3)  # slot = (face, one of its 3 edges)
+    slots = np.argsort(inv, kind="stable")  # slots grouped by edge id
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])  # each edge's first slot in `slots`
+    two = np.nonzero(counts == 2)[0]
+    fa, fb = face_of_slot[slots[first[two]]], face_of_slot[slots[first[two] + 1]]
+    n = len(f)
+    graph = sparse.coo_matrix((np.ones(len(two)), (fa, fb)), shape=(n, n))
+    n_sheets, sheet = csgraph.connected_components(graph, directed=False)
+    if n_sheets > 64:
+        return f
+    tri = v[f]  # (F, 3, 3)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(normal, axis=1)
+    normal = normal / np.maximum(area2, 1e-300)[:, None]
+    drop = np.zeros(n, bool)
+    for s in range(n_sheets):
+        members = np.nonzero(sheet == s)[0]
+        probe = members[np.argsort(-area2[members])[:8]]
+        centre = tri[probe].mean(1)
+        step = 1e-4 * diag * normal[probe]
+        pts = np.concatenate([centre + step, centre - step])
+        rest = tri[(sheet != s) & ~drop]
+        if len(rest) and np.all(np.abs(_winding_numbers(pts, rest)) > 0.5):
+            drop[members] = True
+    return f[~drop]
+
+
 def _n_edges(n: int) -> str:
     return "1 edge" if n == 1 else f"{n} edges"
 
 
 def repair_mesh(m, path="mesh", max_fill_fraction: float = MAX_FILL_FRACTION):
-    """Welds seams, drops degenerate triangles, caps small holes and orients outward.
+    """Welds seams, drops degenerate triangles and internal walls, caps small holes, orients.
+
+    Vertices are welded (within WELD_TOL_REL of the bounding-box diagonal) only when the mesh as
+    read is not closed: texture and normal seams split vertices, but a mesh of separate closed
+    parts that merely touch is valid as it is.
 
     Args:
       m: trimesh.Trimesh (e.g. from `read_mesh`).
@@ -231,12 +300,13 @@ def repair_mesh(m, path="mesh", max_fill_fraction: float = MAX_FILL_FRACTION):
         raise ValueError(f"mesh {path!s} is degenerate: it has non-finite vertex coordinates; "
                          "export it again")
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
-    v, f = _weld(v, np.asarray(m.faces), WELD_TOL_REL * diag)
-    n_in = len(f)
-    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    f = f[area > (1e-12 * diag) ** 2]
-    f = f[np.unique(np.sort(f, axis=1), axis=0, return_index=True)[1]]  # duplicate triangles
+    n_in = len(m.faces)
+    f = _drop_degenerate(v, np.asarray(m.faces), diag)
+    if len(f) == 0 or np.any(_edge_counts(f) != 2):
+        # Not closed as read: weld seams. A mesh that is closed as read is left unwelded, so
+        # separate closed parts that touch (e.g. convex collision pieces) stay separate.
+        v, f = _weld(v, np.asarray(m.faces), WELD_TOL_REL * diag)
+        f = _drop_degenerate(v, f, diag)
     ext = np.ptp(v[np.unique(f)], axis=0) if len(f) else np.zeros(3)
     if len(f) == 0 or np.sort(ext)[1] <= 1e-9 * diag:
         raise ValueError(
@@ -246,6 +316,7 @@ def repair_mesh(m, path="mesh", max_fill_fraction: float = MAX_FILL_FRACTION):
             "). Export the object as a closed solid; if the file stores it in tiny units, "
             "write more decimals (ndfjax.mesh_io.export_mesh keeps full precision)."
         )
+    f = _drop_internal_sheets(v, f, diag)
     used, f = np.unique(f, return_inverse=True)  # drop vertices no triangle uses
     v, f = v[used], f.reshape(-1, 3)
     counts = _edge_counts(f)

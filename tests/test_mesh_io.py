@@ -160,6 +160,35 @@ def test_cubes_sharing_an_edge_are_non_manifold(tmp_path):
         mesh_io.load_mesh_instance(path, "bowl", **_FAST)
 
 
+def test_internal_wall_is_removed(tmp_path):
+    """A box split in two by an internal wall (its rim edges shared by three triangles, as in
+    robosuite's bottle) loads as the box."""
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * 0.02
+    v = np.array([[x, y, z] for z in (-0.04, 0.0, 0.04) for x, y in corners])
+    quads = [[0, 3, 2, 1], [8, 9, 10, 11], [4, 5, 6, 7]]  # bottom, top, the internal wall
+    for level in (0, 4):
+        quads += [[level + i, level + (i + 1) % 4, level + 4 + (i + 1) % 4, level + 4 + i]
+                  for i in range(4)]
+    faces = [[q[0], q[1], q[2]] for q in quads] + [[q[0], q[2], q[3]] for q in quads]
+    path = tmp_path / "walled_box.ply"
+    trimesh.Trimesh(v, faces, process=False).export(path)
+    inst = mesh_io.load_mesh_instance(path, "bottle", size_m=0.08, **_FAST)
+    assert inst.mesh.is_watertight and len(inst.mesh.faces) == 20
+    assert abs(inst.mesh.volume - 0.04 * 0.04 * 0.08) < 1e-6 * 0.04 * 0.04 * 0.08  # float32 PLY
+
+
+def test_touching_closed_parts_stay_separate():
+    """Two closed boxes that touch along an edge, each with its own vertices, are valid as
+    they are (not welded into a non-manifold mesh)."""
+    a = trimesh.creation.box((0.04, 0.04, 0.04))
+    b = a.copy()
+    b.apply_translation([0.04, 0.04, 0.0])
+    two = trimesh.Trimesh(np.vstack([a.vertices, b.vertices]),
+                          np.vstack([a.faces, b.faces + 8]), process=False)
+    m = mesh_io.repair_mesh(two)
+    assert m.is_watertight and abs(m.volume - 2 * 0.04**3) < 1e-12
+
+
 def test_degenerate_mesh(tmp_path):
     path = tmp_path / "line.obj"
     verts = "\n".join(f"v {0.01 * i} {0.02 * i} 0" for i in range(5))  # collinear
