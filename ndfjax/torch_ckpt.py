@@ -74,14 +74,10 @@ class _StorageType:
         self.name, self.dtype = name, np.dtype(dtype)
 
 
-_STORAGE_TYPES = {
-    name: _StorageType(name, dtype)
-    for name, dtype in [
-        ("FloatStorage", "<f4"), ("DoubleStorage", "<f8"), ("HalfStorage", "<f2"),
-        ("BFloat16Storage", "<u2"), ("LongStorage", "<i8"), ("IntStorage", "<i4"),
-        ("ShortStorage", "<i2"), ("CharStorage", "i1"), ("ByteStorage", "u1"),
-        ("BoolStorage", "?"),
-    ]
+_STORAGE_DTYPES = {
+    "FloatStorage": "<f4", "DoubleStorage": "<f8", "HalfStorage": "<f2",
+    "BFloat16Storage": "<u2", "LongStorage": "<i8", "IntStorage": "<i4", "ShortStorage": "<i2",
+    "CharStorage": "i1", "ByteStorage": "u1", "BoolStorage": "?",
 }
 
 
@@ -110,12 +106,15 @@ def _rebuild_parameter(data, requires_grad=False, backward_hooks=None):
     return data
 
 
-_ALLOWED_GLOBALS = {
-    ("collections", "OrderedDict"): collections.OrderedDict,
-    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
-    **{("torch", name): stype for name, stype in _STORAGE_TYPES.items()},
-}
+def _allowed_globals() -> dict:
+    """The only globals a state dict needs, as NEW objects for each unpickler: a pickle can set
+    attributes on what it loads (BUILD), and must not reach objects that outlive its load."""
+    return {
+        ("collections", "OrderedDict"): collections.OrderedDict,  # a type: attributes frozen
+        ("torch._utils", "_rebuild_tensor_v2"): lambda *a, **k: _rebuild_tensor(*a, **k),
+        ("torch._utils", "_rebuild_parameter"): lambda *a, **k: _rebuild_parameter(*a, **k),
+        **{("torch", name): _StorageType(name, dt) for name, dt in _STORAGE_DTYPES.items()},
+    }
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
@@ -123,10 +122,11 @@ class _RestrictedUnpickler(pickle.Unpickler):
         super().__init__(file)
         self._source = source
         self._storages = {} if storages is None else storages  # key -> _LazyStorage
+        self._globals = _allowed_globals()
 
     def find_class(self, module: str, name: str) -> Any:
         try:
-            return _ALLOWED_GLOBALS[(module, name)]
+            return self._globals[(module, name)]
         except KeyError:
             raise TorchCheckpointError(
                 f"{self._source}: the pickle asks for '{module}.{name}', which a state dict of "

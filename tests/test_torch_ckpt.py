@@ -133,6 +133,22 @@ def test_foreign_globals_are_refused(tmp_path, capsys):
     assert "must never run" not in capsys.readouterr().out
 
 
+def test_a_pickle_cannot_alter_the_loader(tmp_path, loaded):
+    """BUILD on an allowed global (here: replacing the tensor rebuilder's defaults) touches only
+    that load's own copy, never the loader's functions; the next load is unaffected."""
+    defaults = torch_ckpt._rebuild_tensor.__defaults__
+    payload = (b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n"  # GLOBAL
+               b"N}X\x0c\x00\x00\x00__defaults__(K\x01ts\x86b.")  # (None, {...}) BUILD STOP
+    bad = tmp_path / "tamper.pth"
+    _zip_with_pickle(bad, payload)
+    with pytest.raises(torch_ckpt.TorchCheckpointError, match="not a state dict"):
+        torch_ckpt.load_torch_checkpoint(bad)
+    assert torch_ckpt._rebuild_tensor.__defaults__ == defaults
+    _, params = torch_ckpt.load_torch_checkpoint(PTH)
+    np.testing.assert_array_equal(params["decoder"]["fc_out"]["W"],
+                                  loaded[1]["decoder"]["fc_out"]["W"])
+
+
 def test_not_a_state_dict(tmp_path):
     other = tmp_path / "other.pth"
     _zip_with_pickle(other, pickle.dumps({"epoch": 3, "lr": 0.1}, protocol=2))
