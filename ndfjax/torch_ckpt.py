@@ -355,7 +355,8 @@ def state_dict_to_params(state: dict[str, np.ndarray], source: str = "state dict
     """Maps a reference VN-OccNet state dict onto the occnet parameter pytree (float32).
 
     Args:
-      state: {torch parameter name: array}, from `read_state_dict`.
+      state: {torch parameter name: array}, from `read_state_dict`; names may carry the
+        'module.' prefix of a model saved from torch.nn.DataParallel.
       source: named in error messages.
       k, scale: see `infer_config`.
 
@@ -365,6 +366,8 @@ def state_dict_to_params(state: dict[str, np.ndarray], source: str = "state dict
     Raises:
       TorchCheckpointError: a parameter is missing, unexpected or of the wrong shape.
     """
+    if state and all(key.startswith("module.") for key in state):  # saved from DataParallel
+        state = {key[len("module."):]: value for key, value in state.items()}
     cfg = infer_config(state, source, k, scale)
     template = jax.eval_shape(lambda: occnet.init(jax.random.key(0), cfg))
     names = {our: _torch_name(our) for our in train.flatten_tree(template)}

@@ -176,6 +176,12 @@ def test_wrong_network(tmp_path):
         torch_ckpt.state_dict_to_params(bad_shape, "x.pth")
 
 
+def test_data_parallel_prefix(loaded):
+    state = torch_ckpt.read_state_dict(PTH)
+    _, params = torch_ckpt.state_dict_to_params({f"module.{k}": v for k, v in state.items()})
+    np.testing.assert_array_equal(params["encoder"]["fc_c"]["W"], loaded[1]["encoder"]["fc_c"]["W"])
+
+
 def test_wrapped_state_dict_is_unwrapped(tmp_path, loaded):
     """A training checkpoint {'model_state_dict': ..., 'epoch': ...} loads too."""
     with zipfile.ZipFile(PTH) as src, zipfile.ZipFile(tmp_path / "w.pth", "w") as dst:
