@@ -4,8 +4,9 @@ During execution, `PlaybackRecorder` (a `robot.TrajectoryLog`, passed to the Exe
 keeps, at every trajectory sample, the world poses of the robot's bodies as MuJoCo computed them
 (`data.xpos`, `data.xquat`, read only) and, a few times per second of sim time, a copy of `qpos`;
 `on_phase` keeps the instants of the episode's phases ("grasp": the fingers have closed, ...).
-`finish` adds one last sample at the end state (after the physical check's settling, which does
-not run through the Executor).
+`finish` adds one last sample at the end state. The physical check's settling is sampled too
+(`tasks.check_place_physical(on_step=...)` feeds the same log), so the object's fall or swing
+after the release plays back.
 
 After execution, `log_playback` writes it all to an EpisodeWriter: the bodies' geometry once
 (`/robot/links`, one entity per link attached to its frame, the object attached to `object`), the

@@ -741,7 +741,10 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
             else:
                 if scene_lib.is_held(scene):
                     scene_lib.hold_object(scene, False)
-                phys = tasks.check_place_physical(scene, task)
+                # The settling is logged like the motions (read-only: physics unchanged).
+                idx = robot.robot_index(scene.model)
+                phys = tasks.check_place_physical(
+                    scene, task, on_step=lambda sc: ex.log.maybe_record(sc, idx))
                 phase_done("settled")
                 record.place_success_physical = bool(phys.success)
                 record.place_success_physical_lax = bool(phys.success_lax)

@@ -375,9 +375,11 @@ def evaluate_place(scene: scene_lib.Scene, task: str, require_upright: bool,
                       success_lax=reason in ("", "not_upright"))
 
 
-def _step(scene: scene_lib.Scene, duration_s: float) -> None:
+def _step(scene: scene_lib.Scene, duration_s: float, on_step=None) -> None:
     for _ in range(int(round(duration_s / scene.model.opt.timestep))):
         mujoco.mj_step(scene.model, scene.data)
+        if on_step is not None:
+            on_step(scene)
 
 
 def check_place_teleport(scene: scene_lib.Scene, task: str, T_world_obj_place: np.ndarray,
@@ -417,12 +419,14 @@ def check_place_teleport(scene: scene_lib.Scene, task: str, T_world_obj_place: n
 
 
 def check_place_physical(scene: scene_lib.Scene, task: str,
-                         settle_s: float = PHYSICAL_SETTLE_S) -> PlaceCheck:
+                         settle_s: float = PHYSICAL_SETTLE_S, on_step=None) -> PlaceCheck:
     """The full execution's place check: `settle_s` of physics from the current state (every
     contact as built, the robot holding its commanded pose), then: touches the fixture, not the
     table, floor or robot, still near the fixture, and upright where the task requires it.
 
     Steps the scene in place (the state is not restored). The object must have been released.
+    `on_step(scene)`, if given, is called after every physics step (e.g. to log the settling);
+    it must not change the simulation.
 
     Raises:
       ValueError: the scene has no object or the hold is still on.
@@ -432,6 +436,6 @@ def check_place_physical(scene: scene_lib.Scene, task: str,
         raise ValueError("check_place_physical: the object is still held by the weld; a "
                          "placed object must stand on its own (hold_object(scene, False))")
     scene_lib.restore_contacts(scene)
-    _step(scene, settle_s)
+    _step(scene, settle_s, on_step)
     return evaluate_place(scene, task, require_upright=task_spec(task).upright_required,
                           require_free=True)

@@ -80,6 +80,19 @@ def test_logging_changes_no_physics(runs):
     assert logged.timings["log_playback"] > 0 and "log_playback" not in plain.timings
 
 
+def test_the_settling_after_the_release_is_logged(runs):
+    # The physical check's PHYSICAL_SETTLE_S of physics are sampled at the log rate (50 Hz), so
+    # the object's fall or swing after the release plays back; one sample of slack per end.
+    from envs import tasks
+
+    _, logged, ep, _ = runs
+    assert logged.place_success_physical is not None, logged.failure_stage
+    t0, t1 = ep.events["place"], ep.events["settled"]
+    assert t1 - t0 == pytest.approx(tasks.PHYSICAL_SETTLE_S, abs=0.05)
+    inside = np.sum((ep.joint_t > t0) & (ep.joint_t <= t1))
+    assert inside >= tasks.PHYSICAL_SETTLE_S * 50 - 2, inside
+
+
 def test_colour_frames_decode_at_the_stated_size_and_rate(runs):
     _, logged, ep, _ = runs
     rgb = ep.rgb["viewer"]
