@@ -44,7 +44,7 @@ import numpy as np
 from envs import render as render_lib
 from envs import robot, tasks
 from envs import scene as scene_lib
-from ndfjax import shapes
+from ndfjax import shapes, validate
 
 FORMAT_VERSION = 1
 N_QUERY_POINTS = 500  # query points per frame, as in the reference implementation
@@ -620,23 +620,37 @@ def _expected_keys() -> set[str]:
             | {_PARAM_PREFIX + k for k in shapes.ShapeParams._fields})
 
 
+# T_place_rel is stored next to the start and place poses it is computed from (float64).
+_PLACE_REL_TOL = 1e-6
+
+
 def _validate(demo: Demo, where: str) -> None:
+    """The file-level rules (docs/DEMOS.md "Validation"): a known task with its category and
+    fixture, a metric (N, 3) cloud, finite query points, rigid metric poses, and T_place_rel =
+    T_world_obj_place @ inv(T_world_obj_start)."""
     def bad(msg):
         raise DemoFormatError(f"{where}: {msg}")
 
     if demo.task not in tasks.TASKS:
         bad(f"task {demo.task!r} is not one of {tasks.TASKS}")
-    c = np.asarray(demo.cloud_world)
-    if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] < 1:
-        bad(f"cloud_world must be (N, 3), got {c.shape}")
-    for k in ("query_pts_gripper_tcp", "query_pts_fixture"):
-        q = np.asarray(getattr(demo, k))
-        if q.ndim != 2 or q.shape[1] != 3:
-            bad(f"{k} must be (Q, 3), got {q.shape}")
-    for k in _POSE_FIELDS:
-        T = np.asarray(getattr(demo, k))
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            bad(f"{k} must be a finite (4, 4) transform, got shape {T.shape}")
+    spec = tasks.task_spec(demo.task)
+    if (demo.category, demo.fixture) != (spec.category, spec.fixture):
+        bad(f"category {demo.category!r} and fixture {demo.fixture!r} do not match task "
+            f"{demo.task!r} ({spec.category!r}, {spec.fixture!r})")
+    try:
+        validate.point_cloud(demo.cloud_world, where="cloud_world")
+        for k in ("query_pts_gripper_tcp", "query_pts_fixture"):
+            validate.query_points(getattr(demo, k), where=k)
+        for k in _POSE_FIELDS:
+            validate.rigid_transform(getattr(demo, k), where=k,
+                                     max_translation_m=validate.MAX_TRANSLATION_M)
+    except ValueError as err:
+        bad(f"{err} Re-record it with python -m experiments.collect_demos.")
+    T_rel = np.asarray(demo.T_world_obj_place) @ np.linalg.inv(demo.T_world_obj_start)
+    err = float(np.max(np.abs(T_rel - demo.T_place_rel)))
+    if err > _PLACE_REL_TOL:
+        bad(f"T_place_rel differs from T_world_obj_place @ inv(T_world_obj_start) by {err:.3g} "
+            f"(> {_PLACE_REL_TOL}); the file is inconsistent, re-record it")
 
 
 def load_demo(path: str | os.PathLike) -> Demo:
@@ -678,22 +692,42 @@ def load_demo(path: str | os.PathLike) -> Demo:
     return demo
 
 
-def load_demos(folder: str | os.PathLike, task: str | None = None) -> list[Demo]:
-    """All demo_*.npz files of a folder, sorted by name; with `task`, checks they are of it.
+def load_demos(folder: str | os.PathLike, task: str | None = None,
+               require_success: bool = True) -> list[Demo]:
+    """All demo_*.npz files of a folder, sorted by name, as one task's demonstration set.
+
+    Every file records its task: with `task`, each must be of it; without, they must all be of
+    the same task (a bowl demo does not load into a mug set). With `require_success`, each must
+    be a kept demonstration (grasp and physical place checks True): the policy learns only from
+    successes.
 
     Raises:
-      DemoFormatError: the folder holds no demo files, or one is unreadable / of another task.
+      DemoFormatError: the folder holds no demo files, or one is unreadable, invalid, of another
+        task or marked failed; the message names the files.
     """
     folder = pathlib.Path(folder)
+    if task is not None and task not in tasks.TASKS:
+        raise DemoFormatError(f"unknown task {task!r}; choose one of {tasks.TASKS}")
     files = sorted(folder.glob("demo_*.npz"))
     if not files:
         raise DemoFormatError(f"{folder}: no demo_*.npz files; run "
                               f"python -m experiments.collect_demos --task TASK --out {folder}")
     demos = [load_demo(f) for f in files]
-    if task is not None:
-        wrong = [f.name for f, d in zip(files, demos, strict=True) if d.task != task]
-        if wrong:
-            raise DemoFormatError(f"{folder}: files {wrong} are not {task!r} demos")
+    expected = task if task is not None else demos[0].task
+    wrong = [f"{f.name} ({d.task})" for f, d in zip(files, demos, strict=True)
+             if d.task != expected]
+    if wrong:
+        what = (f"are not {task!r} demos" if task is not None else
+                f"are of another task than {files[0].name} ({expected!r}); one folder holds one "
+                "task's demos")
+        raise DemoFormatError(f"{folder}: files {wrong} {what}")
+    if require_success:
+        failed = [f.name for f, d in zip(files, demos, strict=True)
+                  if not (d.grasp_success and d.place_success_physical)]
+        if failed:
+            raise DemoFormatError(f"{folder}: files {failed} are marked failed (grasp_success or "
+                                  "place_success_physical False); the policy learns from "
+                                  "successful demonstrations only: remove them")
     return demos
 
 

@@ -7,10 +7,17 @@ Runs envs.demonstrator.run_episode on the training seeds shapes.split_seeds("tra
 start=--seed) in order; a failed episode is skipped and the next seed tried, until N episodes
 succeeded (grasp check and physical place check). The kept demos are the first N successes in
 seed order, so the result does not depend on the number of worker processes (every episode's
-randomness comes from its own seed). Writes <out>/demo_00.npz ... (existing demo_*.npz files in
-<out> are replaced), <out>/stats.json (attempts, grasp / teleport place / physical place
-successes, per-episode reasons and wall times), and an RGB image of the first kept demo's final
-state (--png, default results/demo_<task>.png).
+randomness comes from its own seed). Writes <out>/demo_00.npz ..., <out>/stats.json (attempts,
+grasp / teleport place / physical place successes, per-episode reasons and wall times, and the
+files written), and an RGB image of the first kept demo's final state (--png, default
+results/demo_<task>.png).
+
+Nothing is lost on a failed or interrupted run: the demos are written into a temporary folder
+next to <out> (.<name>.partial-*) and swapped in only when all N are collected; an interrupted
+run (Ctrl-C, an error) removes it, a run that ends with fewer than N successes keeps it (its
+path is printed) and leaves <out> untouched. A folder that already holds demos (the shipped
+demos/<task>/ by default) is replaced only with --force; one holding other files than
+demo_*.npz and stats.json is never replaced.
 """
 
 from __future__ import annotations
@@ -20,7 +27,9 @@ import dataclasses
 import json
 import os
 import pathlib
+import shutil
 import sys
+import tempfile
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -36,6 +45,7 @@ class CollectConfig:
       max_attempts: give up after this many episodes.
       png: path of the final-state image of the first kept demo; default results/demo_<task>.png;
         "" for none.
+      force: replace an output folder that already holds demos.
     """
 
     task: str = "mug"
@@ -45,11 +55,13 @@ class CollectConfig:
     workers: int = 1
     max_attempts: int = 100
     png: str | None = None
+    force: bool = False
 
     def __post_init__(self):
-        if self.n < 1 or self.max_attempts < self.n or self.workers < 1:
-            raise ValueError(f"need n >= 1, max_attempts >= n and workers >= 1, got n={self.n}, "
-                             f"max_attempts={self.max_attempts}, workers={self.workers}")
+        if self.n < 1 or self.max_attempts < self.n or self.workers < 1 or self.seed < 0:
+            raise ValueError(f"need n >= 1, max_attempts >= n, workers >= 1 and seed >= 0, got "
+                             f"n={self.n}, max_attempts={self.max_attempts}, "
+                             f"workers={self.workers}, seed={self.seed}")
 
 
 def _episode(task: str, seed: int):
@@ -96,21 +108,92 @@ def _run_in_order(cfg: CollectConfig, seeds: list[int], on_result):
                 emit_i += 1
 
 
-def main(cfg: CollectConfig) -> dict:
-    """Collect the demos; returns the stats dict also written to <out>/stats.json."""
-    import matplotlib.pyplot as plt
-    from tqdm import tqdm
+_OWN_FILES = ("stats.json",)  # besides demo_*.npz, what a collection writes into <out>
 
-    from envs import demonstrator, tasks
-    from ndfjax import shapes
+
+def check_output_folder(out: pathlib.Path, force: bool) -> None:
+    """Refuses an output folder that holds demos (unless force) or files of anything else.
+
+    Raises:
+      FileExistsError: naming the folder, what is in it, and what to do.
+    """
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"--out {out} exists and is not a folder; choose another --out")
+    entries = sorted(p.name for p in out.iterdir())
+    foreign = [e for e in entries if not (e.startswith("demo_") and e.endswith(".npz"))
+               and e not in _OWN_FILES]
+    if foreign:
+        raise FileExistsError(f"--out {out} holds other files than demos ({foreign[:5]}); it "
+                              "is never replaced: choose an empty or new --out")
+    demos = [e for e in entries if e.startswith("demo_")]
+    if demos and not force:
+        raise FileExistsError(f"--out {out} already holds {len(demos)} demos (shipped demos live "
+                              "in demos/<task>/); pass --force to replace them once the new "
+                              "collection is complete, or choose another --out")
+
+
+def _swap_in(tmp: pathlib.Path, out: pathlib.Path) -> None:
+    """Moves the complete collection `tmp` to `out` (renames; the old folder goes last)."""
+    if out.exists():
+        old = pathlib.Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
+        os.replace(out, old / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, out)
+
+
+def main(cfg: CollectConfig) -> dict:
+    """Collect the demos; returns the stats dict also written to <out>/stats.json.
+
+    Raises:
+      FileExistsError: the output folder holds demos (without cfg.force) or other files.
+    """
+    from envs import tasks
 
     tasks.task_spec(cfg.task)
     out = pathlib.Path(cfg.out_dir or f"demos/{cfg.task}")
     png = pathlib.Path(f"results/demo_{cfg.task}.png" if cfg.png is None else cfg.png) \
         if cfg.png != "" else None
-    out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("demo_*.npz"):
-        old.unlink()
+    check_output_folder(out, cfg.force)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
+    try:
+        stats = _collect(cfg, tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if stats["kept"] < cfg.n:
+        print(f"warning: only {stats['kept']} of {cfg.n} demos succeeded within "
+              f"{cfg.max_attempts} attempts; raise --max-attempts. {out} is unchanged; the "
+              f"partial collection is in {tmp}")
+        return stats
+    check_output_folder(out, cfg.force)  # nothing appeared there meanwhile
+    _swap_in(tmp, out)
+    if png is not None and (out / _PNG_NAME).is_file():
+        png.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(out / _PNG_NAME, png)
+    print(f"{cfg.task}: kept {stats['kept']}/{cfg.n} after {stats['attempts']} attempts; success "
+          f"rate {stats['success_rate']:.2f} (grasp {stats['grasp_successes']}/"
+          f"{stats['attempts']}, place teleport {stats['place_successes_teleport']}/"
+          f"{stats['attempts']}, physical {stats['place_successes_physical']}/"
+          f"{stats['attempts']}); mean episode {stats['mean_episode_wall_s']:.1f} s -> {out}")
+    return stats
+
+
+_PNG_NAME = "final_state.png"  # in the temporary folder until the swap, then moved to --png
+
+
+def _collect(cfg: CollectConfig, folder: pathlib.Path) -> dict:
+    """Runs the episodes, writing the demos, stats.json and the image into `folder`."""
+    import matplotlib.pyplot as plt
+    from tqdm import tqdm
+
+    from envs import demonstrator
+    from ndfjax import shapes
+
     seeds = shapes.split_seeds("train", cfg.max_attempts, start=cfg.seed)
     episodes, kept = [], []
     bar = tqdm(total=cfg.n, desc=f"{cfg.task} demos", unit="demo", file=sys.stdout)
@@ -120,12 +203,11 @@ def main(cfg: CollectConfig) -> dict:
         episodes.append(_summary(res))
         bar.set_postfix(attempts=len(episodes), last=res.reason or "ok")
         if res.success:
-            path = demonstrator.save_demo(out / f"demo_{len(kept):02d}.npz", res.demo)
+            path = demonstrator.save_demo(folder / f"demo_{len(kept):02d}.npz", res.demo)
             kept.append(path)
             bar.update(1)
-            if png is not None and len(kept) == 1 and res.final_rgb is not None:
-                png.parent.mkdir(parents=True, exist_ok=True)
-                plt.imsave(png, res.final_rgb)
+            if cfg.png != "" and len(kept) == 1 and res.final_rgb is not None:
+                plt.imsave(folder / _PNG_NAME, res.final_rgb)
         return len(kept) >= cfg.n
 
     _run_in_order(cfg, seeds, on_result)
@@ -143,15 +225,9 @@ def main(cfg: CollectConfig) -> dict:
         "failure_reasons": sorted({e["reason"] for e in episodes if not e["success"]}),
         "episodes": episodes, "files": [p.name for p in kept],
     }
-    (out / "stats.json").write_text(json.dumps(stats, indent=2))
-    print(f"{cfg.task}: kept {len(kept)}/{cfg.n} after {n_att} attempts; success rate "
-          f"{stats['success_rate']:.2f} (grasp {stats['grasp_successes']}/{n_att}, place "
-          f"teleport {stats['place_successes_teleport']}/{n_att}, physical "
-          f"{stats['place_successes_physical']}/{n_att}); mean episode "
-          f"{stats['mean_episode_wall_s']:.1f} s -> {out}")
-    if len(kept) < cfg.n:
-        print(f"warning: only {len(kept)} of {cfg.n} demos succeeded within {cfg.max_attempts} "
-              "attempts; raise --max-attempts")
+    tmp_stats = folder / "stats.json.tmp"
+    tmp_stats.write_text(json.dumps(stats, indent=2))
+    os.replace(tmp_stats, folder / "stats.json")
     return stats
 
 
@@ -164,8 +240,23 @@ if __name__ == "__main__":
     parser.add_argument("--workers", type=int, default=CollectConfig.workers)
     parser.add_argument("--max-attempts", type=int, default=CollectConfig.max_attempts)
     parser.add_argument("--png", default=None)
+    parser.add_argument("--force", action="store_true",
+                        help="replace an --out folder that already holds demos (once complete)")
     args = parser.parse_args()
     # Headless GL for the depth cameras; must be set before mujoco is first imported.
     os.environ.setdefault("MUJOCO_GL", "egl")
-    main(CollectConfig(task=args.task, n=args.n, out_dir=args.out, seed=args.seed,
-                       workers=args.workers, max_attempts=args.max_attempts, png=args.png))
+    from envs import tasks as tasks_lib
+
+    if args.task not in tasks_lib.TASKS:
+        parser.error(f"unknown --task {args.task!r}; choose one of {list(tasks_lib.TASKS)}")
+    try:
+        cfg = CollectConfig(task=args.task, n=args.n, out_dir=args.out, seed=args.seed,
+                            workers=args.workers, max_attempts=args.max_attempts, png=args.png,
+                            force=args.force)
+    except ValueError as err:
+        parser.error(str(err))
+    try:
+        result = main(cfg)
+    except FileExistsError as err:
+        parser.error(str(err))
+    sys.exit(0 if result["kept"] >= cfg.n else 1)

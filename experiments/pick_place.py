@@ -49,6 +49,20 @@ class PickPlaceConfig:
     select: bool = True
     max_ik_checks: int = 24
 
+    def __post_init__(self):
+        from envs import tasks  # (MuJoCo: imported when a config is made, not at import time)
+
+        unknown = [t for t in self.tasks if t not in tasks.TASKS]
+        if unknown or not self.tasks:
+            raise ValueError(f"unknown tasks {unknown}; choose from {list(tasks.TASKS)}.")
+        if self.preset not in ("cpu", "gpu", "reference"):
+            raise ValueError(f"unknown preset {self.preset!r}; choose cpu, gpu or reference.")
+        if self.pose not in ("upright", "arbitrary"):
+            raise ValueError(f"pose must be 'upright' or 'arbitrary', got {self.pose!r}.")
+        if self.seed < 0 or self.max_ik_checks < 1:
+            raise ValueError(f"need seed >= 0 and max_ik_checks >= 1, got {self.seed}, "
+                             f"{self.max_ik_checks}.")
+
 
 def main(cfg: PickPlaceConfig) -> list[dict]:
     from envs import episode_log, evaluation, policy_env
@@ -94,17 +108,28 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
     return records
 
 
-if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=["mug", "bowl", "bottle"])
+def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
+    """The PickPlaceConfig of a command line (argparse exits with status 2 on a bad flag)."""
+    from envs import tasks as tasks_lib
+
+    p = argparse.ArgumentParser(prog="python -m experiments.pick_place",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=list(tasks_lib.TASKS), choices=tasks_lib.TASKS)
     p.add_argument("--preset", default="cpu", choices=("cpu", "gpu", "reference"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (>= 0)")
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
     p.add_argument("--out-dir", default="results")
     p.add_argument("--weights", default="")
     p.add_argument("--demos-root", default="")
     p.add_argument("--no-select", action="store_true")
-    a = p.parse_args()
-    main(PickPlaceConfig(tasks=tuple(a.tasks), preset=a.preset, seed=a.seed, pose=a.pose,
-                         out_dir=a.out_dir, weights=a.weights, demos_root=a.demos_root,
-                         select=not a.no_select))
+    a = p.parse_args(argv)
+    try:
+        return PickPlaceConfig(tasks=tuple(a.tasks), preset=a.preset, seed=a.seed, pose=a.pose,
+                               out_dir=a.out_dir, weights=a.weights, demos_root=a.demos_root,
+                               select=not a.no_select)
+    except ValueError as err:
+        p.error(str(err))
+
+
+if __name__ == "__main__":
+    main(parse_args())

@@ -123,7 +123,8 @@ def config_from_args(args: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.coordinator_address or args.num_processes is not None:
         import jax
 
@@ -137,7 +138,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from ndfjax import pretrained, train
 
-    cfg = config_from_args(args)
+    try:
+        # The configs check their ranges (docs/TRAINING.md): refuse bad flags before any work.
+        cfg = config_from_args(args)
+    except ValueError as err:
+        parser.error(str(err))  # exits with status 2, nothing written
     out = Path(args.out)
     if args.resume and args.cfg__steps is None and (out / "ckpt" / "state.json").is_file():
         # Resuming takes the checkpoint's config; keep its step target unless --steps is given.

@@ -25,6 +25,7 @@ from ndfjax import (
     se3,
     shapes,
     train,
+    validate,
     vn,
 )
 from ndfjax.fields import (

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import vn
+from ndfjax import validate, vn
 
 LAYER_CHOICES = ("all", "first", "last")
 
@@ -54,6 +54,9 @@ class OccNetConfig:
       scale: multiplies centred coordinates before the network (10.0 as in the reference).
       negative_slope: LeakyReLU slope, both VN and scalar (0.2 as in the reference).
       eps: VN LeakyReLU projection epsilon.
+
+    Sizes, k, scale and eps must be > 0, n_decoder_blocks >= 0, negative_slope in [0, 1)
+    (ValueError otherwise).
     """
 
     hidden_dim: int = 128
@@ -65,6 +68,14 @@ class OccNetConfig:
     scale: float = 10.0
     negative_slope: float = 0.2
     eps: float = 1e-6
+
+    def __post_init__(self):
+        validate.positive("OccNetConfig", hidden_dim=self.hidden_dim, latent_dim=self.latent_dim,
+                          k=self.k, n_encoder_blocks=self.n_encoder_blocks,
+                          decoder_hidden=self.decoder_hidden, scale=self.scale, eps=self.eps)
+        validate.non_negative("OccNetConfig", n_decoder_blocks=self.n_decoder_blocks)
+        validate.in_range("OccNetConfig", "negative_slope", self.negative_slope, 0.0, 1.0,
+                          hi_open=True)
 
     @classmethod
     def tiny(cls) -> OccNetConfig:

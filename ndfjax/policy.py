@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import fields, occnet, pose_opt, se3
+from ndfjax import fields, occnet, pose_opt, se3, validate
 from ndfjax.occnet import OccNetConfig
 from ndfjax.pose_opt import PoseOptConfig
 
@@ -100,6 +100,9 @@ class PolicyConfig:
                              f"{self.place_frame!r}.")
         if self.n_query_points < 1 or self.n_cloud_points < 1 or self.solve_chunk < 1:
             raise ValueError("n_query_points, n_cloud_points and solve_chunk must be >= 1.")
+        if self.grasp_refine_min_points < 0:
+            raise ValueError(f"grasp_refine_min_points must be >= 0, got "
+                             f"{self.grasp_refine_min_points}.")
         if not self.grasp_refine_radius_m > 0:
             raise ValueError(
                 f"grasp_refine_radius_m must be > 0, got {self.grasp_refine_radius_m}.")
@@ -212,31 +215,44 @@ class Solution(NamedTuple):
 # ---------------------------------------------------------------------------------------------
 
 
-def load_point_cloud(path: str | os.PathLike) -> np.ndarray:
+def load_point_cloud(path: str | os.PathLike, scale: float = 1.0) -> np.ndarray:
     """Loads a point cloud from .npy (N, >=3), .npz (first array or key "points") or .ply.
 
     Rows with NaN/inf are dropped (depth sensors write NaN for missing returns). Extra columns of
-    a .npy array (colour, normals) are ignored. A .ply mesh gives its vertices.
+    a .npy array (colour, normals) are ignored. A .ply mesh gives its vertices. The result is
+    checked by `ndfjax.validate.point_cloud` (metric extent: a cloud spanning more than 2 m is
+    rejected as millimetres).
 
     Args:
       path: the file.
+      scale: multiplies the coordinates (1e-3 for a file in millimetres).
 
     Returns:
-      (N, 3) float32 points, metres (the file's units: convert beforehand if they are not metres).
+      (N, 3) float32 points, metres.
 
     Raises:
-      ValueError: unknown extension, unreadable file, wrong shape, or no finite point.
+      ValueError: unknown extension, unreadable or empty file, wrong shape, no finite point, or
+        an implausible extent; the message names the file.
     """
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if not os.path.isfile(path):
         raise ValueError(f"point cloud file {path!r} does not exist.")
-    if ext == ".npy":
-        pts = np.load(path, allow_pickle=False)
-    elif ext == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            key = "points" if "points" in z.files else z.files[0]
-            pts = z[key]
+    if not scale > 0:
+        raise ValueError(f"scale must be > 0, got {scale!r}.")
+    if ext in (".npy", ".npz"):
+        try:
+            if ext == ".npy":
+                pts = np.load(path, allow_pickle=False)
+            else:
+                with np.load(path, allow_pickle=False) as z:
+                    if not z.files:
+                        raise ValueError("the archive holds no array")
+                    key = "points" if "points" in z.files else z.files[0]
+                    pts = z[key]
+        except (EOFError, OSError, ValueError) as err:  # empty, truncated, pickled, not NumPy
+            raise ValueError(f"could not read point cloud file {path!r} (empty or not a NumPy "
+                             f"{ext} file?): {err}.") from err
     elif ext == ".ply":
         import trimesh  # host-side only
 
@@ -250,28 +266,46 @@ def load_point_cloud(path: str | os.PathLike) -> np.ndarray:
     else:
         raise ValueError(f"unsupported point cloud file {path!r}: use .npy (N, 3), .npz or .ply.")
     pts = np.asarray(pts)
+    if pts.ndim == 3 and pts.shape[0] == 1:
+        raise ValueError(f"point cloud in {path!r} has shape {pts.shape}, a batch of one cloud; "
+                         "save it as (N, 3) (cloud[0]).")
     if pts.ndim != 2 or pts.shape[1] < 3:
+        hint = " (2-D points? add a z column)" if pts.ndim == 2 and pts.shape[1] == 2 else ""
         raise ValueError(f"point cloud in {path!r} must have shape (N, 3) (or (N, >3) with xyz "
-                         f"first), got {pts.shape}.")
-    pts = pts[:, :3].astype(np.float64)
+                         f"first), got {pts.shape}{hint}.")
+    if not np.issubdtype(pts.dtype, np.number):
+        raise ValueError(f"point cloud in {path!r} must hold numbers, got dtype {pts.dtype}.")
+    pts = pts[:, :3].astype(np.float64) * scale
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if pts.shape[0] == 0:
         raise ValueError(f"point cloud in {path!r} has no finite point.")
-    return pts.astype(np.float32)
+    return validate.point_cloud(pts, where=f"point cloud {path!r}")
 
 
-def subsample_points(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """n points of a cloud (N, 3): a seeded subset without replacement if N >= n, else with.
+def subsample_points(points: np.ndarray, n: int, seed: int = 0,
+                     replace: bool = False) -> np.ndarray:
+    """n points of a cloud (N, 3): a seeded subset without replacement.
 
     Args:
       points: (N, 3).
       n: points wanted.
       seed: integer seed of the choice.
+      replace: allow drawing with replacement, which a cloud with fewer than n points needs
+        (copies add no shape information; the encoder sees fewer distinct neighbours).
 
     Returns:
       (n, 3) float32.
+
+    Raises:
+      ValueError: N < n without replace=True.
     """
     points = np.asarray(points, np.float32)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}.")
+    if points.shape[0] < n and not replace:
+        raise ValueError(f"the cloud has {points.shape[0]} points, fewer than the {n} wanted; "
+                         "pass fewer (the policy accepts any N >= the encoder's k) or "
+                         "replace=True to repeat points.")
     rng = np.random.default_rng(seed)
     idx = rng.choice(points.shape[0], size=n, replace=points.shape[0] < n)
     return points[idx]
@@ -298,17 +332,11 @@ def _demo_descriptor(params, net_cfg: OccNetConfig, layers: str, cloud_world, T_
 
 def _check_stack(name: str, T, k: int) -> np.ndarray:
     T = np.asarray(T, np.float32)
-    if T.shape != (k, 4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} must be finite with shape ({k}, 4, 4) (one per demo), got "
-                         f"{T.shape}.")
+    if T.shape != (k, 4, 4):
+        raise ValueError(f"{name} must have shape ({k}, 4, 4) (one per demo), got {T.shape}.")
+    for i in range(k):
+        validate.rigid_transform(T[i], where=f"demo {i} {name}")
     return T
-
-
-def _check_query_pts(name: str, q) -> np.ndarray:
-    q = np.asarray(q, np.float32)
-    if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] == 0 or not np.all(np.isfinite(q)):
-        raise ValueError(f"{name} must be finite (Q, 3) points with Q >= 1, got {q.shape}.")
-    return q
 
 
 def build_targets(
@@ -340,20 +368,17 @@ def build_targets(
     Returns:
       Targets.
     """
-    clouds = [np.asarray(c, np.float32) for c in demo_clouds_world]
+    clouds = list(demo_clouds_world)
     k = len(clouds)
     if k == 0:
         raise ValueError("no demonstrations given (K = 0); record demos first.")
-    for i, c in enumerate(clouds):
-        try:
-            occnet.validate_cloud(c, net_cfg)
-        except ValueError as err:
-            raise ValueError(f"demo {i}: {err}") from err
+    clouds = [validate.point_cloud(c, min_points=net_cfg.k, where=f"demo {i} cloud")
+              for i, c in enumerate(clouds)]
     T_grasp = _check_stack("T_world_tcp_grasp", T_world_tcp_grasp, k)
     T_rel = _check_stack("T_place_rel", T_place_rel, k)
     T_fix = _check_stack("T_world_fixture", T_world_fixture, k)
-    q_g = _check_query_pts("query_pts_gripper", query_pts_gripper)
-    q_f = _check_query_pts("query_pts_fixture", query_pts_fixture)
+    q_g = validate.query_points(query_pts_gripper, where="query_pts_gripper")
+    q_f = validate.query_points(query_pts_fixture, where="query_pts_fixture")
     q_g = q_g[_even_subset(q_g.shape[0], cfg.n_query_points)]
     q_f = q_f[_even_subset(q_f.shape[0], cfg.n_query_points)]
 
@@ -516,9 +541,35 @@ def solve(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targe
     )
 
 
-# `solve` jitted for one trial: `solve_trials` runs it when cfg.solve_chunk is 1, and a vmapped
-# chunk, which rounds differently (other poses), for larger chunks. Prefer `solve_trial`.
-solve_jit = jax.jit(solve, static_argnames=("net_cfg", "cfg"))
+_solve_jit = jax.jit(solve, static_argnames=("net_cfg", "cfg"))
+
+
+def check_solve_inputs(net_cfg: OccNetConfig, cloud_world, T_world_fixture,
+                       where: str = "cloud") -> np.ndarray:
+    """Checks one trial's cloud ((N, 3) metres, >= k distinct points) and fixture pose.
+
+    Returns:
+      The cloud as float32 (N, 3).
+
+    Raises:
+      ValueError: as `ndfjax.validate.point_cloud` and `ndfjax.validate.rigid_transform`.
+    """
+    validate.rigid_transform(T_world_fixture, where="T_world_fixture",
+                             max_translation_m=validate.MAX_TRANSLATION_M)
+    return validate.point_cloud(cloud_world, min_points=net_cfg.k, where=where)
+
+
+def solve_jit(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targets,
+              cloud_world, T_world_fixture, key: jax.Array) -> Solution:
+    """`solve` jitted for one trial, after `check_solve_inputs`.
+
+    The main job and the evaluation go through `solve_trials` (`solve_trial` for one trial):
+    with cfg.solve_chunk 1 it runs this same program, with larger chunks a vmapped one that
+    rounds differently (other poses). Prefer `solve_trial`.
+    """
+    cloud = check_solve_inputs(net_cfg, cloud_world, T_world_fixture)
+    return _solve_jit(params, net_cfg, cfg, targets, jnp.asarray(cloud),
+                      jnp.asarray(T_world_fixture, jnp.float32), key)
 
 
 @functools.partial(jax.jit, static_argnames=("net_cfg", "cfg"))
@@ -559,11 +610,15 @@ def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets
     Returns:
       Solution of NumPy arrays with leading axis B.
     """
-    clouds = np.asarray(clouds_world, np.float32)
+    clouds = np.asarray(clouds_world)
     if clouds.ndim != 3 or clouds.shape[2] != 3 or clouds.shape[0] == 0:
-        raise ValueError(f"clouds_world must have shape (B, N, 3) with B >= 1, got {clouds.shape}.")
-    if clouds.shape[1] < net_cfg.k:
-        raise ValueError(f"clouds have {clouds.shape[1]} points, fewer than k={net_cfg.k}.")
+        raise ValueError(f"clouds_world must have shape (B, N, 3) with B >= 1 (B trials), got "
+                         f"{clouds.shape}; for one (N, 3) cloud call solve_trial.")
+    clouds = np.stack([check_solve_inputs(net_cfg, cl, T_world_fixture, where=f"trial {i} cloud")
+                       for i, cl in enumerate(clouds)])
+    if np.shape(keys)[:1] != (clouds.shape[0],):
+        raise ValueError(f"keys must hold one PRNG key per trial ({clouds.shape[0]}), got shape "
+                         f"{np.shape(keys)}.")
     b, c = clouds.shape[0], cfg.solve_chunk
     T_fix = jnp.asarray(T_world_fixture, jnp.float32)
     outs = []
@@ -573,8 +628,8 @@ def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets
             # One trial per call: the unbatched program. XLA compiles a vmap over one trial to
             # a different program, whose rounding differs (with the shipped network and the
             # "cpu" preset, other poses) and which ran several times slower on 2 CPU cores.
-            sol = solve_jit(params, net_cfg, cfg, targets, jnp.asarray(clouds[start]), T_fix,
-                            keys[start])
+            sol = _solve_jit(params, net_cfg, cfg, targets, jnp.asarray(clouds[start]), T_fix,
+                             keys[start])
             sol = jax.tree_util.tree_map(lambda x: x[None], sol)
         else:
             sol = solve_batch(params, net_cfg, cfg, targets, jnp.asarray(clouds[idx]), T_fix,
@@ -603,9 +658,7 @@ def solve_trial(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets:
     Returns:
       Solution of NumPy arrays for the one trial (no leading axis).
     """
-    cloud = np.asarray(cloud_world, np.float32)
-    if cloud.ndim != 2:
-        raise ValueError(f"cloud_world must have shape (N, 3), got {cloud.shape}.")
+    cloud = check_solve_inputs(net_cfg, cloud_world, T_world_fixture)
     return solution_of_trial(solve_trials(params, net_cfg, cfg, targets, cloud[None],
                                           T_world_fixture, key[None]), 0)
 

@@ -8,8 +8,10 @@ Folder layout (default `ndfjax/weights/occnet/` in the repository):
     train_log.jsonl   the training log (JSON lines)
     curves.png        loss and IoU curves
 
-`load_pretrained` verifies every listed checksum before reading anything, so a truncated or
-corrupted download fails loudly, naming the file and how to retrain.
+`load_pretrained` needs params.npz and config.json (and their checksums); it verifies the
+checksum of every listed file that is present before reading anything, so a truncated or
+corrupted download fails loudly, naming the file and how to retrain. The log and the plot are
+optional: a folder without them loads.
 """
 
 from __future__ import annotations
@@ -80,7 +82,9 @@ def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNe
     for name, expected in sums.items():
         f = folder / name
         if not f.is_file():
-            raise FileNotFoundError(f"pretrained weights: {f} is missing. {RETRAIN_HINT}")
+            if name in REQUIRED:
+                raise FileNotFoundError(f"pretrained weights: {f} is missing. {RETRAIN_HINT}")
+            continue  # the log and the plot are documentation; the weights load without them
         got = train.sha256_file(f)
         if got != expected:
             raise ValueError(

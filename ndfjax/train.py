@@ -42,7 +42,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ndfjax import adam, data, occnet, shapes
+from ndfjax import adam, data, occnet, shapes, validate
 
 PyTree = Any
 
@@ -88,6 +88,11 @@ class TrainConfig:
       eval_instances_per_category: test-split instances per category and pose mode.
       eval_chunk: grid points per decoder call inside the evaluation (bounds memory).
       eval_pad: the grid covers the object's bounding box grown by this fraction per side.
+
+    Ranges (ValueError otherwise, before anything is trained or written): lr, log_every,
+    adam_eps, eval_chunk, eval_instances_per_category > 0; batch_size, train_instances_per_category
+    >= 1; steps, eval_every, ckpt_every, warmup_steps, grad_clip_norm, eval_pad >= 0; bce_eps in
+    [0, 0.5); min_lr_ratio in [0, 1]; adam_b1, adam_b2 in [0, 1); eval_grid >= 2.
     """
 
     net: occnet.OccNetConfig = dataclasses.field(default_factory=lambda: occnet.OccNetConfig())
@@ -124,6 +129,16 @@ class TrainConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}.")
         if self.steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.steps}.")
+        validate.positive("TrainConfig", lr=self.lr, log_every=self.log_every,
+                          adam_eps=self.adam_eps, eval_chunk=self.eval_chunk,
+                          eval_instances_per_category=self.eval_instances_per_category)
+        validate.non_negative("TrainConfig", eval_every=self.eval_every,
+                              ckpt_every=self.ckpt_every, warmup_steps=self.warmup_steps,
+                              grad_clip_norm=self.grad_clip_norm, eval_pad=self.eval_pad)
+        validate.in_range("TrainConfig", "bce_eps", self.bce_eps, 0.0, 0.5, hi_open=True)
+        validate.in_range("TrainConfig", "min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
+        validate.in_range("TrainConfig", "adam_b1", self.adam_b1, 0.0, 1.0, hi_open=True)
+        validate.in_range("TrainConfig", "adam_b2", self.adam_b2, 0.0, 1.0, hi_open=True)
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(
                 f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}."
@@ -576,7 +591,7 @@ def make_eval_fn(cfg: TrainConfig, mesh: Mesh | None = None) -> Callable[[PyTree
 def _eval_relevant(cfg: TrainConfig) -> TrainConfig:
     """cfg with the fields that cannot change the evaluation's computation neutralised."""
     return dataclasses.replace(
-        cfg, lr=0.0, steps=0, eval_every=0, ckpt_every=0, log_every=1, warmup_steps=0,
+        cfg, lr=1.0, steps=0, eval_every=0, ckpt_every=0, log_every=1, warmup_steps=0,
         lr_schedule="constant", min_lr_ratio=0.0, grad_clip_norm=0.0, batch_size=1,
         train_instances_per_category=1, seed=0, data_parallel="auto", bce_eps=0.0,
         categories=shapes.CATEGORIES[:1], eval_instances_per_category=1,
