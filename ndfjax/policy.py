@@ -625,9 +625,10 @@ def solve_trials(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets
     for start in range(0, b, c):
         idx = np.minimum(np.arange(start, start + c), b - 1)  # pad with the last trial
         if c == 1:
-            # One trial per call: the unbatched program. XLA compiles a vmap over one trial to
-            # a different program, whose rounding differs (with the shipped network and the
-            # "cpu" preset, other poses) and which ran several times slower on 2 CPU cores.
+            # One trial per call: the unbatched program (the main job's). XLA compiles a vmap
+            # over one trial to a different program whose rounding differs: with the shipped
+            # network, the "cpu" preset and the seed-0 mug cloud, its best grasp energy was
+            # 0.000849 against 0.000921 and other poses.
             sol = _solve_jit(params, net_cfg, cfg, targets, jnp.asarray(clouds[start]), T_fix,
                              keys[start])
             sol = jax.tree_util.tree_map(lambda x: x[None], sol)
