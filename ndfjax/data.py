@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from ndfjax import cameras as cameras_lib
-from ndfjax import raycast, se3
+from ndfjax import raycast, se3, validate
 
 POSE_MODES = ("upright", "arbitrary", "mixed")
 
@@ -96,6 +96,16 @@ class CloudConfig:
     hit_eps_m: float = 1e-3
     n_refine: int = 10
 
+    def __post_init__(self):
+        validate.positive("CloudConfig", n_points=self.n_points,
+                          n_rays_per_cam=self.n_rays_per_cam,
+                          min_valid_points=self.min_valid_points, n_steps=self.n_steps,
+                          hit_eps_m=self.hit_eps_m)
+        validate.non_negative("CloudConfig", depth_noise_std_m=self.depth_noise_std_m,
+                              n_refine=self.n_refine)
+        if self.crop_radius_m is not None:
+            validate.positive("CloudConfig", crop_radius_m=self.crop_radius_m)
+
 
 @dataclasses.dataclass(frozen=True)
 class SampleConfig:
@@ -134,6 +144,14 @@ class SampleConfig:
     max_pose_tries: int = 3
 
     def __post_init__(self):
+        validate.positive("SampleConfig", n_query=self.n_query,
+                          near_std_small_m=self.near_std_small_m,
+                          near_std_large_m=self.near_std_large_m)
+        validate.non_negative("SampleConfig", uniform_pad_m=self.uniform_pad_m,
+                              n_project_iters=self.n_project_iters,
+                              upright_xy_range_m=self.upright_xy_range_m,
+                              arbitrary_xy_range_m=self.arbitrary_xy_range_m)
+        validate.in_range("SampleConfig", "p_arbitrary", self.p_arbitrary, 0.0, 1.0)
         if self.pose_mode not in POSE_MODES:
             raise ValueError(f"SampleConfig.pose_mode={self.pose_mode!r}; use one of {POSE_MODES}")
         if not 1 <= self.n_cams_min <= self.n_cams_max:

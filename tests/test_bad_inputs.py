@@ -228,6 +228,8 @@ def test_targets_name_the_demo_folder():
     (["--lr", "-1"], "TrainConfig.lr must be > 0, got -1.0"),
     (["--net-hidden-dim", "0"], "OccNetConfig.hidden_dim must be > 0, got 0"),
     (["--log-every", "0"], "TrainConfig.log_every must be > 0"),
+    (["--sample-n-query", "0"], "SampleConfig.n_query must be > 0"),
+    (["--sample-cloud-n-points", "0"], "CloudConfig.n_points must be > 0"),
 ])
 def test_train_occnet_refuses_bad_flags_before_writing(tmp_path, capsys, flag, message):
     from experiments import train_occnet
