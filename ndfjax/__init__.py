@@ -26,6 +26,7 @@ from ndfjax import (
     shapes,
     torch_ckpt,
     train,
+    validate,
     vn,
 )
 from ndfjax.fields import (
