@@ -551,6 +551,13 @@ def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, 
 
     from ndfjax import policy
 
+    for o in observations:  # one bad cloud must not stop the batch: that trial is no_cloud
+        if o["cloud"] is not None:
+            try:
+                policy.check_solve_inputs(net_cfg, o["cloud"], T_world_fixture,
+                                          where=f"trial {o['index']}'s cloud")
+            except ValueError as err:
+                o["cloud"], o["reason"] = None, f"cloud rejected: {err}"
     have = [o for o in observations if o["cloud"] is not None]
     out: list[dict | None] = [None] * len(observations)
     if not have:

@@ -339,6 +339,14 @@ def _check_stack(name: str, T, k: int) -> np.ndarray:
     return T
 
 
+def _host_mean(descriptors) -> jax.Array:
+    """Mean over demos in float64 NumPy, then float32: XLA's CPU mean of large arrays depends on
+    the thread count (1 vs 2 cores gave different targets, and the main job a grasp 4 cm away),
+    NumPy's does not, so the targets are the same on every machine for the same descriptors."""
+    stack = np.stack([np.asarray(d, np.float64) for d in descriptors])
+    return jnp.asarray(stack.mean(axis=0).astype(np.float32))
+
+
 def build_targets(
     params: dict,
     net_cfg: OccNetConfig,
@@ -399,9 +407,9 @@ def build_targets(
                         q_p @ T_world_p[:3, :3].T + T_world_p[:3, 3] - c0]
     return Targets(
         grasp_query_pts=jnp.asarray(q_g),
-        grasp_target=jnp.mean(jnp.stack(grasp_desc), axis=0),
+        grasp_target=_host_mean(grasp_desc),
         place_query_pts=jnp.asarray(q_p),
-        place_target=jnp.mean(jnp.stack(place_desc), axis=0),
+        place_target=_host_mean(place_desc),
         T_fixture_p=jnp.asarray(T_fixture_p),
         grasp_demo_pts=jnp.asarray(demo_pts[0], jnp.float32),
         place_demo_pts=jnp.asarray(demo_pts[1], jnp.float32),

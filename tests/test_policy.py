@@ -151,6 +151,35 @@ def test_main_job_and_evaluation_return_the_same_poses():
         np.testing.assert_array_equal(np.asarray(getattr(ref, name)), evaluated[2][name])
 
 
+def test_a_bad_cloud_fails_its_own_trial_not_the_batch():
+    # Fewer distinct points than the encoder's k (a barely visible object): that trial becomes
+    # no_cloud with the reason, the others are solved as if it were not there.
+    from envs import evaluation
+
+    rng = np.random.default_rng(5)
+    clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng)
+    tg = policy.build_targets(_PARAMS, _NET, _CFG, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    few = clouds[0][: _NET.k - 1]
+    obs = [{"cloud": clouds[0][:40], "index": 0, "reason": ""},
+           {"cloud": few, "index": 1, "reason": ""}]
+    out = evaluation.solve_phase(obs, _PARAMS, _NET, _CFG, tg, T_fix[0], seed=5)
+    assert out[1] is None and obs[1]["cloud"] is None
+    assert obs[1]["reason"].startswith("cloud rejected:") and "trial 1" in obs[1]["reason"]
+    one = policy.solve_trial(_PARAMS, _NET, _CFG, tg, clouds[0][:40], T_fix[0],
+                             policy.trial_key(5, 0))
+    np.testing.assert_array_equal(one.grasp_energy, out[0]["grasp_energy"])
+
+
+def test_build_targets_mean_is_the_float64_mean_of_the_demo_descriptors():
+    # The demo mean is taken on the host in float64 (XLA's CPU mean depends on the thread count;
+    # NumPy's does not), then rounded once to float32.
+    d = [np.random.default_rng(i).normal(size=(7, 5)).astype(np.float32) for i in range(3)]
+    got = np.asarray(policy._host_mean(d))
+    want = np.mean(np.stack(d).astype(np.float64), axis=0).astype(np.float32)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got, want)
+
+
 def test_refine_grasp_centres_on_a_thin_wall():
     # A wall of points at y = 0.01 (TCP frame = world): the TCP moves along y onto it.
     pts = np.stack(np.meshgrid(np.linspace(-0.01, 0.01, 5), [0.01],
