@@ -196,6 +196,21 @@ class DepthCameras:
         geom_id = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
         return CameraImages(camera=cam, depth_m=depth, geom_id=geom_id.astype(np.int32))
 
+    def render_color(self) -> tuple[np.ndarray, ...]:
+        """(H, W, 3) uint8 colour images of every chosen camera at the scene's current state
+        (the "gl" backend only; ray casting has no colours). Pixel for pixel they match the
+        depth and geom-id images of `render` (same renderer, camera and options)."""
+        if self._renderer is None:
+            raise RuntimeError("colour images need the 'gl' backend (an OpenGL context; see "
+                               "the envs.render docstring), and DepthCameras was built with "
+                               f"backend={self.cfg.backend!r} or closed")
+        out = []
+        for cam in self.cameras:
+            self._renderer.update_scene(self.scene.data, camera=cam.name,
+                                        scene_option=self._option)
+            out.append(np.array(self._renderer.render(), np.uint8))
+        return tuple(out)
+
     def _render_rays(self, cam: cameras_lib.CameraSpec) -> CameraImages:
         rows, cols = np.mgrid[0:cam.height, 0:cam.width]
         dirs_cam = cameras_lib.pixel_directions_cam(cam, np.stack([cols, rows], -1))  # (H, W, 3)
