@@ -51,6 +51,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 POSE_MODES = ("upright", "arbitrary", "any")
+METHODS = ("ndf", "don")  # NDF, and the paper's Dense Object Nets baseline (envs/don_policy.py)
 METRICS = ("grasp", "place_teleport", "place_physical", "overall_teleport", "overall_physical",
            "place_teleport_lax", "overall_teleport_lax")
 DEV_SEED = 0
@@ -350,6 +351,8 @@ class WorkerConfig:
       select: fields of envs.policy_env.SelectConfig.
       physical: run the full execution (False: teleport check only).
       mcap_dir: write one MCAP per trial there ("" = none).
+      views_downscale: also render the cameras' colour, depth and mask images at this downscale
+        (envs.don_data.render_views; for methods that solve from images); 0 = none.
     """
 
     n_cloud_points: int = 1500
@@ -359,6 +362,7 @@ class WorkerConfig:
     select: dict = dataclasses.field(default_factory=dict)
     physical: bool = True
     mcap_dir: str = ""
+    views_downscale: int = 0
 
 
 def _render_cfg(wcfg: WorkerConfig):
@@ -392,6 +396,13 @@ def observe_trial(args) -> dict:
            "reason": why, "images": None, "render_s": time.perf_counter() - t0}
     if obs is not None and wcfg.keep_images:
         out["images"] = list(obs.images)
+    if obs is not None and wcfg.views_downscale:
+        from envs import don_data
+
+        try:
+            out["views"] = don_data.render_views(scene, wcfg.views_downscale)
+        except Exception as err:  # e.g. no OpenGL context for colour: this trial is an error
+            out["cloud"], out["reason"] = None, f"error: {type(err).__name__}: {err}"
     return out
 
 
@@ -444,7 +455,7 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
     try:
         if writer is not None:
             policy_env.log_observation(writer, scene, obs.get("images"), obs["cloud"])
-            if sol is not None:
+            if sol is not None and targets is not None:
                 policy_env.log_stages(writer, _Obj(targets), _Obj(sol))
         policy_env.run_host_episode(scene, spec.task, inputs, rec, ecfg, T, writer)
         if writer is not None:
@@ -519,6 +530,10 @@ class EvalConfig:
         main job: with 16 surviving place starts, 12 were often used up by the first grasp).
       place_frame: PolicyConfig.place_frame override (None: the preset's).
       up_axis: which axis of the external mesh files points up ("z", "y", "-x", ...).
+      method: who supplies the candidates, one of METHODS: "ndf" (the NDF solve) or "don" (the
+        Dense Object Nets baseline, envs/don_policy.py; same trials, selection and checks).
+      don_weights: the DON networks (a run of experiments.train_don, or a folder of one run
+        per category), for method "don".
     """
 
     task: str = "mug"
@@ -542,6 +557,12 @@ class EvalConfig:
     max_ik_checks: int = 24
     place_frame: str | None = None
     up_axis: str = "z"
+    method: str = "ndf"
+    don_weights: str = ""
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"EvalConfig.method={self.method!r}; choose one of {METHODS}")
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
@@ -574,9 +595,13 @@ def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, 
 
 
 def load_policy(cfg: EvalConfig):
-    """(params, net_cfg, policy_cfg) of an evaluation (shipped weights, preset)."""
+    """(params, net_cfg, policy_cfg) of an evaluation (shipped weights, preset). For method
+    "don" only the preset's PolicyConfig (the cloud size, the same for both methods) and no
+    NDF network: the DON networks are per category (`method_targets`)."""
     from ndfjax import policy, pretrained
 
+    if cfg.method == "don":
+        return None, None, policy.PolicyConfig.preset(cfg.preset)
     net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
     over = {}
     if cfg.grasp_refine is not None:
@@ -605,6 +630,16 @@ def task_targets(task: str, demos_dir: str, params, net_cfg, policy_cfg):
     return targets, tasks.T_world_fixture(scene, task)
 
 
+def method_targets(cfg: EvalConfig, params, net_cfg, policy_cfg):
+    """(targets, T_world_fixture) of cfg's method: `task_targets` for NDF,
+    `envs.don_policy.task_targets` (demo keypoints and the category's network) for DON."""
+    if cfg.method == "don":
+        from envs import don_policy
+
+        return don_policy.task_targets(cfg.task, cfg.demos, cfg.don_weights)
+    return task_targets(cfg.task, cfg.demos, params, net_cfg, policy_cfg)
+
+
 def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, targets=None,
              T_world_fixture=None, pool=None) -> tuple[list[dict], dict, dict]:
     """Runs the three phases.
@@ -612,7 +647,7 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
     Args:
       cfg: the run.
       params, net_cfg, policy_cfg: the network and policy (None: `load_policy(cfg)`).
-      targets, T_world_fixture: (None: `task_targets` from cfg.demos).
+      targets, T_world_fixture: (None: `method_targets` from cfg.demos).
       pool: a `worker_pool` to use instead of starting cfg.workers processes for each phase.
 
     Returns:
@@ -623,7 +658,7 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
     if params is None:
         params, net_cfg, policy_cfg = load_policy(cfg)
     if targets is None:
-        targets, T_world_fixture = task_targets(cfg.task, cfg.demos, params, net_cfg, policy_cfg)
+        targets, T_world_fixture = method_targets(cfg, params, net_cfg, policy_cfg)
     times["setup"] = time.perf_counter() - t0
     trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes, cfg.up_axis)
     wcfg = WorkerConfig(n_cloud_points=policy_cfg.n_cloud_points,
@@ -631,17 +666,24 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                         render_downscale=cfg.render_downscale, keep_images=bool(cfg.log_mcap),
                         select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks},
                         physical=cfg.physical,
-                        mcap_dir=cfg.log_mcap)
+                        mcap_dir=cfg.log_mcap,
+                        views_downscale=targets.downscale if cfg.method == "don" else 0)
 
     t0 = time.perf_counter()
     obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     times["observe"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture, cfg.seed)
+    if cfg.method == "don":
+        from envs import don_policy
+
+        sols = don_policy.solve_phase(obs, targets)
+    else:
+        sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture, cfg.seed)
     times["solve"] = time.perf_counter() - t0
 
-    tgt = ({k: np.asarray(v) for k, v in targets._asdict().items()} if cfg.log_mcap else None)
+    tgt = ({k: np.asarray(v) for k, v in targets._asdict().items()}
+           if cfg.log_mcap and cfg.method == "ndf" else None)
     t0 = time.perf_counter()
     records = _map(execute_trial, [(s, wcfg, o, p, tgt) for s, o, p in zip(trials, obs, sols,
                                                                            strict=True)],
@@ -656,9 +698,12 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
 
 
 def row_label(cfg: dict) -> str:
-    """The table label of a run (its config as a dict): task, pose, preset, selection, options
-    and tag, without the seed (runs that differ only in their seed are pooled)."""
-    parts = [cfg["task"], cfg["pose"], cfg["preset"], "select" if cfg["select"] else "noselect"]
+    """The table label of a run (its config as a dict): the method (when not NDF), task, pose,
+    preset, selection, options and tag, without the seed (runs that differ only in their seed
+    are pooled)."""
+    method = cfg.get("method", "ndf")
+    parts = ([] if method == "ndf" else [method]) + [
+        cfg["task"], cfg["pose"], cfg["preset"], "select" if cfg["select"] else "noselect"]
     if cfg.get("grasp_refine"):
         parts.append("refine")
     if cfg.get("place_frame"):
@@ -672,9 +717,11 @@ def row_label(cfg: dict) -> str:
 
 
 def result_path(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None) -> pathlib.Path:
-    """results/eval_<task>_<pose>[_<tag>]_s<seed>.json of a run."""
+    """results/eval_<task>_<pose>[_<method>][_<tag>]_s<seed>.json of a run (no method part for
+    NDF)."""
     out = pathlib.Path(out_dir if out_dir is not None else cfg.out_dir)
-    name = f"eval_{cfg.task}_{cfg.pose}" + (f"_{cfg.tag}" if cfg.tag else "") + f"_s{cfg.seed}"
+    name = (f"eval_{cfg.task}_{cfg.pose}" + ("" if cfg.method == "ndf" else f"_{cfg.method}")
+            + (f"_{cfg.tag}" if cfg.tag else "") + f"_s{cfg.seed}")
     return out / f"{name}.json"
 
 

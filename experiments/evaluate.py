@@ -3,7 +3,7 @@
     python -m experiments.evaluate --task mug --pose upright --trials 100 --seeds 1 2 3 \
         [--workers W] [--preset gpu|cpu|reference] [--no-select] [--grasp-refine] \
         [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
-        [--weights DIR] [--teleport-only] [--tag NAME]
+        [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
 Seeds: 0 is the development seed (replays, tuning, ablations); the test seeds 1, 2, 3 (the
@@ -49,10 +49,9 @@ def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = Tru
     try:
         for cfg in cfgs:
             t0 = time.perf_counter()
-            key = (cfg.task, cfg.demos)
+            key = (cfg.task, cfg.demos, cfg.method, cfg.don_weights)
             if key not in targets:
-                targets[key] = evaluation.task_targets(cfg.task, cfg.demos, params, net_cfg,
-                                                       policy_cfg)
+                targets[key] = evaluation.method_targets(cfg, params, net_cfg, policy_cfg)
             records, summary, times = evaluation.evaluate(cfg, params, net_cfg, policy_cfg,
                                                           *targets[key], pool=pool)
             times["total"] = time.perf_counter() - t0
@@ -137,7 +136,13 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
                    help="per episode, in the selection")
     p.add_argument("--place-frame", default=None, choices=("object", "query"),
                    help="origin of the place query frame (default: the policy's, object)")
+    p.add_argument("--method", default="ndf", choices=evaluation.METHODS,
+                   help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
+    p.add_argument("--don-weights", default="",
+                   help="DON networks: a train_don run, or a folder of one run per category")
     a = p.parse_args(argv)
+    if a.method == "don" and not a.don_weights:
+        p.error("--method don needs --don-weights DIR (python -m experiments.train_don)")
     if a.mesh and a.task == "all":
         p.error("--mesh needs one --task (the category of the meshes)")
     try:
@@ -152,7 +157,7 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         physical=not a.teleport_only, meshes=meshes, demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
-        up_axis=a.up_axis)
+        up_axis=a.up_axis, method=a.method, don_weights=a.don_weights)
     return expand(cfg, a.task, a.pose, seeds)
 
 
