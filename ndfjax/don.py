@@ -28,6 +28,7 @@ object (other camera, other object pose) whose pixel correspondences follow from
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -84,10 +85,9 @@ class DonConfig:
         return 4 if self.use_depth else 3
 
 
-def _conv_init(key: jax.Array, k: int, c_in: int, c_out: int) -> dict:
+def _conv_init(draw, k: int, c_in: int, c_out: int) -> dict:
     std = math.sqrt(2.0 / (k * k * c_in))  # He initialisation for ReLU
-    return {"W": std * jax.random.normal(key, (k, k, c_in, c_out), jnp.float32),
-            "b": jnp.zeros((c_out,), jnp.float32)}
+    return {"W": std * draw((k, k, c_in, c_out)), "b": jnp.zeros((c_out,), jnp.float32)}
 
 
 def _conv(p: dict, x: jax.Array, stride: int = 1) -> jax.Array:
@@ -107,10 +107,9 @@ def _norm(p: dict, x: jax.Array) -> jax.Array:
     return (x - mu) * jax.lax.rsqrt(var + 1e-5) * p["scale"] + p["bias"]
 
 
-def _block_init(key: jax.Array, c: int) -> dict:
-    key_0, key_1 = jax.random.split(key)
-    return {"norm_0": _norm_init(c), "conv_0": _conv_init(key_0, 3, c, c),
-            "norm_1": _norm_init(c), "conv_1": _conv_init(key_1, 3, c, c)}
+def _block_init(draw, c: int) -> dict:
+    return {"norm_0": _norm_init(c), "conv_0": _conv_init(draw, 3, c, c),
+            "norm_1": _norm_init(c), "conv_1": _conv_init(draw, 3, c, c)}
 
 
 def _block(p: dict, x: jax.Array) -> jax.Array:
@@ -119,19 +118,41 @@ def _block(p: dict, x: jax.Array) -> jax.Array:
     return x + y
 
 
+def _n_weights(cfg: DonConfig) -> int:
+    widths = [cfg.width * 2 ** s for s in range(cfg.n_stages + 1)]
+    n = 9 * cfg.in_channels * cfg.width + cfg.width * cfg.descriptor_dim
+    for s in range(cfg.n_stages):
+        n += 9 * widths[s] * widths[s + 1] + 2 * 9 * widths[s + 1] ** 2
+        n += 9 * (widths[s + 1] + widths[s]) * widths[s] + 2 * 9 * widths[s] ** 2
+    return n
+
+
 def init(key: jax.Array, cfg: DonConfig) -> dict:
-    """Initialises the parameters: {"stem", "down_s", "up_s", "head"} of float32 arrays."""
-    keys = iter(jax.random.split(key, 4 * cfg.n_stages + 2))
-    params: dict = {"stem": _conv_init(next(keys), 3, cfg.in_channels, cfg.width)}
+    """Initialises the parameters: {"stem", "down_s", "up_s", "head"} of float32 arrays.
+
+    All weights come from ONE standard-normal draw, cut into the layers in order: one random
+    op instead of one per layer (each distinct shape would otherwise compile its own sampler).
+    """
+    flat = jax.random.normal(key, (_n_weights(cfg),), jnp.float32)
+    offset = [0]
+
+    def draw(shape):
+        n = int(np.prod(shape))
+        out = flat[offset[0]:offset[0] + n].reshape(shape)
+        offset[0] += n
+        return out
+
+    params: dict = {"stem": _conv_init(draw, 3, cfg.in_channels, cfg.width)}
     widths = [cfg.width * 2 ** s for s in range(cfg.n_stages + 1)]
     for s in range(cfg.n_stages):
-        params[f"down_{s}"] = {"conv": _conv_init(next(keys), 3, widths[s], widths[s + 1]),
-                               "block": _block_init(next(keys), widths[s + 1])}
+        params[f"down_{s}"] = {"conv": _conv_init(draw, 3, widths[s], widths[s + 1]),
+                               "block": _block_init(draw, widths[s + 1])}
     for s in reversed(range(cfg.n_stages)):
-        params[f"up_{s}"] = {"conv": _conv_init(next(keys), 3, widths[s + 1] + widths[s],
-                                                widths[s]),
-                             "block": _block_init(next(keys), widths[s])}
-    params["head"] = _conv_init(next(keys), 1, cfg.width, cfg.descriptor_dim)
+        params[f"up_{s}"] = {"conv": _conv_init(draw, 3, widths[s + 1] + widths[s], widths[s]),
+                             "block": _block_init(draw, widths[s])}
+    params["head"] = _conv_init(draw, 1, cfg.width, cfg.descriptor_dim)
+    if offset[0] != flat.shape[0]:
+        raise RuntimeError("ndfjax.don: _n_weights is out of step with the layers of init")
     return params
 
 
@@ -552,6 +573,13 @@ def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig
     return state._replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
 
+@functools.lru_cache(maxsize=4)
+def _jitted_step(cfg: DonTrainConfig):
+    """The jitted train_step of a config (cached: a resumed run in the same process, as in the
+    tests, does not compile again)."""
+    return jax.jit(functools.partial(train_step, cfg=cfg))
+
+
 def save_checkpoint(ckpt_dir: str | os.PathLike, state: train_lib.TrainState,
                     cfg: DonTrainConfig) -> Path:
     """Writes state and cfg to ckpt_dir atomically (state.json last, as ndfjax.train does)."""
@@ -641,7 +669,7 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
         state = init_state(cfg)
     state = jax.tree_util.tree_map(jnp.asarray, state)
     bank = jax.tree_util.tree_map(jnp.asarray, bank)  # on the device once, not every step
-    step_fn = jax.jit(lambda s, b: train_step(s, b, cfg))
+    step_fn = _jitted_step(cfg)
     step = int(state.step)
     end = cfg.steps if opts.max_steps is None else min(cfg.steps, step + opts.max_steps)
     records: list[dict] = []

@@ -1,0 +1,152 @@
+"""DON in the MuJoCo world: correspondences between renders of a known box, and the DON policy in
+the evaluation (`--method don`) end to end with random weights. Needs OpenGL (MUJOCO_GL=egl)."""
+
+import dataclasses
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import don_data
+from envs import scene as scene_lib
+from ndfjax import cameras, don
+
+_PX_TOL = 1.0  # "within a pixel": the correspondence is rounded to a pixel (<= 0.71 px) and
+# the rendered depth is float32 (sub-millimetre at 1 m, a few hundredths of a pixel)
+HALF = np.array([0.05, 0.04, 0.03])  # the box's half extents, metres
+
+
+def _pose(yaw, xy):
+    T = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:2, 3] = xy
+    return T
+
+
+def _view(views, v):
+    return don.ViewGeom(*(jnp.asarray(getattr(views, f)[v]) for f in
+                          ("depth_m", "mask", "T_world_cam", "T_world_obj")))
+
+
+def _face_pixels(views, v, axis, sign):
+    """Object pixels of view v whose ray meets the box face {x_axis = sign * half} first (ray /
+    plane intersection in the object frame: geometry, not the rendered depth), away from the
+    face's edges, with the face point (object frame)."""
+    _, h, w = views.depth_m.shape
+    cam = cameras.CameraSpec("c", views.T_world_cam[v].astype(np.float64), width=w, height=h)
+    rows, cols = np.nonzero(views.mask[v])
+    d_world = cameras.pixel_directions_cam(cam, np.stack([cols, rows], -1)) @ cam.R_world_cam.T
+    T_obj_world = np.linalg.inv(views.T_world_obj[v].astype(np.float64))
+    o = T_obj_world[:3, :3] @ cam.position_world + T_obj_world[:3, 3]
+    d = d_world @ T_obj_world[:3, :3].T
+    plane = HALF[axis] * sign + (HALF[2] if axis == 2 else 0.0)  # the box bottom is at z = 0
+    t = (plane - o[axis]) / d[:, axis]
+    p = o + t[:, None] * d  # object frame, box centre at (0, 0, HALF_z)
+    q = np.abs(p - [0.0, 0.0, HALF[2]])
+    others = [i for i in range(3) if i != axis]
+    inside = np.all(q[:, others] < 0.7 * HALF[others], axis=1) & (t > 0)
+    # The face is seen (not hidden behind another face) where its depth agrees with the render.
+    depth = t * 1.0  # directions have camera z = -1, so t is the z-depth
+    seen = np.abs(views.depth_m[v][rows, cols] - depth) < 2e-3
+    keep = inside & seen
+    return np.stack([cols[keep], rows[keep]], -1), p[keep]
+
+
+def test_correspondences_between_two_renders_of_a_box_agree_with_geometry():
+    scene = scene_lib.build_scene(scene_lib.SceneConfig(task="bowl"), scene_lib.box_asset(HALF))
+    scene_lib.reset_to_home(scene, _pose(0.3, (0.02, -0.01)))
+    va = don_data.render_views(scene, downscale=2)
+    scene_lib.reset_to_home(scene, _pose(0.3 + np.pi, (-0.03, 0.02)))  # turned half a turn
+    vb = don_data.render_views(scene, downscale=2)
+    view_a, view_b = _view(va, 0), _view(vb, 0)
+    _, h, w = va.depth_m.shape
+    cam_b = cameras.CameraSpec("b", vb.T_world_cam[0].astype(np.float64), width=w, height=h)
+    corr = jax.jit(jax.vmap(lambda uv: don.correspondence(uv, view_a, view_b, va.focal_px)))
+
+    # The top face is seen in both views: every pixel corresponds, where geometry says.
+    uv_a, p_obj = _face_pixels(va, 0, 2, +1)
+    assert len(uv_a) > 50
+    uv_b, ok = corr(jnp.asarray(uv_a, jnp.int32))
+    assert bool(jnp.all(ok))
+    uv_true, _ = cameras.project_world(cam_b, p_obj @ vb.T_world_obj[0][:3, :3].T
+                                       + vb.T_world_obj[0][:3, 3])
+    err = np.linalg.norm(np.asarray(uv_b) - uv_true, axis=1)
+    assert err.max() <= _PX_TOL, err.max()
+
+    # A side face seen in A faces away from the camera in B (half a turn): occluded, no match.
+    hidden = 0
+    for axis, sign in ((0, 1), (0, -1), (1, 1), (1, -1)):
+        uv_a, _ = _face_pixels(va, 0, axis, sign)
+        if len(uv_a) < 10:
+            continue
+        n_world_b = vb.T_world_obj[0][:3, :3] @ (np.eye(3)[axis] * sign)
+        c_world_b = vb.T_world_obj[0][:3, :3] @ (np.eye(3)[axis] * sign * HALF[axis]
+                                                 + [0, 0, HALF[2]]) + vb.T_world_obj[0][:3, 3]
+        if n_world_b @ (cam_b.position_world - c_world_b) < 0:  # back-facing in B
+            _, ok = corr(jnp.asarray(uv_a, jnp.int32))
+            assert not bool(jnp.any(ok))
+            hidden += len(uv_a)
+    assert hidden > 10
+
+
+def _tiny_weights(root, category):
+    cfg = don.DonTrainConfig.tiny(category=category)
+    don.save_checkpoint(root / category / "ckpt", don.init_state(cfg), cfg)
+    return cfg
+
+
+def test_don_policy_keypoints_and_candidates(tmp_path):
+    from envs import demonstrator, don_policy
+
+    _tiny_weights(tmp_path, "mug")
+    params, cfg = don_policy.load_weights(tmp_path, "mug")
+    with pytest.raises(ValueError, match="not 'bowl'"):
+        don_policy.load_weights(tmp_path / "mug", "bowl")
+    with pytest.raises(ValueError, match="no DON checkpoint"):
+        don_policy.load_weights(tmp_path, "bowl")
+    demo = demonstrator.load_demos("demos/mug", "mug")[0]
+    names, pts, desc, ok = don_policy.demo_keypoints(demo, params, cfg.net, 4, "mug")
+    assert len(names) == len(pts) == len(desc) == len(ok) and ok.sum() >= 3
+    # Snapped keypoints are seen object points, near their semantic positions.
+    _, kp_obj = don_policy.semantic_keypoints(demo.params)
+    kp = kp_obj @ demo.T_world_obj_start[:3, :3].T + demo.T_world_obj_start[:3, 3]
+    assert np.all(np.linalg.norm(pts - kp, axis=1)[ok] < don_policy.SNAP_MAX_M)
+    # Registration of the demo onto itself (same views): the identity, zero residual, and the
+    # demonstrated grasp comes back unchanged.
+    targets = don_policy.DonTargets(params, cfg.net, 4, names, pts[None], desc[None], ok[None],
+                                    demo.T_world_tcp_grasp[None], demo.T_place_rel[None])
+    scene = scene_lib.build_scene(scene_lib.SceneConfig(task="mug"),
+                                  scene_lib.object_asset_from_shape(demo.params))
+    scene_lib.reset_to_home(scene, demo.T_world_obj_start)
+    sol = don_policy.solve_trial(targets, don_data.render_views(scene, 4))
+    assert sol["T_world_tcp_grasp"].shape == (1, 4, 4) and sol["place_energy"].shape == (1,)
+    if sol["grasp_energy"][0] < 1e-6:  # random weights: every keypoint found its own pixel
+        np.testing.assert_allclose(sol["T_world_tcp_grasp"][0], demo.T_world_tcp_grasp,
+                                   atol=1e-6)
+    assert np.all(np.isfinite(sol["grasp_energy"]))
+
+
+def test_evaluate_method_don_one_trial_end_to_end(tmp_path):
+    from experiments import evaluate as evaluate_cli
+
+    _tiny_weights(tmp_path / "w", "mug")
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for f in ("demo_00.npz", "demo_01.npz"):
+        shutil.copy(f"demos/mug/{f}", demos / f)
+    out = tmp_path / "res"
+    cfgs = evaluate_cli.parse_args(["--task", "mug", "--pose", "upright", "--trials", "1",
+                                    "--seeds", "1", "--teleport-only", "--method", "don",
+                                    "--don-weights", str(tmp_path / "w"), "--demos", str(demos),
+                                    "--render-backend", "raycast", "--max-ik-checks", "2",
+                                    "--out-dir", str(out)])
+    cfgs = [dataclasses.replace(c, render_downscale=8) for c in cfgs]
+    [summary] = evaluate_cli.run_cells(cfgs)
+    assert summary["n"] == 1 and summary["errors"] == 0, summary["first_error"]
+    data = json.loads((out / "eval_mug_upright_don_s1.json").read_text())
+    assert data["config"]["method"] == "don" and len(data["records"]) == 1
+    assert "| don mug upright gpu select | test 1 | 1 |" in (out / "RESULTS_TABLE.md").read_text()
