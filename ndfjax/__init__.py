@@ -16,6 +16,7 @@ from ndfjax import (
     adam,
     cameras,
     data,
+    don,
     fields,
     occnet,
     policy,

@@ -454,7 +454,8 @@ class DonTrainConfig:
     Attributes:
       category: the shapes category whose training-split instances are rendered.
       net: the network's sizes.
-      downscale: image downscale of the 640x480 scene cameras (2: 320x240).
+      downscale: image downscale of the 640x480 scene cameras (1: full size; an object fills
+        only ~1% of the image, ~2800 pixels at 640x480, ~700 at 320x240).
       n_instances: training instances rendered into the bank.
       n_poses: random object poses per instance (each seen by the 4 scene cameras).
       instance_start: offset into the training split (`shapes.split_seeds("train", ...)`).
@@ -471,8 +472,8 @@ class DonTrainConfig:
 
     category: str = "mug"
     net: DonConfig = dataclasses.field(default_factory=DonConfig)
-    downscale: int = 2
-    n_instances: int = 200
+    downscale: int = 1
+    n_instances: int = 100
     n_poses: int = 6
     instance_start: int = 0
     batch_size: int = 8
@@ -674,7 +675,10 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
     end = cfg.steps if opts.max_steps is None else min(cfg.steps, step + opts.max_steps)
     records: list[dict] = []
     t_step = t_ckpt = 0.0
-    with train_lib.JsonlLog(out_dir / "train_log.jsonl") as log:
+    from tqdm.auto import tqdm
+
+    pbar = tqdm(total=end, initial=step, desc="train don", disable=not opts.progress)
+    with pbar, train_lib.JsonlLog(out_dir / "train_log.jsonl") as log:
         log.write({"event": "start", "step": step, "end": end, "config": cfg.to_dict(),
                    "params": param_count(state.params)})
         while step < end:
@@ -686,11 +690,13 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
             t0 = time.monotonic()
             state, metrics = step_fn(state, bank)
             step += 1
+            pbar.update(1)
             if step % cfg.log_every == 0 or step == end or step == 1:
                 rec = {"step": step, **{k: float(v) for k, v in metrics.items()},
                        "wall_s": time.monotonic() - t_start}
                 log.write(rec)
                 records.append(rec)
+                pbar.set_postfix(loss=f"{rec['loss']:.4f}", match=f"{rec['match']:.4f}")
                 t_step = max(t_step, time.monotonic() - t0) if step == 1 else (
                     time.monotonic() - t0)
             if cfg.ckpt_every and step % cfg.ckpt_every == 0 and step < end:

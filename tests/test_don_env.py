@@ -62,6 +62,10 @@ def test_correspondences_between_two_renders_of_a_box_agree_with_geometry():
     va = don_data.render_views(scene, downscale=2)
     scene_lib.reset_to_home(scene, _pose(0.3 + np.pi, (-0.03, 0.02)))  # turned half a turn
     vb = don_data.render_views(scene, downscale=2)
+    # Colour and mask come from one renderer: the mask's pixels have the object's red.
+    rgb = va.rgb[0].astype(float)
+    obj = rgb[va.mask[0]].mean(axis=0)
+    assert obj[0] > 1.5 * obj[1] and obj[0] > 1.5 * obj[2], obj
     view_a, view_b = _view(va, 0), _view(vb, 0)
     _, h, w = va.depth_m.shape
     cam_b = cameras.CameraSpec("b", vb.T_world_cam[0].astype(np.float64), width=w, height=h)
