@@ -154,3 +154,50 @@ def test_evaluate_method_don_one_trial_end_to_end(tmp_path):
     data = json.loads((out / "eval_mug_upright_don_s1.json").read_text())
     assert data["config"]["method"] == "don" and len(data["records"]) == 1
     assert "| don mug upright gpu select | test 1 | 1 |" in (out / "RESULTS_TABLE.md").read_text()
+
+
+def _oracle_descriptors(params, net_cfg, views):
+    """Perfect descriptors: each pixel's object-frame coordinates (what a trained DON aims at)."""
+    _, h, w = views.depth_m.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    out = []
+    for v in range(views.depth_m.shape[0]):
+        cam = cameras.CameraSpec("c", views.T_world_cam[v].astype(np.float64), width=w, height=h)
+        p_cam = cameras.pixel_directions_cam(cam, np.stack([cols, rows], -1)) * \
+            views.depth_m[v][..., None]
+        p_world = p_cam @ cam.R_world_cam.T + cam.position_world
+        T_obj_world = np.linalg.inv(views.T_world_obj[v])
+        out.append(p_world @ T_obj_world[:3, :3].T + T_obj_world[:3, 3])
+    return np.stack(out).astype(np.float32)
+
+
+def test_don_policy_with_perfect_descriptors_carries_the_demo_to_the_moved_object(monkeypatch):
+    """With descriptors that are object coordinates, registration recovers the object's motion,
+    and the candidates put the gripper where it grasped the demo object and the object where
+    the demo placed it."""
+    from envs import demonstrator, don_policy
+
+    monkeypatch.setattr(don_policy, "view_descriptors", _oracle_descriptors)
+    demo = demonstrator.load_demos("demos/mug", "mug")[0]
+    names, pts, desc, ok = don_policy.demo_keypoints(demo, None, None, 2, "mug")
+    targets = don_policy.DonTargets(None, None, 2, names, pts[None], desc[None], ok[None],
+                                    demo.T_world_tcp_grasp[None], demo.T_place_rel[None])
+    motion = _pose(0.6, (0.04, -0.03))  # world-frame motion of the object: a yaw and a shift
+    T_test = motion @ demo.T_world_obj_start
+    scene = scene_lib.build_scene(scene_lib.SceneConfig(task="mug"),
+                                  scene_lib.object_asset_from_shape(demo.params))
+    scene_lib.reset_to_home(scene, T_test)
+    sol = don_policy.solve_trial(targets, don_data.render_views(scene, 2))
+    # Tolerances: keypoints are pixels of 320x240 views (~4 mm at 0.9 m), some seen from
+    # another side after the yaw; a centimetre and a few degrees is a pick-and-place scale.
+    T_est = sol["T_test_demo"][0]
+    np.testing.assert_allclose(T_est[:3, 3], motion[:3, 3], atol=0.01)
+    ang = np.degrees(np.arccos(np.clip((np.trace(T_est[:3, :3].T @ motion[:3, :3]) - 1) / 2,
+                                       -1, 1)))
+    assert ang < 5.0, ang
+    assert sol["grasp_energy"][0] < 0.01
+    T_obj_tcp_demo = np.linalg.inv(demo.T_world_obj_start) @ demo.T_world_tcp_grasp
+    T_obj_tcp = np.linalg.inv(T_test) @ sol["T_world_tcp_grasp"][0]
+    np.testing.assert_allclose(T_obj_tcp[:3, 3], T_obj_tcp_demo[:3, 3], atol=0.015)
+    T_place = sol["T_rel"][0] @ T_test
+    np.testing.assert_allclose(T_place[:3, 3], demo.T_world_obj_place[:3, 3], atol=0.015)
