@@ -149,6 +149,8 @@ def test_evaluate_method_don_one_trial_end_to_end(tmp_path):
                                     "--render-backend", "raycast", "--max-ik-checks", "2",
                                     "--out-dir", str(out)])
     cfgs = [dataclasses.replace(c, render_downscale=8) for c in cfgs]
+    with pytest.raises(SystemExit):
+        evaluate_cli.parse_args(["--method", "don"])  # no --don-weights
     [summary] = evaluate_cli.run_cells(cfgs)
     assert summary["n"] == 1 and summary["errors"] == 0, summary["first_error"]
     data = json.loads((out / "eval_mug_upright_don_s1.json").read_text())
