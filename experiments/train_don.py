@@ -6,9 +6,11 @@
 
 Renders the bank of training views (`envs.don_data.make_bank`, in --workers processes), then
 trains (`ndfjax.don.train`): OUT/ckpt (atomic, checksummed), OUT/train_log.jsonl,
-OUT/summary.json. With --resume the checkpoint's config is used (flags other than --steps,
---time-budget-s and --workers are ignored) and the same bank is rendered again (a pure function
-of the config). Evaluate with `python -m experiments.evaluate --method don --don-weights OUT/..`.
+OUT/summary.json; every --eval-every steps the correspondence error on views of
+--n-val-instances held-out training-split instances is logged. With --resume the checkpoint's
+config is used (flags other than --steps, --time-budget-s and --workers are ignored) and the
+same bank is rendered again (a pure function of the config). Evaluate with
+`python -m experiments.evaluate --method don --don-weights OUT`.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ _OVERRIDES = {  # flag -> (DonTrainConfig field or "net.<field>", type)
     "n_poses": ("n_poses", int), "batch_size": ("batch_size", int),
     "n_samples": ("n_samples", int), "lr": ("lr", float), "margin": ("margin", float),
     "seed": ("seed", int), "log_every": ("log_every", int), "ckpt_every": ("ckpt_every", int),
+    "eval_every": ("eval_every", int), "n_val_instances": ("n_val_instances", int),
     "width": ("net.width", int), "n_stages": ("net.n_stages", int),
     "descriptor_dim": ("net.descriptor_dim", int),
 }
@@ -80,17 +83,24 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = config_from_args(a)
     bank = don_data.make_bank(cfg, workers=a.workers, progress=not a.no_progress)
+    val_bank = None
+    if cfg.n_val_instances and cfg.eval_every:  # held out: the training seeds after the bank's
+        val_cfg = dataclasses.replace(cfg, n_instances=cfg.n_val_instances,
+                                      instance_start=cfg.instance_start + cfg.n_instances)
+        val_bank = don_data.make_bank(val_cfg, workers=a.workers, progress=not a.no_progress)
     render_s = time.monotonic() - t0
     budget = None if a.time_budget_s is None else a.time_budget_s - render_s
     if budget is not None and budget <= 0:
         raise SystemExit(f"rendering the bank took {render_s:.0f} s, the whole budget")
     opts = train_lib.RunOptions(resume=a.resume, time_budget_s=budget,
                                 progress=not a.no_progress)
-    state, records = don.train(cfg, bank, a.out, opts)
+    state, records = don.train(cfg, bank, a.out, opts, val_bank)
     summary = {"step": int(state.step), "steps_target": cfg.steps,
                "bank_views": int(bank.rgb.shape[0] * bank.rgb.shape[1]),
                "image_hw": list(bank.rgb.shape[2:4]), "render_s": render_s,
-               "wall_s": time.monotonic() - t0, "last": records[-1] if records else None,
+               "wall_s": time.monotonic() - t0,
+               "last": next((r for r in reversed(records) if "loss" in r), None),
+               "eval": next((r["eval"] for r in reversed(records) if "eval" in r), None),
                "params": don.param_count(state.params), "out": a.out}
     train_lib.atomic_write_bytes(Path(a.out) / "summary.json",
                                  json.dumps(summary, indent=1).encode())

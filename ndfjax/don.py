@@ -466,7 +466,9 @@ class DonTrainConfig:
       min_nonmatch_px: object non-matches lie at least this far from the match, pixels.
       depth_tol_m: occlusion check tolerance, metres.
       lr: Adam learning rate (1e-4, as the DON work); grad_clip_norm: clip at this global norm.
-      steps: the run's target step count; log_every, ckpt_every: in steps.
+      steps: the run's target step count; log_every, ckpt_every, eval_every: in steps (the
+        evaluation, `correspondence_error`, runs on a held-out bank when `train` is given one).
+      n_val_instances: training-split instances after the bank's, rendered for that evaluation.
       seed: PRNG seed of initialisation and pair sampling (the bank has its own seeds).
     """
 
@@ -487,6 +489,8 @@ class DonTrainConfig:
     steps: int = 20_000
     log_every: int = 50
     ckpt_every: int = 1000
+    eval_every: int = 1000
+    n_val_instances: int = 8
     seed: int = 0
 
     def __post_init__(self):
@@ -503,7 +507,8 @@ class DonTrainConfig:
     def tiny(**overrides) -> DonTrainConfig:
         """A few-second CPU configuration (tiny network, 80x60 images, 2 instances)."""
         kw = dict(net=DonConfig.tiny(), downscale=8, n_instances=2, n_poses=2, batch_size=2,
-                  n_samples=64, steps=3, log_every=1, ckpt_every=2)
+                  n_samples=64, steps=3, log_every=1, ckpt_every=2, eval_every=2,
+                  n_val_instances=1)
         kw.update(overrides)
         return DonTrainConfig(**kw)
 
@@ -524,8 +529,8 @@ def init_state(cfg: DonTrainConfig) -> train_lib.TrainState:
 
 
 def _sample_batch(cfg: DonTrainConfig, bank: Bank, key: jax.Array):
-    """(images (B, 2, H, W, C), PairSamples with leading B): random view pairs, each of one
-    random instance."""
+    """(images (B, 2, H, W, C), PairSamples with leading B, masks of the B views (B, H, W)):
+    random view pairs, each of one random instance."""
 
     def one(k):
         key_i, key_v, key_s = jax.random.split(k, 3)
@@ -540,9 +545,38 @@ def _sample_batch(cfg: DonTrainConfig, bank: Bank, key: jax.Array):
                               cfg.min_nonmatch_px, cfg.depth_tol_m)
         images = jnp.stack([network_input(bank.rgb[inst, v], bank.depth_m[inst, v], cfg.net)
                             for v in (va, vb)])
-        return images, samples
+        return images, samples, bank.mask[inst, vb]
 
     return jax.vmap(one)(jax.random.split(key, cfg.batch_size))
+
+
+def correspondence_error(params, cfg: DonTrainConfig, bank: Bank, key: jax.Array,
+                         n_pairs: int = 16, n_samples: int = 128) -> dict:
+    """How well descriptors find correspondences (the DON work's evaluation): for true matches
+    of random view pairs, the pixel distance between the match and the object pixel of B whose
+    descriptor is nearest to A's.
+
+    Returns:
+      {"median_px", "within_5px" (fraction), "n"}: over the valid matches of n_pairs pairs.
+    """
+    cfg_eval = dataclasses.replace(cfg, batch_size=n_pairs, n_samples=n_samples)
+    images, s, mask_b = _sample_batch(cfg_eval, bank, key)
+    b, _, h, w, c = images.shape
+    desc = jax.vmap(lambda im: descriptors(params, cfg.net, im))(images.reshape(-1, h, w, c))
+    desc = desc.reshape(b, 2, h * w, -1)
+
+    def one(d, s_i, mask_b):
+        q = _at(d[0].reshape(h, w, -1), s_i.match_a)  # (N, D)
+        dist = jnp.sum(jnp.square(q[:, None] - d[1][None]), -1)  # (N, H W)
+        best = jnp.argmin(jnp.where(mask_b.reshape(-1)[None], dist, jnp.inf), axis=1)
+        pred = jnp.stack([best % w, best // w], -1)
+        return jnp.linalg.norm((pred - s_i.match_b).astype(jnp.float32), axis=-1)
+
+    err = jax.vmap(one)(desc, s, mask_b)
+    ok = s.match_ok
+    return {"median_px": jnp.nanmedian(jnp.where(ok, err, jnp.nan)),
+            "within_5px": jnp.sum((err < 5.0) & ok) / jnp.maximum(jnp.sum(ok), 1),
+            "n": jnp.sum(ok)}
 
 
 def _global_norm(tree: PyTree) -> jax.Array:
@@ -553,7 +587,7 @@ def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig
                ) -> tuple[train_lib.TrainState, dict]:
     """One Adam step on cfg.batch_size pairs drawn from fold_in(state.key, state.step)."""
     key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
-    images, samples = _sample_batch(cfg, bank, key)
+    images, samples, _ = _sample_batch(cfg, bank, key)
     b, _, h, w, c = images.shape
 
     def batch_loss(params):
@@ -647,12 +681,16 @@ def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False
 
 
 def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
-          opts: train_lib.RunOptions | None = None) -> tuple[train_lib.TrainState, list[dict]]:
+          opts: train_lib.RunOptions | None = None, val_bank: Bank | None = None
+          ) -> tuple[train_lib.TrainState, list[dict]]:
     """Trains (or resumes, with opts.resume) in out_dir: ckpt/, train_log.jsonl.
 
     The step count target is cfg.steps; opts.max_steps and opts.time_budget_s stop earlier with
     a checkpoint (the budget leaves room for it). Pairs are a pure function of the seed and the
     step, so a resumed run draws the pairs the uninterrupted run would have.
+
+    With `val_bank` (views of other instances), `correspondence_error` on it is logged every
+    cfg.eval_every steps and at the end (fixed pairs: the same key every time).
 
     Returns:
       (the final state, the log records written by this invocation).
@@ -671,6 +709,21 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
     state = jax.tree_util.tree_map(jnp.asarray, state)
     bank = jax.tree_util.tree_map(jnp.asarray, bank)  # on the device once, not every step
     step_fn = _jitted_step(cfg)
+    eval_fn = None
+    if val_bank is not None:
+        val_bank = jax.tree_util.tree_map(jnp.asarray, val_bank)
+        eval_fn = jax.jit(lambda p: correspondence_error(p, cfg, val_bank, jax.random.key(1)))
+
+    t_eval = [0.0]  # measured, to stop before the time budget
+
+    def evaluate(log):
+        if eval_fn is None:
+            return
+        t0 = time.monotonic()
+        rec = {"step": step, "eval": {k: float(v) for k, v in eval_fn(state.params).items()}}
+        rec["eval_s"] = t_eval[0] = time.monotonic() - t0
+        log.write(rec)
+        records.append(rec)
     step = int(state.step)
     end = cfg.steps if opts.max_steps is None else min(cfg.steps, step + opts.max_steps)
     records: list[dict] = []
@@ -684,7 +737,7 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
         while step < end:
             left = math.inf if opts.time_budget_s is None else (
                 opts.time_budget_s - (time.monotonic() - t_start))
-            if left < 2 * t_step + 2 * t_ckpt + 5.0:
+            if left < 2 * t_step + 2 * t_ckpt + 2 * t_eval[0] + 5.0:
                 log.write({"event": "time_budget_stop", "step": step})
                 break
             t0 = time.monotonic()
@@ -699,10 +752,14 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
                 pbar.set_postfix(loss=f"{rec['loss']:.4f}", match=f"{rec['match']:.4f}")
                 t_step = max(t_step, time.monotonic() - t0) if step == 1 else (
                     time.monotonic() - t0)
+            if cfg.eval_every and step % cfg.eval_every == 0 and step < end:
+                evaluate(log)
             if cfg.ckpt_every and step % cfg.ckpt_every == 0 and step < end:
                 t0 = time.monotonic()
                 save_checkpoint(ckpt_dir, state, cfg)
                 t_ckpt = time.monotonic() - t0
+        if opts.eval_at_end:
+            evaluate(log)
         save_checkpoint(ckpt_dir, state, cfg)
         log.write({"event": "stop", "step": step, "wall_s": time.monotonic() - t_start})
     return state, records

@@ -163,8 +163,11 @@ def test_training_runs_resumes_and_checkpoints_are_checked(tmp_path):
     bank = _synthetic_bank()
     state, recs = don.train(cfg, bank, tmp_path, train_lib.RunOptions(max_steps=1))
     assert int(state.step) == 1 and np.isfinite(recs[-1]["loss"])
-    state, _ = don.train(cfg, bank, tmp_path, train_lib.RunOptions(resume=True))
+    state, recs = don.train(cfg, bank, tmp_path, train_lib.RunOptions(resume=True),
+                            val_bank=bank)
     assert int(state.step) == 2
+    ev = recs[-1]["eval"]  # the correspondence error at the end
+    assert ev["n"] > 0 and 0.0 <= ev["within_5px"] <= 1.0 and ev["median_px"] >= 0.0
     loaded, cfg2 = don.load_checkpoint(tmp_path / "ckpt")
     assert cfg2 == cfg and int(loaded.step) == 2
     for a, b in zip(jax.tree_util.tree_leaves(loaded.params),
