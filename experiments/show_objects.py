@@ -1,10 +1,14 @@
 """A PNG grid of procedural instances and their partial point clouds.
 
-    python -m experiments.show_objects [--out results/show_objects.png] [--n 4]
+    python -m experiments.show_objects [--out results/show_objects.png] [--n 4] [--family v1]
+    python -m experiments.show_objects --family rich --category mug --n 64 \
+        --out results/show_objects_rich_mug.png
 
-One row per category, n instances (test-split seeds) per row; each instance gets two panels: its
-mesh (`shapes.mesh`, shaded) and the partial cloud the four cameras see (`data.camera_hits`,
-points coloured by camera), both in the object frame with the object upright at the table centre.
+Without --category: one row per category, n instances (test-split seeds) per row; each instance
+gets two panels: its mesh (`shapes.mesh`, shaded) and the partial cloud the four cameras see
+(`data.camera_hits`, points coloured by camera), both in the object frame with the object upright
+at the table centre. With --category: a square grid of n meshes of that category (no clouds),
+all drawn at one scale (the grid's largest object fills its panel), so sizes compare.
 """
 
 from __future__ import annotations
@@ -22,6 +26,66 @@ class ShowConfig:
     n: int = 4
     points_per_cam: int = 400
     seed: int = 0
+    family: str = "v1"
+    category: str | None = None
+
+
+def _draw_mesh(ax, mesh, light):
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    shade = 0.35 + 0.65 * (mesh.face_normals @ light).clip(0.0, 1.0)
+    ax.add_collection3d(Poly3DCollection(mesh.vertices[mesh.faces],
+                                         facecolors=plt.cm.Greys(0.25 + 0.6 * shade),
+                                         edgecolors="none", linewidths=0))
+
+
+def _grid(config: ShowConfig) -> str:
+    """A square grid of config.n meshes of one category at a common scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from ndfjax import shapes
+
+    seeds = shapes.split_seeds("test", config.n)
+    n_cols = int(np.ceil(np.sqrt(config.n)))
+    n_rows = int(np.ceil(config.n / n_cols))
+    meshes = [shapes.mesh(shapes.sample_params(config.category, s, family=config.family))
+              for s in seeds]
+    half = 0.5 * max(float(np.max(m.extents)) for m in meshes)
+    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    fig = plt.figure(figsize=(2.2 * n_cols, 2.3 * n_rows))
+    for i, (seed, mesh) in enumerate(zip(seeds, meshes, strict=True)):
+        ax = fig.add_subplot(n_rows, n_cols, i + 1, projection="3d")
+        _draw_mesh(ax, mesh, light)
+        ext = mesh.extents * 100
+        ax.set_title(f"{seed}: {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} cm", fontsize=6)
+        centre = 0.5 * (mesh.bounds[0] + mesh.bounds[1])
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_zlim(centre[2] - half, centre[2] + half)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=20, azim=-60)
+        ax.set_axis_off()
+    fig.suptitle(f"{config.family} family: {config.n} {config.category} test instances "
+                 f"(handle towards +x; one scale, {2 * half * 100:.0f} cm per panel)")
+    fig.tight_layout()
+    return _save(fig, config.out)
+
+
+def _save(fig, out: str) -> str:
+    import matplotlib.pyplot as plt
+
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    tmp = out + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)  # no half-written PNG under the final name
+    print(f"wrote {out}")
+    return out
 
 
 def main(config: ShowConfig) -> str:
@@ -32,12 +96,18 @@ def main(config: ShowConfig) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     from ndfjax import cameras, data, raycast, shapes
 
     if config.n < 1:
         raise ValueError(f"--n must be at least 1, got {config.n}")
+    if config.family not in shapes.FAMILIES:
+        raise ValueError(f"--family must be one of {shapes.FAMILIES}, got {config.family!r}")
+    if config.category is not None:
+        if config.category not in shapes.CATEGORIES:
+            raise ValueError(f"--category must be one of {shapes.CATEGORIES}, "
+                             f"got {config.category!r}")
+        return _grid(config)
     rig = raycast.stack_cameras(cameras.default_cameras())
     cloud_cfg = data.CloudConfig()
     hits = jax.jit(
@@ -53,7 +123,7 @@ def main(config: ShowConfig) -> str:
     light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     for row, category in enumerate(shapes.CATEGORIES):
         for i, seed in enumerate(seeds):
-            params = shapes.sample_params(category, seed)
+            params = shapes.sample_params(category, seed, family=config.family)
             mesh = shapes.mesh(params)
             T_world_obj = jnp.eye(4)
             keys = jax.random.split(jax.random.key(config.seed * 1000 + row * 100 + i), 4)
@@ -65,16 +135,7 @@ def main(config: ShowConfig) -> str:
             centre, half = 0.5 * (lo + hi), 0.5 * np.max(hi - lo)
 
             ax = fig.add_subplot(n_rows, n_cols, row * n_cols + 2 * i + 1, projection="3d")
-            tris = mesh.vertices[mesh.faces]
-            shade = 0.35 + 0.65 * np.clip(mesh.face_normals @ light, 0.0, 1.0)
-            ax.add_collection3d(
-                Poly3DCollection(
-                    tris,
-                    facecolors=plt.cm.Greys(0.25 + 0.6 * shade),
-                    edgecolors="none",
-                    linewidths=0,
-                )
-            )
+            _draw_mesh(ax, mesh, light)
             ax.set_title(f"{category} {seed}\n{len(mesh.faces)} faces", fontsize=7)
 
             ax2 = fig.add_subplot(n_rows, n_cols, row * n_cols + 2 * i + 2, projection="3d")
@@ -97,11 +158,7 @@ def main(config: ShowConfig) -> str:
                 a.view_init(elev=20, azim=-60)
                 a.tick_params(labelsize=4)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(config.out)), exist_ok=True)
-    fig.savefig(config.out, dpi=110)
-    plt.close(fig)
-    print(f"wrote {config.out}")
-    return config.out
+    return _save(fig, config.out)
 
 
 if __name__ == "__main__":
@@ -109,5 +166,8 @@ if __name__ == "__main__":
     parser.add_argument("--out", default=ShowConfig.out)
     parser.add_argument("--n", type=int, default=ShowConfig.n)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--family", default=ShowConfig.family, help="shape family: v1 or rich")
+    parser.add_argument("--category", default=None,
+                        help="one category: a grid of --n meshes (no clouds)")
     a = parser.parse_args()
-    main(ShowConfig(out=a.out, n=a.n, seed=a.seed))
+    main(ShowConfig(out=a.out, n=a.n, seed=a.seed, family=a.family, category=a.category))

@@ -73,6 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 
 CATEGORIES = ("mug", "bowl", "bottle")
+FAMILIES = ("v1", "rich")  # v1: this module's family (the shipped weights'); rich: shapes_rich.py
 MAX_VERTICES = 24  # P: profile polygon capacity (padded by repeating vertex 0)
 TRAIN_SEED_RANGE = (0, 1_000_000)
 TEST_SEED_RANGE = (1_000_000, 2_000_000)
@@ -169,6 +170,24 @@ def category_name(params: ShapeParams) -> str:
     return CATEGORIES[int(np.asarray(params.category))]
 
 
+def _rich():
+    from ndfjax import shapes_rich  # imported lazily: shapes_rich builds on this module
+
+    return shapes_rich
+
+
+def _is_rich(params) -> bool:
+    # The name test first: v1 calls need not import the rich module.
+    return type(params).__name__ == "RichShapeParams" and isinstance(
+        params, _rich().RichShapeParams
+    )
+
+
+def family_of(params) -> str:
+    """The family ("v1" or "rich") that params (batched or not) belong to."""
+    return "rich" if _is_rich(params) else "v1"
+
+
 def stack_params(params_list) -> ShapeParams:
     """Stack a list of ShapeParams (any categories) along a new leading batch axis."""
     return jax.tree.map(lambda *xs: np.stack(xs), *params_list)
@@ -262,6 +281,8 @@ def sdf(params: ShapeParams, p_obj: jax.Array) -> jax.Array:
     Exact for bowls and bottles, a conservative bound (|value| <= true distance) near the mug
     handle. Jittable and vmappable over params and points; the gradient is finite everywhere.
     """
+    if _is_rich(params):
+        return _rich().sdf(params, p_obj)
     params = jax.tree.map(jnp.asarray, params)
     return _sdf_points(jnp, params, jnp.asarray(p_obj, jnp.float32)[None])[0]
 
@@ -276,6 +297,8 @@ sdf_grad = jax.grad(sdf, argnums=1)
 
 def sdf_np(params: ShapeParams, points_obj: np.ndarray) -> np.ndarray:
     """Host (NumPy float64) version of `sdf` for points (N, 3); the same formulas."""
+    if _is_rich(params):
+        return _rich().sdf_np(params, points_obj)
     params = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
     return _sdf_points(np, params, np.asarray(points_obj, np.float64).reshape(-1, 3))
 
@@ -285,6 +308,8 @@ def bounding_box(params: ShapeParams):
 
     Written in jax.numpy: works on host arrays and inside jit/vmap (e.g. for ray casting).
     """
+    if _is_rich(params):
+        return _rich().bounding_box(params)
     prof = jnp.asarray(params.profile)
     r_max = jnp.max(prof[:, 0])
     z_max = jnp.max(prof[:, 1])
@@ -733,8 +758,20 @@ def bottle_params(
     return _make_params("bottle", verts)
 
 
-def sample_params(category: str, seed: int) -> ShapeParams:
-    """Draw one object of `category` from the documented distribution, deterministic in `seed`."""
+def sample_params(category: str, seed: int, family: str = "v1"):
+    """Draw one object of `category` from `family`'s distribution, deterministic in `seed`.
+
+    family "v1" (default; the shipped weights and every recorded number use it) draws from this
+    module's documented distribution and returns ShapeParams; "rich" draws from
+    `shapes_rich_sample.py` and returns `shapes_rich.RichShapeParams`. The other functions of
+    this module take either and dispatch on the type. The train/test seed split is the same.
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown shape family {family!r}; use one of {FAMILIES}")
+    if family == "rich":
+        from ndfjax import shapes_rich_sample
+
+        return shapes_rich_sample.sample_params(category, seed)
     if category not in CATEGORIES:
         raise ValueError(f"unknown category {category!r}; use one of {CATEGORIES}")
     rng = np.random.default_rng(seed)
@@ -867,6 +904,10 @@ def mesh(params: ShapeParams):
 
     Chord error of the tessellation is below MAX_CHORD_ERROR_M (0.2 mm).
     """
+    if _is_rich(params):
+        from ndfjax import shapes_rich_host
+
+        return shapes_rich_host.mesh(params)
     body = _body_manifold(params)
     if float(params.has_handle) > 0.5:
         body = body + _handle_manifold(params)
@@ -1069,6 +1110,10 @@ def collision_pieces(params: ShapeParams) -> list[CollisionPiece]:
     at most r (1 / cos(pi / K) - 1) next to the inner surface is not covered. Handle capsules have
     radius min(max(a, b), a + 1.5 mm) for in-plane half-thickness a and half-width b.
     """
+    if _is_rich(params):
+        from ndfjax import shapes_rich_host
+
+        return shapes_rich_host.collision_pieces(params)
     cat = category_name(params)
     if cat == "mug":
         return _hollow_pieces(params, _MUG_SECTORS, RING_TOL_M["mug"]) + _handle_pieces(params)
@@ -1141,7 +1186,12 @@ def semantic_frames(params: ShapeParams) -> dict:
       top_center (3,), top_height (), neck_radius (), neck_bottom_height (), neck_top_height (),
       lip_radius (), body_radius (), shoulder_height () (where the body ends and the shoulder
       starts), grasp_point_body (3,) (axis at mid body height), grasp_point_neck (3,).
+    Rich-family params get the same keys (`shapes_rich_host.semantic_frames`).
     """
+    if _is_rich(params):
+        from ndfjax import shapes_rich_host
+
+        return shapes_rich_host.semantic_frames(params)
     cat = category_name(params)
     prof = np.asarray(params.profile[: int(params.n_vertices)], np.float64)
     height = float(prof[:, 1].max())

@@ -72,6 +72,8 @@ class TrainConfig:
       categories: the shape categories trained on (mixed batches).
       train_instances_per_category: size of the per-category bank of training shapes
         (`shapes.split_seeds("train", n)`).
+      family: the procedural shape family of the training bank and the evaluation instances
+        (`shapes.FAMILIES`): "v1" (the shipped weights') or "rich" (`shapes_rich.py`).
       bce_eps: the reference clamps the sigmoid output to [eps, 1 - eps] before the log. We use
         the numerically stable logits form softplus(l) - y l (as optax's
         `sigmoid_binary_cross_entropy`, written here), which never takes the log of zero; the
@@ -104,6 +106,7 @@ class TrainConfig:
     seed: int = 0
     categories: tuple[str, ...] = ("mug", "bowl", "bottle")
     train_instances_per_category: int = 1_000
+    family: str = "v1"
     bce_eps: float = 1e-5
     warmup_steps: int = 0
     lr_schedule: str = "constant"
@@ -141,6 +144,8 @@ class TrainConfig:
                 f"categories must be a non-empty subset of {shapes.CATEGORIES}, got "
                 f"{self.categories}."
             )
+        if self.family not in shapes.FAMILIES:
+            raise ValueError(f"family must be one of {shapes.FAMILIES}, got {self.family!r}.")
         if self.train_instances_per_category < 1:
             raise ValueError("train_instances_per_category must be >= 1.")
         if self.eval_grid < 2:
@@ -260,7 +265,7 @@ def make_bank(cfg: TrainConfig) -> tuple[PyTree, np.ndarray]:
     items, cats = [], []
     for c_idx, cat in enumerate(cfg.categories):
         for seed in seeds:
-            items.append(shapes.sample_params(cat, int(seed)))
+            items.append(shapes.sample_params(cat, int(seed), family=cfg.family))
             cats.append(c_idx)
     return shapes.stack_params(items), np.asarray(cats, np.int32)
 
@@ -550,7 +555,8 @@ def make_eval_fn(cfg: TrainConfig, mesh: Mesh | None = None) -> Callable[[PyTree
     """
     seeds = shapes.split_seeds("test", cfg.eval_instances_per_category)
     n_per = len(seeds)
-    items = [shapes.sample_params(cat, int(s)) for cat in cfg.categories for s in seeds]
+    items = [shapes.sample_params(cat, int(s), family=cfg.family)
+             for cat in cfg.categories for s in seeds]
     bank = shapes.stack_params(items)
     # Raw key data (hashable as a tuple) so that the jitted function can be cached.
     key_eval = tuple(int(v) for v in np.asarray(
