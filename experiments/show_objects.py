@@ -8,7 +8,7 @@ Without --category: one row per category, n instances (test-split seeds) per row
 gets two panels: its mesh (`shapes.mesh`, shaded) and the partial cloud the four cameras see
 (`data.camera_hits`, points coloured by camera), both in the object frame with the object upright
 at the table centre. With --category: a square grid of n meshes of that category (no clouds),
-all drawn at one scale (the grid's largest object fills its panel), so sizes compare.
+each drawn to fill its panel (its x, y, z extents in the title).
 """
 
 from __future__ import annotations
@@ -30,18 +30,30 @@ class ShowConfig:
     category: str | None = None
 
 
-def _draw_mesh(ax, mesh, light):
+_ELEV_DEG, _AZIM_DEG = 20.0, -60.0
+
+
+def _draw_mesh(ax, mesh, light, cull: bool = False):
+    """Shaded faces; cull: only the faces turned towards the viewer (a cleaner picture, since
+    matplotlib sorts polygons by depth only roughly)."""
     import matplotlib.pyplot as plt
+    import numpy as np
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    shade = 0.35 + 0.65 * (mesh.face_normals @ light).clip(0.0, 1.0)
-    ax.add_collection3d(Poly3DCollection(mesh.vertices[mesh.faces],
-                                         facecolors=plt.cm.Greys(0.25 + 0.6 * shade),
-                                         edgecolors="none", linewidths=0))
+    faces, normals = mesh.faces, mesh.face_normals
+    if cull:
+        el, az = np.deg2rad(_ELEV_DEG), np.deg2rad(_AZIM_DEG)
+        to_viewer = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        keep = normals @ to_viewer > 0
+        faces, normals = faces[keep], normals[keep]
+    shade = 0.35 + 0.65 * (normals @ light).clip(0.0, 1.0)
+    colours = plt.cm.copper(0.3 + 0.6 * shade) if cull else plt.cm.Greys(0.25 + 0.6 * shade)
+    ax.add_collection3d(Poly3DCollection(mesh.vertices[faces], facecolors=colours,
+                                         edgecolors="none", linewidths=0, antialiased=False))
 
 
 def _grid(config: ShowConfig) -> str:
-    """A square grid of config.n meshes of one category at a common scale."""
+    """A square grid of config.n meshes of one category, each filling its panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -55,24 +67,23 @@ def _grid(config: ShowConfig) -> str:
     n_rows = int(np.ceil(config.n / n_cols))
     meshes = [shapes.mesh(shapes.sample_params(config.category, s, family=config.family))
               for s in seeds]
-    half = 0.5 * max(float(np.max(m.extents)) for m in meshes)
     light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     fig = plt.figure(figsize=(2.2 * n_cols, 2.3 * n_rows))
     for i, (seed, mesh) in enumerate(zip(seeds, meshes, strict=True)):
         ax = fig.add_subplot(n_rows, n_cols, i + 1, projection="3d")
-        _draw_mesh(ax, mesh, light)
+        _draw_mesh(ax, mesh, light, cull=True)
         ext = mesh.extents * 100
         ax.set_title(f"{seed}: {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} cm", fontsize=6)
-        centre = 0.5 * (mesh.bounds[0] + mesh.bounds[1])
+        centre, half = 0.5 * (mesh.bounds[0] + mesh.bounds[1]), 0.5 * float(mesh.extents.max())
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_zlim(centre[2] - half, centre[2] + half)
         ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=20, azim=-60)
+        ax.view_init(elev=_ELEV_DEG, azim=_AZIM_DEG)
         ax.set_axis_off()
     fig.suptitle(f"{config.family} family: {config.n} {config.category} test instances "
-                 f"(handle towards +x; one scale, {2 * half * 100:.0f} cm per panel)")
-    fig.tight_layout()
+                 "(each drawn to fill its panel; x, y, z extents in the titles)")
+    fig.tight_layout(rect=(0, 0, 1, 0.98))
     return _save(fig, config.out)
 
 

@@ -232,6 +232,8 @@ def refine_at_heights(verts: np.ndarray, heights) -> np.ndarray:
     for i in range(n):
         a, b = verts[i], verts[(i + 1) % n]
         out.append(a)
+        if i == n - 1:  # the closing edge lies on the axis: not surface
+            break
         cuts = [h for h in heights if min(a[1], b[1]) + 1e-7 < h < max(a[1], b[1]) - 1e-7]
         cuts.sort(reverse=bool(a[1] > b[1]))
         for h in cuts:

@@ -39,7 +39,7 @@ scaled by (s_x, s_y, 1) (anisotropic scaling).
       screw cap; sauce: H U[0.12, 0.24], rectangular (0.7; half-extents U[0.022, 0.036] and
       U[0.5, 0.85] of that) or round body, flip cap U[0.014, 0.022] radius, U[0.02, 0.035]
       tall; squeeze: H U[0.10, 0.22], radius U[0.022, 0.034], cap and conical nozzle.
-    Oval (s_y U[0.65, 0.9]) with probability 0.3 for water, sauce and squeeze bottles, else
+    Oval (s_y U[0.65, 0.9]) with probability 0.3 for water, round sauce and squeeze bottles, else
     s_x, s_y U[0.96, 1.04]. Neck and cap diameters stay below 5 cm (graspable).
 """
 
@@ -424,7 +424,7 @@ def bottle(rng) -> rich.RichShapeParams:
         verts += [(r_n, z_top0), (r_top, z_top0), (r_top, z_c1), (0.6 * r_top, z_c1),
                   (r_tip, H)]
     verts += [(0.0, H)]
-    oval = kind in ("water", "sauce", "squeeze") and rng.uniform() < 0.3
+    oval = kind in ("water", "sauce", "squeeze") and not np.any(core > 0) and rng.uniform() < 0.3
     scale = np.array([1.0, U(0.65, 0.9)]) if oval else U(0.96, 1.04, 2)
     has_core = bool(np.any(core > 0))
     core_half = np.stack([core, np.full(2, 5e-4)]) if has_core else np.zeros((2, 2))
