@@ -66,7 +66,8 @@ class ShapeFns(NamedTuple):
 
 
 def default_shape_fns() -> ShapeFns:
-    """The procedural shapes of `ndfjax.shapes`."""
+    """The procedural shapes of `ndfjax.shapes` (either family: the functions dispatch on the
+    params' type, so a bank of `shapes.sample_params(..., family="rich")` works as it is)."""
     from ndfjax import shapes  # imported here so that the pipeline also runs on user SDFs alone
 
     return ShapeFns(sdf=shapes.sdf, occupancy=shapes.occupancy, bounding_box=shapes.bounding_box)

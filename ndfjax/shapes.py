@@ -1,5 +1,11 @@
 """Procedural mugs, bowls and bottles: parameters, exact SDF in JAX, meshes, collision pieces.
 
+Two families (FAMILIES): "v1", described below (the default; the shipped weights and every
+recorded number use it), and "rich" (`shapes_rich.py`, many more kinds of each category; see
+docs/TRAINING.md). `sample_params(category, seed, family="v1")` picks one; every other public
+function (sdf, occupancy, sdf_np, bounding_box, mesh, volume, collision_pieces,
+semantic_frames) takes either family's params and dispatches on their type (`family_of`).
+
 Every object is a closed 2-D profile polygon in the (r, z) half-plane revolved about the object z
 axis, plus (mugs only) a handle: a tube of elliptical cross-section swept along a circular arc in
 the x-z plane, then scaled along the arc's chord. The same `ShapeParams` structure serves every

@@ -5,8 +5,9 @@ generator, so the result is a deterministic function of the seed. Every object i
 scaled by (s_x, s_y, 1) (anisotropic scaling).
 
   mug (kind: straight 0.2, tapered 0.2, barrel 0.2, conical 0.15, stein 0.1, square 0.15)
-    height H U[0.07, 0.14]; width / height U[0.6, 1.5] (width = the body's largest diameter;
-    stein U[0.55, 0.8], H >= 0.10); taper top/bottom radius: tapered U[1.05, 1.25] or
+    height H U[0.07, 0.14] (stein U[0.10, 0.14]); width / height U[0.6, min(1.5, 0.115 / H)]
+    (width = the body's largest diameter after scaling, at most 11.5 cm; stein U[0.6, 0.8]);
+    taper top/bottom radius: tapered U[1.05, 1.25] or
     U[0.82, 0.95], conical U[1.3, 1.7] or U[0.65, 0.8], barrel bulge U[0.06, 0.14] x radius,
     stein: base band U[0.05, 0.12] x radius over the lowest U[6, 12] % of the height; square:
     rounded-square cross-section, corner radius U[0.35, 0.8] x half-width.
@@ -17,7 +18,8 @@ scaled by (s_x, s_y, 1) (anisotropic scaling).
     the wall along the wall normal, protrudes U[0.018, 0.042] beyond its exit points;
     half-thickness U[0.003, 0.007] in its plane, half-width U[0.004, 0.011], cross-section
     corner radius U[0.4, 1] x the smaller half size. C, D and square are superellipse halves of
-    exponent 2, U[3, 4.5] and U[6, 9]; ring: a superellipse (exponent U[2, 2.6]) whose centre
+    exponent 2, U[3, 4.5] and U[6, 9] whose centre lies U[-0.15, 0.1] of their half-width
+    beyond the attachment chord; ring: a superellipse (exponent U[2, 2.6]) whose centre
     lies U[0.2, 0.55] of its half-width beyond the attachment chord (more than half a loop);
     angular: one or two straight corners. Kept only if the handle ends sink into the wall, no
     handle point enters the cavity, the handle stays within 2 mm of the top and the table, and
@@ -30,8 +32,8 @@ scaled by (s_x, s_y, 1) (anisotropic scaling).
     round U[1.8, 2.4], conical 1, flat U[2.5, 4], ramekin U[4, 6], deep U[1.8, 3], its rim end
     at U[60, 90] degrees (ramekin 90); wall U[0.0025, 0.007] (ramekin U[0.005, 0.009]); rim
     thickness U[1, 2.2] x wall over the top quarter; rim rounded (0.7) or flat; foot ring
-    (0.45, not ramekins): height U[0.003, 0.015], outer radius U[0.85, 1] x bottom radius;
-    s_x, s_y U[0.94, 1.06].
+    (0.45, not ramekins): height U[0.003, 0.015], outer radius U[0.85, 1] x bottom radius, ring
+    width U[0.003, 0.008]; s_x, s_y U[0.94, 1.06]; the diameter drawn is the scaled one.
   bottle (closed solids; kind: wine 0.2, beer 0.2, water 0.2, sauce 0.2, squeeze 0.2)
     wine: H U[0.26, 0.32], radius U[0.034, 0.042], body U[0.52, 0.62] H, round shoulder, long
       neck, lip bead, punt (0.7); beer: H U[0.18, 0.25], radius U[0.028, 0.034]; water: H
@@ -147,7 +149,7 @@ def _mug_radius(rng, kind: str, r0: float):
 def _mug_body(rng, kind: str):
     U = rng.uniform
     h = U(0.10, 0.14) if kind == "stein" else U(0.07, 0.14)
-    ratio = U(0.55, 0.8) if kind == "stein" else U(0.6, max(0.61, min(1.5, _MUG_MAX_WIDTH_M / h)))
+    ratio = U(0.6, 0.8) if kind == "stein" else U(0.6, max(0.61, min(1.5, _MUG_MAX_WIDTH_M / h)))
     wall = U(0.0025, 0.008)
     bottom = U(0.005, 0.012)
     core = np.zeros(2)
