@@ -246,3 +246,6 @@ def test_rich_samples_feed_the_training_pipeline():
         assert agree.all()
     with pytest.raises(ValueError, match="family"):
         train.TrainConfig.tiny(family="v3")
+    old = train.TrainConfig().to_dict()
+    del old["family"]  # a config saved before the field existed (the shipped weights')
+    assert train.TrainConfig.from_dict(old).family == "v1"
