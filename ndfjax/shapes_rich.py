@@ -43,7 +43,7 @@ import numpy as np
 
 from ndfjax import shapes as _v1
 
-MAX_VERTICES = 40  # P: profile polygon capacity (padded by repeating vertex 0)
+MAX_VERTICES = 32  # P: profile polygon capacity (the sampler uses at most 32: footed bowls)
 MAX_HANDLE_POINTS = 14  # H: handle centreline capacity (padded by repeating the last point)
 N_LANDMARKS = 6
 _FAR = 1.0  # distance of a masked-out primitive, metres

@@ -244,6 +244,7 @@ def test_rich_samples_feed_the_training_pipeline():
         agree = ((np.asarray(batch.occ[i]) > 0.5) == (sdf_q < 0)) | (
             np.abs(sdf_q) < _JAX_VS_HOST_TOL_M)  # float32 labels at points on the surface
         assert agree.all()
+        assert 0.02 < float(np.mean(np.asarray(batch.occ[i]))) < 0.6  # both labels present
     with pytest.raises(ValueError, match="family"):
         train.TrainConfig.tiny(family="v3")
     old = train.TrainConfig().to_dict()
