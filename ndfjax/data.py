@@ -26,7 +26,9 @@ A sample is built in four steps:
      `near_fraction` near the surface: uniform box points projected onto the surface along the SDF
      gradient (`p - sdf(p) * grad`, a few times, since the SDF may be conservative), then moved by
      isotropic Gaussian offsets, half with std `near_std_small_m` and half with `near_std_large_m`.
-     Labels come from the exact `occupancy` of the shape.
+     Labels come from the exact `occupancy` of the shape. A shape source may instead supply its
+     own labelled points (`ShapeFns.sample_queries`; the mesh datasets of `ndfjax.mesh_dataset`
+     draw them from a bank labelled exactly against the mesh); they are posed the same way.
   4. Validity. A sample whose cloud has fewer than `min_valid_points` valid hits is marked
      invalid; `make_sample` resamples the pose up to `max_pose_tries` times first (a bounded
      `lax.while_loop`). Invalid clouds are all zeros, never NaN.
@@ -58,11 +60,15 @@ class ShapeFns(NamedTuple):
         conservative (never larger than the true distance).
       occupancy: (params, p_obj (3,)) -> () bool, True inside.
       bounding_box: params -> (lo (3,), hi (3,)) object-frame box containing the object (JAX).
+      sample_queries: optional (key, params, SampleConfig) -> (query_obj (Q, 3) metres,
+        occ (Q,) in {0, 1}): labelled object-frame query points that replace the SDF-projected
+        ones and their `occupancy` labels (None: the mix of the module docstring).
     """
 
     sdf: Callable[[Any, jax.Array], jax.Array]
     occupancy: Callable[[Any, jax.Array], jax.Array]
     bounding_box: Callable[[Any], tuple[jax.Array, jax.Array]]
+    sample_queries: Callable[[jax.Array, Any, Any], tuple[jax.Array, jax.Array]] | None = None
 
 
 def default_shape_fns() -> ShapeFns:
@@ -389,6 +395,9 @@ def query_points(
       query_world: (Q, 3) points.
       occ: (Q,) float32 in {0, 1}.
     """
+    if shape_fns.sample_queries is not None:
+        query_obj, occ = shape_fns.sample_queries(key, params, cfg)
+        return _transform(T_world_obj, query_obj), jnp.asarray(occ, jnp.float32)
     key_unif, key_seed, key_small, key_large = jax.random.split(key, 4)
     q = cfg.n_query
     n_near = int(round(q * cfg.near_fraction))

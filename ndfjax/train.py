@@ -47,6 +47,7 @@ from ndfjax import adam, data, occnet, shapes
 PyTree = Any
 
 CHECKPOINT_FORMAT = 1
+DATA_SOURCES = ("procedural", "meshes")
 _STATE_FILE = "state.json"
 
 
@@ -88,6 +89,9 @@ class TrainConfig:
       eval_instances_per_category: test-split instances per category and pose mode.
       eval_chunk: grid points per decoder call inside the evaluation (bounds memory).
       eval_pad: the grid covers the object's bounding box grown by this fraction per side.
+      data_source: "procedural" (the bank of `ndfjax.shapes`, `make_bank`) or "meshes" (a
+        `DataSource` passed to `train`, e.g. `ndfjax.mesh_dataset.build_source`; then
+        `categories` are the dataset's own names, any strings).
     """
 
     net: occnet.OccNetConfig = dataclasses.field(default_factory=lambda: occnet.OccNetConfig())
@@ -118,6 +122,7 @@ class TrainConfig:
     eval_instances_per_category: int = 10
     eval_chunk: int = 8192
     eval_pad: float = 0.1
+    data_source: str = "procedural"
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -135,7 +140,11 @@ class TrainConfig:
         if self.matmul_precision not in ("default", "high", "highest", "float32", "tensorfloat32",
                                          "bfloat16"):
             raise ValueError(f"unknown matmul_precision {self.matmul_precision!r}.")
-        unknown = [c for c in self.categories if c not in shapes.CATEGORIES]
+        if self.data_source not in DATA_SOURCES:
+            raise ValueError(f"data_source must be one of {DATA_SOURCES}, got "
+                             f"{self.data_source!r}.")
+        procedural = self.data_source == "procedural"
+        unknown = [c for c in self.categories if procedural and c not in shapes.CATEGORIES]
         if unknown or not self.categories:
             raise ValueError(
                 f"categories must be a non-empty subset of {shapes.CATEGORIES}, got "
@@ -198,6 +207,34 @@ class TrainState(NamedTuple):
     opt_state: adam.AdamState
     step: jax.Array
     key: jax.Array
+
+
+class DataSource(NamedTuple):
+    """Training shapes other than the procedural bank (`TrainConfig.data_source="meshes"`).
+
+    Attributes:
+      bank: one instance's shape params per entry, stacked along a leading axis (pytree).
+      shape_fns: `data.ShapeFns` over one entry (hashable: it keys the compiled step).
+      make_eval: (cfg, jax mesh) -> evaluate(params) -> {"<name>": IoU, ...}, or None (no
+        evaluation).
+    """
+
+    bank: PyTree
+    shape_fns: data.ShapeFns
+    make_eval: Callable | None = None
+
+
+def _bank_and_fns(cfg: TrainConfig, source: DataSource | None):
+    """(bank, shape_fns or None) of a run: the procedural bank, or the source's."""
+    if source is None:
+        if cfg.data_source != "procedural":
+            raise ValueError(f"TrainConfig.data_source={cfg.data_source!r} needs a DataSource "
+                             "(e.g. ndfjax.mesh_dataset.build_source); none was given.")
+        return make_bank(cfg)[0], None
+    if cfg.data_source == "procedural":
+        raise ValueError("a DataSource was given but TrainConfig.data_source is 'procedural'; "
+                         "set data_source='meshes'.")
+    return source.bank, source.shape_fns
 
 
 def init_state(cfg: TrainConfig) -> TrainState:
@@ -381,7 +418,8 @@ def _precision_ctx(cfg: TrainConfig):
 
 
 def make_batch_in_step(
-    cfg: TrainConfig, bank: PyTree, key_step: jax.Array, mesh: Mesh | None = None
+    cfg: TrainConfig, bank: PyTree, key_step: jax.Array, mesh: Mesh | None = None,
+    shape_fns: data.ShapeFns | None = None,
 ) -> PyTree:
     """Draws the global batch of one step (traceable).
 
@@ -393,6 +431,7 @@ def make_batch_in_step(
       bank: ShapeParams with a leading bank axis.
       key_step: typed PRNG key of this step.
       mesh: the data-parallel mesh (None: no sharding constraint).
+      shape_fns: the bank's shape functions (None: the procedural shapes).
 
     Returns:
       a Sample with leading axis batch_size.
@@ -404,16 +443,16 @@ def make_batch_in_step(
         idx = jax.lax.with_sharding_constraint(idx, batch_sharded(mesh))
         keys = jax.lax.with_sharding_constraint(keys, batch_sharded(mesh))
     instances = jax.tree_util.tree_map(lambda a: a[idx], bank)
-    batch = jax.vmap(lambda k, p: data.make_sample(jax.random.wrap_key_data(k), p, cfg.sample))(
-        keys, instances
-    )
+    batch = jax.vmap(lambda k, p: data.make_sample(jax.random.wrap_key_data(k), p, cfg.sample,
+                                                   shape_fns=shape_fns))(keys, instances)
     if mesh is not None:
         batch = jax.lax.with_sharding_constraint(batch, batch_sharded(mesh))
     return batch
 
 
 def train_step(
-    state: TrainState, bank: PyTree, cfg: TrainConfig, mesh: Mesh | None = None
+    state: TrainState, bank: PyTree, cfg: TrainConfig, mesh: Mesh | None = None,
+    shape_fns: data.ShapeFns | None = None,
 ) -> tuple[TrainState, dict]:
     """One optimiser step: batch generation, forward, backward, clipping, Adam (traceable).
 
@@ -422,7 +461,8 @@ def train_step(
     """
     with _precision_ctx(cfg):
         key = jax.random.wrap_key_data(state.key)
-        batch = make_batch_in_step(cfg, bank, jax.random.fold_in(key, state.step), mesh)
+        batch = make_batch_in_step(cfg, bank, jax.random.fold_in(key, state.step), mesh,
+                                   shape_fns)
         grads, metrics = jax.grad(loss_and_metrics, has_aux=True)(state.params, cfg, batch)
         grad_norm = _global_norm(grads)
         if cfg.grad_clip_norm > 0:
@@ -447,7 +487,8 @@ def _step_relevant(cfg: TrainConfig) -> TrainConfig:
     return dataclasses.replace(cfg, **neutral)
 
 
-def make_train_step(cfg: TrainConfig, mesh: Mesh) -> Callable:
+def make_train_step(cfg: TrainConfig, mesh: Mesh,
+                    shape_fns: data.ShapeFns | None = None) -> Callable:
     """The jitted step `(state, bank) -> (state, metrics)` with explicit shardings.
 
     State and bank are replicated, the batch inside is sharded along "data"; the state buffers
@@ -455,14 +496,14 @@ def make_train_step(cfg: TrainConfig, mesh: Mesh) -> Callable:
     cached on the fields that shape the step, so runs that differ only in cadence, length
     (constant schedule) or bank contents share one compilation.
     """
-    return _make_train_step_cached(_step_relevant(cfg), mesh)
+    return _make_train_step_cached(_step_relevant(cfg), mesh, shape_fns)
 
 
 @functools.lru_cache(maxsize=8)
-def _make_train_step_cached(cfg: TrainConfig, mesh: Mesh) -> Callable:
+def _make_train_step_cached(cfg: TrainConfig, mesh: Mesh, shape_fns) -> Callable:
     rep = replicated(mesh)
     return jax.jit(
-        lambda state, bank: train_step(state, bank, cfg, mesh),
+        lambda state, bank: train_step(state, bank, cfg, mesh, shape_fns),
         in_shardings=(rep, rep),
         out_shardings=(rep, rep),
         donate_argnums=(0,),
@@ -992,13 +1033,16 @@ def _metrics_to_host(sums: dict, n: int) -> dict:
     return {k: float(_host(v)) / n for k, v in sums.items()}
 
 
-def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None = None):
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None = None,
+          source: DataSource | None = None):
     """Trains (or resumes) a run in out_dir: ckpt/, train_log.jsonl, curves.png.
 
     Args:
       cfg: the run's config (on resume, the checkpoint's config is used, except `steps`).
       out_dir: the run's folder.
       opts: RunOptions (None: defaults).
+      source: the training shapes when `cfg.data_source` is not "procedural" (its `make_eval`
+        replaces the procedural test-split evaluation).
 
     Returns:
       (final TrainState (device arrays), the config used, the last eval dict or None).
@@ -1014,10 +1058,13 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
         host_state = None
     mesh = make_mesh(cfg)
     state = put_replicated(host_state if host_state is not None else init_state(cfg), mesh)
-    bank, _ = make_bank(cfg)
+    bank, shape_fns = _bank_and_fns(cfg, source)
     bank = put_replicated(bank, mesh)
-    step_fn = make_train_step(cfg, mesh)
-    evaluate = make_eval_fn(cfg, mesh)
+    step_fn = make_train_step(cfg, mesh, shape_fns)
+    if source is None:
+        evaluate = make_eval_fn(cfg, mesh)
+    else:
+        evaluate = source.make_eval(cfg, mesh) if source.make_eval is not None else None
 
     step = int(_host(state.step))
     end = cfg.steps if opts.max_steps is None else min(cfg.steps, step + opts.max_steps)
@@ -1070,7 +1117,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
                 elif t_step is None and step == 1:
                     jax.block_until_ready(metrics)
                     t_step = time.monotonic() - t0  # includes compilation: a safe overestimate
-                if cfg.eval_every and step % cfg.eval_every == 0 and step < end:
+                if (evaluate is not None and cfg.eval_every and step % cfg.eval_every == 0
+                        and step < end):
                     if budget_left() > t_eval + 2 * t_ckpt + 5.0:
                         t0 = time.monotonic()
                         last_eval = evaluate(state.params)
@@ -1083,7 +1131,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
                     save_checkpoint(ckpt_dir, state, cfg)
                     t_ckpt = time.monotonic() - t0
                     t_window += t_ckpt
-            if opts.eval_at_end and budget_left() > t_eval + t_ckpt + 2.0:
+            if (opts.eval_at_end and evaluate is not None
+                    and budget_left() > t_eval + t_ckpt + 2.0):
                 t0 = time.monotonic()
                 last_eval = evaluate(state.params)
                 log.write({"step": step, "eval": last_eval, "eval_s": time.monotonic() - t0,
@@ -1098,13 +1147,13 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
     return state, cfg, last_eval
 
 
-def benchmark(cfg: TrainConfig, n_steps: int) -> dict:
+def benchmark(cfg: TrainConfig, n_steps: int, source: DataSource | None = None) -> dict:
     """Times `n_steps` train steps after compilation; returns steps/s and samples/s."""
     mesh = make_mesh(cfg)
     state = put_replicated(init_state(cfg), mesh)
-    bank, _ = make_bank(cfg)
+    bank, shape_fns = _bank_and_fns(cfg, source)
     bank = put_replicated(bank, mesh)
-    step_fn = make_train_step(cfg, mesh)
+    step_fn = make_train_step(cfg, mesh, shape_fns)
     t0 = time.monotonic()
     state, metrics = step_fn(state, bank)
     jax.block_until_ready(metrics)
