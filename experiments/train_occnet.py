@@ -10,6 +10,7 @@ that the flags override. See docs/TRAINING.md.
     python -m experiments.train_occnet --out runs/occnet --resume            # continue
     python -m experiments.train_occnet --preset reference --benchmark-steps 50
     python -m experiments.train_occnet --out runs/occnet --export-weights ndfjax/weights/occnet
+    python -m experiments.train_occnet --meshes DIR --category mug --out runs/my_mugs  # own meshes
 """
 
 from __future__ import annotations
@@ -97,8 +98,60 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator-address", default=None, help="HOST:PORT (multi-host)")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
+    _mesh_flags(p)
     _config_flags(p)
     return p
+
+
+def _mesh_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("your own meshes (docs/TRAINING.md, 'Your own meshes and categories')")
+    g.add_argument("--meshes", metavar="DIR", default=None,
+                   help="train on the mesh files below DIR (OBJ/STL/PLY/OFF/glTF, flat or "
+                        "ShapeNet-style DIR/<id>/models/model_normalized.obj)")
+    g.add_argument("--category", default=None,
+                   help="any name for the meshes' category (default: DIR's folder name)")
+    g.add_argument("--up-axis", default="z", choices=("x", "y", "z", "-x", "-y", "-z"),
+                   help="file axis that points up (ShapeNet: y)")
+    g.add_argument("--size-range-m", default=None, metavar="LO,HI",
+                   help="range of the largest dimension, metres (needed for categories other "
+                        "than mug, bowl, bottle)")
+    g.add_argument("--grid-pitch-m", type=float, default=0.002,
+                   help="voxel size of the ray-cast signed-distance grid")
+    g.add_argument("--mesh-cache", default=None, metavar="DIR",
+                   help="preprocessing cache (default DIR/.ndfjax_cache)")
+    g.add_argument("--heldout-fraction", type=float, default=0.1,
+                   help="meshes held out for the IoU evaluation")
+    g.add_argument("--prepare-only", action="store_true",
+                   help="preprocess the meshes (cached), print the summary, exit")
+
+
+def _mesh_source(args, cfg, out):
+    """(DataSource or None with --prepare-only, cfg for a mesh run); writes OUT/mesh_data.json."""
+    from pathlib import Path
+
+    from ndfjax import mesh_dataset, train
+
+    category = args.category or Path(args.meshes).resolve().name
+    size_range = None
+    if args.size_range_m:
+        size_range = tuple(float(x) for x in args.size_range_m.split(","))
+        if len(size_range) != 2:
+            raise ValueError(f"--size-range-m wants LO,HI in metres, got {args.size_range_m!r}")
+    prep = mesh_dataset.MeshPrepConfig(category=category, up_axis=args.up_axis,
+                                       size_range_m=size_range, grid_pitch_m=args.grid_pitch_m)
+    if args.prepare_only:
+        print(mesh_dataset.prepare(args.meshes, prep, args.mesh_cache,
+                                   not args.no_progress).summary())
+        return None, cfg
+    source, prepared, split = mesh_dataset.build_source(
+        args.meshes, prep, args.mesh_cache, args.heldout_fraction, not args.no_progress)
+    print(prepared.summary())
+    record = {"meshes": str(Path(args.meshes).resolve()), "cache": str(prepared.cache_dir),
+              "settings": dataclasses.asdict(prep), "split": split,
+              "skipped": dict(prepared.skipped)}
+    out.mkdir(parents=True, exist_ok=True)
+    train.atomic_write_bytes(out / "mesh_data.json", json.dumps(record, indent=1).encode())
+    return source, dataclasses.replace(cfg, data_source="meshes", categories=(category,))
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -147,8 +200,23 @@ def main(argv: list[str] | None = None) -> int:
         folder = pretrained.export_weights(out / "ckpt", args.export_weights)
         print(f"exported {out / 'ckpt'} -> {folder}")
         return 0
+    source = None
+    if args.meshes:
+        try:
+            source, cfg = _mesh_source(args, cfg, out)
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        if source is None:
+            return 0
+    elif args.resume and (out / "ckpt" / "state.json").is_file():
+        if train.read_checkpoint_record(out / "ckpt")["config"].get("data_source") == "meshes":
+            print(f"error: {out} was trained on meshes; pass --meshes DIR (and the same "
+                  f"--category and preprocessing flags, see {out / 'mesh_data.json'}) to resume",
+                  file=sys.stderr)
+            return 2
     if args.benchmark_steps:
-        result = train.benchmark(cfg, args.benchmark_steps)
+        result = train.benchmark(cfg, args.benchmark_steps, source)
         print(json.dumps(result, indent=1))
         return 0
     opts = train.RunOptions(
@@ -158,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         progress=not args.no_progress,
         eval_at_end=not args.no_final_eval,
     )
-    state, cfg, last_eval = train.train(cfg, out, opts)
+    state, cfg, last_eval = train.train(cfg, out, opts, source=source)
     import jax
 
     if jax.process_index() == 0:

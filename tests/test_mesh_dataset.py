@@ -214,3 +214,18 @@ def test_unknown_category_needs_a_size_range():
     assert mesh_dataset.MeshPrepConfig(category="mug").size_range_m is None
     with pytest.raises(ValueError, match="subset"):
         train.TrainConfig.tiny(categories=("teapot",))  # procedural runs keep the three names
+
+
+def test_program_prepare_only_and_clear_errors(mesh_root, tmp_path, capsys):
+    from experiments import train_occnet
+
+    root = _copy(mesh_root, tmp_path)
+    args = ["--meshes", str(root), "--category", "widget", "--size-range-m", "0.05,0.20",
+            "--no-progress", "--out", str(tmp_path / "run")]
+    assert train_occnet.main([*args, "--prepare-only"]) == 0
+    out = capsys.readouterr().out
+    assert "3 usable" in out and "skipped open.obj" in out and "skipped junk.obj" in out
+    # A category without a default size range and no --size-range-m: an error saying so.
+    assert train_occnet.main(["--meshes", str(root), "--category", "teapot", "--no-progress",
+                              "--prepare-only"]) == 2
+    assert "size range" in capsys.readouterr().err
