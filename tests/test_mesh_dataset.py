@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from ndfjax import data, mesh_dataset, mesh_io, train
+from ndfjax import data, mesh_dataset, mesh_io, pretrained, train
 
 # A category that is none of mug / bowl / bottle, with its own size range.
 _CFG = mesh_dataset.MeshPrepConfig(category="widget", size_range_m=(0.05, 0.20),
@@ -191,6 +191,14 @@ def test_train_steps_on_meshes_write_a_checkpoint(mesh_root, tmp_path):
     assert loaded_cfg.data_source == "meshes"
     log = train.read_log(run / "train_log.jsonl")
     assert all(np.isfinite(r["loss"]) for r in log if "loss" in r)
+    # meshes -> weights: the folder `experiments.evaluate --weights` reads.
+    pretrained.export_weights(run / "ckpt", tmp_path / "weights")
+    net_cfg, params = pretrained.load_pretrained(tmp_path / "weights")
+    assert net_cfg == cfg.net
+    exported, trained = train.flatten_tree(params), train.flatten_tree(loaded.params)
+    assert exported.keys() == trained.keys()
+    for name, value in exported.items():
+        np.testing.assert_array_equal(value, trained[name])
     with pytest.raises(ValueError, match="needs a DataSource"):
         train.train(cfg, tmp_path / "run2", train.RunOptions(progress=False))
 
