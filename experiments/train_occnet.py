@@ -117,6 +117,9 @@ def _mesh_flags(p: argparse.ArgumentParser) -> None:
                         "than mug, bowl, bottle)")
     g.add_argument("--grid-pitch-m", type=float, default=0.002,
                    help="voxel size of the ray-cast signed-distance grid")
+    g.add_argument("--max-fill-fraction", type=float, default=None,
+                   help="largest hole area capped automatically, as a fraction of the surface "
+                        "(default ndfjax.mesh_io.MAX_FILL_FRACTION = 0.02)")
     g.add_argument("--mesh-cache", default=None, metavar="DIR",
                    help="preprocessing cache (default DIR/.ndfjax_cache)")
     g.add_argument("--heldout-fraction", type=float, default=0.1,
@@ -137,8 +140,10 @@ def _mesh_source(args, cfg, out):
         size_range = tuple(float(x) for x in args.size_range_m.split(","))
         if len(size_range) != 2:
             raise ValueError(f"--size-range-m wants LO,HI in metres, got {args.size_range_m!r}")
+    fill = {} if args.max_fill_fraction is None else {"max_fill_fraction": args.max_fill_fraction}
     prep = mesh_dataset.MeshPrepConfig(category=category, up_axis=args.up_axis,
-                                       size_range_m=size_range, grid_pitch_m=args.grid_pitch_m)
+                                       size_range_m=size_range, grid_pitch_m=args.grid_pitch_m,
+                                       **fill)
     if args.prepare_only:
         print(mesh_dataset.prepare(args.meshes, prep, args.mesh_cache,
                                    not args.no_progress).summary())

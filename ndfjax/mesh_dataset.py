@@ -409,6 +409,37 @@ def _cache_is_good(npz: Path) -> bool:
         return False
 
 
+def _prepare_one(path: Path, folder: Path, prev: dict, first_of_sha: dict,
+                 cfg: MeshPrepConfig) -> tuple[dict, str]:
+    """The manifest entry of one mesh file and how it was obtained ("new", "cached", "skip")."""
+    try:
+        sha = train.sha256_file(path)
+    except OSError as err:
+        return {"sha256": None, "status": "skipped", "reason": f"cannot read the file: {err}"}, \
+            "skip"
+    if sha in first_of_sha:
+        return {"sha256": sha, "status": "skipped",
+                "reason": f"identical file to {first_of_sha[sha]}"}, "skip"
+    if prev.get("sha256") == sha and prev.get("status") == "skipped":
+        return prev, "skip"
+    npz = folder / f"{sha}.npz"
+    if npz.is_file() and _cache_is_good(npz):
+        entry = {**prev, "sha256": sha, "status": "ok", "cache": npz.name}
+        entry.pop("reason", None)
+        return entry, "cached"
+    t0 = time.monotonic()
+    try:
+        arrays, info = preprocess_mesh(path, cfg, sha)
+    except ValueError as err:  # what mesh_io and preprocess_mesh say is wrong with the mesh
+        return {"sha256": sha, "status": "skipped", "reason": str(err)}, "skip"
+    except Exception as err:  # noqa: BLE001 - a library failing on one odd mesh skips only it
+        return {"sha256": sha, "status": "skipped",
+                "reason": f"preprocessing failed ({type(err).__name__}: {err})"}, "skip"
+    train.atomic_write_bytes(npz, train.npz_bytes(arrays))
+    return {"sha256": sha, "status": "ok", "cache": npz.name, **info,
+            "seconds": round(time.monotonic() - t0, 2)}, "new"
+
+
 def prepare(root, cfg: MeshPrepConfig, cache_dir=None, progress: bool = True) -> PreparedMeshes:
     """Preprocesses every mesh below root that the cache lacks; returns what is usable.
 
@@ -443,35 +474,13 @@ def prepare(root, cfg: MeshPrepConfig, cache_dir=None, progress: bool = True) ->
                dynamic_ncols=True)
     for path in bar:
         rel = path.relative_to(root).as_posix()
-        sha = train.sha256_file(path)
-        npz = folder / f"{sha}.npz"
-        prev = old.get(rel, {})
-        if sha in first_of_sha:
-            entry = {"sha256": sha, "status": "skipped",
-                     "reason": f"identical file to {first_of_sha[sha]}"}
-        elif prev.get("sha256") == sha and prev.get("status") == "skipped":
-            entry = prev
-        elif npz.is_file() and _cache_is_good(npz):
-            entry = {**prev, "sha256": sha, "status": "ok", "cache": npz.name}
-            entry.pop("reason", None)
-            n_cached += 1
-        else:
-            t0 = time.monotonic()
-            try:
-                arrays, info = preprocess_mesh(path, cfg, sha)
-            except ValueError as err:
-                msg = str(err)
-                # mesh_io's messages name the file already; the manifest keys on it anyway.
-                entry = {"sha256": sha, "status": "skipped", "reason": msg}
-            else:
-                train.atomic_write_bytes(npz, train.npz_bytes(arrays))
-                entry = {"sha256": sha, "status": "ok", "cache": npz.name, **info,
-                         "seconds": round(time.monotonic() - t0, 2)}
-                n_new += 1
+        entry, how = _prepare_one(path, folder, old.get(rel, {}), first_of_sha, cfg)
+        n_new += how == "new"
+        n_cached += how == "cached"
         entries[rel] = entry
         if entry["status"] == "ok":
-            ok.append((rel, sha))
-            first_of_sha[sha] = rel
+            ok.append((rel, entry["sha256"]))
+            first_of_sha[entry["sha256"]] = rel
         else:
             skipped.append((rel, entry["reason"]))
         save()
