@@ -124,6 +124,8 @@ def _mesh_flags(p: argparse.ArgumentParser) -> None:
                    help="preprocessing cache (default DIR/.ndfjax_cache)")
     g.add_argument("--heldout-fraction", type=float, default=0.1,
                    help="meshes held out for the IoU evaluation")
+    g.add_argument("--prep-workers", type=int, default=1,
+                   help="processes that preprocess meshes in parallel")
     g.add_argument("--prepare-only", action="store_true",
                    help="preprocess the meshes (cached), print the summary, exit")
 
@@ -145,11 +147,12 @@ def _mesh_source(args, cfg, out):
                                        size_range_m=size_range, grid_pitch_m=args.grid_pitch_m,
                                        **fill)
     if args.prepare_only:
-        print(mesh_dataset.prepare(args.meshes, prep, args.mesh_cache,
-                                   not args.no_progress).summary())
+        print(mesh_dataset.prepare(args.meshes, prep, args.mesh_cache, not args.no_progress,
+                                   args.prep_workers).summary())
         return None, cfg
     source, prepared, split = mesh_dataset.build_source(
-        args.meshes, prep, args.mesh_cache, args.heldout_fraction, not args.no_progress)
+        args.meshes, prep, args.mesh_cache, args.heldout_fraction, not args.no_progress,
+        args.prep_workers)
     print(prepared.summary())
     record = {"meshes": str(Path(args.meshes).resolve()), "cache": str(prepared.cache_dir),
               "settings": dataclasses.asdict(prep), "split": split,

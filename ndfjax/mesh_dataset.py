@@ -35,8 +35,10 @@ The cache: `<cache>/<settings fingerprint>/<sha256 of the mesh file>.npz` plus `
 listing every mesh file (relative path, SHA-256, "ok" or "skipped" with the reason, sizing).
 Every file is written to a temporary name and renamed, and the manifest is rewritten after each
 mesh, so a rerun reuses what is done (an .npz whose file hash and settings match), an interrupted
-run resumes where it stopped, and changed settings get their own folder. Meshes skipped before
-are skipped again without retrying (delete the manifest entry, or the manifest, to retry).
+run resumes where it stopped, and changed settings get their own folder. Meshes can be
+preprocessed in several spawned processes (`prepare(..., workers=N)`); the cache is the same.
+Meshes skipped before are skipped again without retrying (delete the manifest entry, or the
+manifest, to retry).
 
 The held-out meshes (`heldout_fraction`, chosen by SHA-256 order, so independent of file names)
 are not trained on; the evaluation reports the IoU of the predicted occupancy (p > 0.5) on their
@@ -409,38 +411,62 @@ def _cache_is_good(npz: Path) -> bool:
         return False
 
 
-def _prepare_one(path: Path, folder: Path, prev: dict, first_of_sha: dict,
-                 cfg: MeshPrepConfig) -> tuple[dict, str]:
-    """The manifest entry of one mesh file and how it was obtained ("new", "cached", "skip")."""
+def _lookup(path: Path, folder: Path, prev: dict, seen: dict) -> tuple[str | None, dict | None]:
+    """(sha256, entry) of a mesh file from what is known already; entry None: preprocess it."""
     try:
         sha = train.sha256_file(path)
     except OSError as err:
-        return {"sha256": None, "status": "skipped", "reason": f"cannot read the file: {err}"}, \
-            "skip"
-    if sha in first_of_sha:
-        return {"sha256": sha, "status": "skipped",
-                "reason": f"identical file to {first_of_sha[sha]}"}, "skip"
+        return None, {"sha256": None, "status": "skipped", "reason": f"cannot read the file: {err}"}
+    if sha in seen:
+        return sha, {"sha256": sha, "status": "skipped", "reason": f"identical file to {seen[sha]}"}
     if prev.get("sha256") == sha and prev.get("status") == "skipped":
-        return prev, "skip"
+        return sha, prev
     npz = folder / f"{sha}.npz"
     if npz.is_file() and _cache_is_good(npz):
         entry = {**prev, "sha256": sha, "status": "ok", "cache": npz.name}
         entry.pop("reason", None)
-        return entry, "cached"
+        return sha, entry
+    return sha, None
+
+
+def _preprocess_to_cache(path: Path, cfg: MeshPrepConfig, sha: str, folder: Path) -> dict:
+    """Preprocesses one mesh into folder/<sha>.npz; returns its manifest entry (worker body)."""
     t0 = time.monotonic()
     try:
         arrays, info = preprocess_mesh(path, cfg, sha)
     except ValueError as err:  # what mesh_io and preprocess_mesh say is wrong with the mesh
-        return {"sha256": sha, "status": "skipped", "reason": str(err)}, "skip"
+        return {"sha256": sha, "status": "skipped", "reason": str(err)}
     except Exception as err:  # noqa: BLE001 - a library failing on one odd mesh skips only it
         return {"sha256": sha, "status": "skipped",
-                "reason": f"preprocessing failed ({type(err).__name__}: {err})"}, "skip"
-    train.atomic_write_bytes(npz, train.npz_bytes(arrays))
-    return {"sha256": sha, "status": "ok", "cache": npz.name, **info,
-            "seconds": round(time.monotonic() - t0, 2)}, "new"
+                "reason": f"preprocessing failed ({type(err).__name__}: {err})"}
+    train.atomic_write_bytes(folder / f"{sha}.npz", train.npz_bytes(arrays))
+    return {"sha256": sha, "status": "ok", "cache": f"{sha}.npz", **info,
+            "seconds": round(time.monotonic() - t0, 2)}
 
 
-def prepare(root, cfg: MeshPrepConfig, cache_dir=None, progress: bool = True) -> PreparedMeshes:
+def _results(todo: list, cfg: MeshPrepConfig, folder: Path, workers: int):
+    """Yields (rel, entry) for each (rel, path, sha) of todo, in this process or in `workers`
+    spawned processes (results in completion order)."""
+    if workers <= 1:
+        for rel, path, sha in todo:
+            yield rel, _preprocess_to_cache(path, cfg, sha, folder)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # Spawned, not forked: the parent may hold JAX's threads, which a fork would copy mid-state.
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = {pool.submit(_preprocess_to_cache, path, cfg, sha, folder): rel
+                   for rel, path, sha in todo}
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
+    finally:  # on an interrupt, drop the queued meshes instead of finishing them
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def prepare(root, cfg: MeshPrepConfig, cache_dir=None, progress: bool = True,
+            workers: int = 1) -> PreparedMeshes:
     """Preprocesses every mesh below root that the cache lacks; returns what is usable.
 
     Args:
@@ -448,6 +474,7 @@ def prepare(root, cfg: MeshPrepConfig, cache_dir=None, progress: bool = True) ->
       cfg: preprocessing settings.
       cache_dir: cache root (default `root/.ndfjax_cache`); the settings get a sub-folder.
       progress: show a tqdm bar.
+      workers: processes that preprocess meshes in parallel (1: this process).
 
     Returns:
       PreparedMeshes (its `summary()` lists every skipped file with its reason).
@@ -461,32 +488,42 @@ def prepare(root, cfg: MeshPrepConfig, cache_dir=None, progress: bool = True) ->
     folder.mkdir(parents=True, exist_ok=True)
     manifest_path = folder / MANIFEST
     old = _read_manifest(manifest_path)
-    entries, ok, skipped, first_of_sha = {}, [], [], {}
-    n_new = n_cached = 0
+    ordered = [path.relative_to(root).as_posix() for path in files]
+    entries, seen, todo, cached = {}, {}, [], set()
+    for rel, path in zip(ordered, files, strict=True):  # hashes and cache look-ups: cheap
+        sha, entry = _lookup(path, folder, old.get(rel, {}), seen)
+        if sha is not None and sha not in seen:
+            seen[sha] = rel
+        if entry is None:
+            todo.append((rel, path, sha))
+        else:
+            entries[rel] = entry
+            if entry["status"] == "ok":
+                cached.add(rel)
 
     def save():
-        summary = {"ok": len(ok), "skipped": len(skipped), "files": len(files)}
+        statuses = [e["status"] for e in entries.values()]
+        summary = {"files": len(files), "done": len(entries), "ok": statuses.count("ok"),
+                   "skipped": statuses.count("skipped")}
         _write_json(manifest_path, {"format": 1, "root": str(root), "settings":
                                     dataclasses.asdict(cfg), "fingerprint": cfg.fingerprint(),
-                                    "summary": summary, "meshes": entries})
+                                    "summary": summary,
+                                    "meshes": {r: entries[r] for r in ordered if r in entries}})
 
-    bar = tqdm(files, desc=f"preprocess {cfg.category}", unit="mesh", disable=not progress,
-               dynamic_ncols=True)
-    for path in bar:
-        rel = path.relative_to(root).as_posix()
-        entry, how = _prepare_one(path, folder, old.get(rel, {}), first_of_sha, cfg)
-        n_new += how == "new"
-        n_cached += how == "cached"
-        entries[rel] = entry
-        if entry["status"] == "ok":
-            ok.append((rel, entry["sha256"]))
-            first_of_sha[entry["sha256"]] = rel
-        else:
-            skipped.append((rel, entry["reason"]))
-        save()
-        bar.set_postfix(ok=len(ok), skipped=len(skipped))
-    bar.close()
-    return PreparedMeshes(root, folder, ok, skipped, n_new, n_cached)
+    save()
+    with tqdm(total=len(todo), desc=f"preprocess {cfg.category}", unit="mesh",
+              disable=not progress, dynamic_ncols=True) as bar:
+        for rel, entry in _results(todo, cfg, folder, workers):
+            entries[rel] = entry
+            save()
+            bar.update(1)
+            bar.set_postfix(ok=sum(e["status"] == "ok" for e in entries.values()),
+                            skipped=sum(e["status"] == "skipped" for e in entries.values()))
+    ok = [(rel, entries[rel]["sha256"]) for rel in ordered if entries[rel]["status"] == "ok"]
+    skipped = [(rel, entries[rel]["reason"]) for rel in ordered
+               if entries[rel]["status"] == "skipped"]
+    n_new = sum(entries[rel]["status"] == "ok" for rel, _, _ in todo)
+    return PreparedMeshes(root, folder, ok, skipped, n_new, len(cached))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -591,8 +628,9 @@ def make_heldout_eval(heldout: MeshParams, category: str) -> Callable:
 
 
 def build_source(root, cfg: MeshPrepConfig, cache_dir=None, heldout_fraction: float = 0.1,
-                 progress: bool = True) -> tuple[train.DataSource, PreparedMeshes, dict]:
-    """Preprocesses (or reuses) a mesh folder and returns the training source.
+                 progress: bool = True, workers: int = 1,
+                 ) -> tuple[train.DataSource, PreparedMeshes, dict]:
+    """Preprocesses (or reuses) a mesh folder (`prepare`) and returns the training source.
 
     Returns:
       (DataSource for `train.train`, PreparedMeshes, split {"train": [rel...], "heldout": [...]}).
@@ -600,7 +638,7 @@ def build_source(root, cfg: MeshPrepConfig, cache_dir=None, heldout_fraction: fl
     Raises:
       ValueError: if no mesh is usable (the message includes the summary of reasons).
     """
-    prepared = prepare(root, cfg, cache_dir, progress)
+    prepared = prepare(root, cfg, cache_dir, progress, workers)
     if not prepared.ok:
         raise ValueError(f"no usable meshes.\n{prepared.summary()}")
     train_entries, held_entries = split_heldout(prepared.ok, heldout_fraction)

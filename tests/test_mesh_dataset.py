@@ -237,3 +237,15 @@ def test_program_prepare_only_and_clear_errors(mesh_root, tmp_path, capsys):
     assert train_occnet.main(["--meshes", str(root), "--category", "teapot", "--no-progress",
                               "--prepare-only"]) == 2
     assert "size range" in capsys.readouterr().err
+
+
+def test_worker_processes_give_the_same_cache(mesh_root, tmp_path):
+    one = mesh_dataset.prepare(_copy(mesh_root, tmp_path / "a"), _CFG, progress=False)
+    two = mesh_dataset.prepare(_copy(mesh_root, tmp_path / "b"), _CFG, progress=False, workers=2)
+    assert two.ok == one.ok and two.n_new == one.n_new == 3
+    assert [r for r, _ in two.skipped] == [r for r, _ in one.skipped]
+    for _, sha in one.ok:
+        with np.load(one.cache_dir / f"{sha}.npz") as a, np.load(two.cache_dir / f"{sha}.npz") as b:
+            assert a.files == b.files
+            for k in a.files:
+                np.testing.assert_array_equal(a[k], b[k])
