@@ -1,12 +1,14 @@
 """Point transfer at scale: keypoint errors over many instance pairs, upright and arbitrary poses.
 
-    python -m experiments.point_transfer_stats [--seed 1] [--n-pairs 100]
+    python -m experiments.point_transfer_stats [--seed 1] [--n-pairs 100] [--n-sources 10]
         [--categories mug,bowl,bottle] [--poses upright,arbitrary] [--out-dir results]
-        [--chunk 10] [--n-starts 8] [--n-iters 150] [--weights DIR] [--random-weights]
+        [--chunk 10] [--n-starts 4] [--n-iters 100] [--n-rays-per-cam 1024] [--weights DIR]
+        [--random-weights] [--tag SUFFIX] [--from-json results/point_transfer_stats.json]
 
-For each category, pair i couples a source instance from the training split (seed
-`split_seeds("train", n, start=seed * n)[i]`, upright at a random yaw: a demonstration) with a
-target instance from the test split (`split_seeds("test", ...)`, same offsets), observed once
+For each category, pair i couples source instance i mod n_sources from the training split
+(`split_seeds("train", n_sources, start=seed * n_sources)`, upright at a random yaw: a
+demonstration) with target instance i of the test split (`split_seeds("test", n_pairs,
+start=seed * n_pairs)`, a different one for every pair), observed once
 upright and once in an arbitrary pose (a rotation uniform on SO(3), held above the table;
 `ndfjax.data.sample_pose`). Both are seen as partial clouds of the four scene cameras, ray cast
 (`experiments.point_transfer.observe`, 1000 points, 0.2 m crop, as the policy's cloud). Every
@@ -20,8 +22,9 @@ numbers come from seed 1, on which nothing was tuned. Everything is batched: `--
 time through one jitted observe/encode and one jitted transfer (vmapped over pairs and keypoints).
 
 Writes (atomically) into --out-dir: point_transfer_stats.json (config, summary, timings, every
-pair's numbers), point_transfer_stats.md (the table) and point_transfer_hist_<category>.png (a
-histogram panel per keypoint, upright and arbitrary overlaid).
+pair's numbers), point_transfer_stats.md (the table; arbitrary poses also split by whether the
+target's axis points up or down) and point_transfer_hist_<category>.png (a histogram panel per
+keypoint, upright and arbitrary overlaid). `--from-json` rewrites those from a saved JSON.
 """
 
 from __future__ import annotations
@@ -63,6 +66,8 @@ class StatsConfig:
       weights: folder of trained weights; None: the shipped ones.
       random_weights: use an untrained network (a control: errors should be large).
       tag: suffix of the output names (point_transfer_stats<tag>.json, ...); "" by default.
+      from_json: a saved run's JSON: only rewrite its summary, table and histograms into
+        out_dir (e.g. after a change to the summary), computing nothing.
     """
 
     out_dir: str = "results"
@@ -78,6 +83,7 @@ class StatsConfig:
     weights: str | None = None
     random_weights: bool = False
     tag: str = ""
+    from_json: str | None = None
 
     def category_list(self) -> list[str]:
         cats = [c for c in self.categories.split(",") if c]
@@ -233,34 +239,46 @@ def run_category(cfg: StatsConfig, category: str, params, fns, timings) -> list[
     return records
 
 
+def _row(category: str, name: str, label: str, sel: list[dict]) -> dict:
+    """Statistics of one keypoint over the selected records whose clouds were both seen."""
+    seen = [r for r in sel if r["n_valid_src"] > 0 and r["n_valid_tgt"] > 0]
+    kps = [r["keypoints"][name] for r in seen]
+    err = np.array([k["error_m"] for k in kps])
+    row = {"category": category, "keypoint": name, "pose": label, "n": len(seen),
+           "n_unseen": len(sel) - len(seen)}
+    if len(err):
+        row.update(
+            median_m=float(np.median(err)), mean_m=float(np.mean(err)),
+            p90_m=float(np.percentile(err, 90)),
+            **{f"within_{int(t * 100)}cm": float(np.mean(err <= t)) for t in THRESHOLDS_M},
+            # Energy at the true point below the found point's: the optimiser missed it.
+            true_lower=float(np.mean([k["energy_at_true"] < k["energy"] for k in kps])),
+        )
+    return row
+
+
+def axis_up(record: dict) -> bool:
+    """Whether the target's object z axis (its up, from base to top) points above horizontal."""
+    return record["T_world_tgt"][2][2] > 0.0
+
+
 def summarise(records: list[dict]) -> list[dict]:
-    """One row per (category, keypoint, pose) over pairs whose clouds were both seen."""
+    """One row per (category, keypoint, pose), and the arbitrary poses split by `axis_up`."""
     rows = []
     cats = sorted({r["category"] for r in records}, key=shapes.CATEGORIES.index)
     for cat in cats:
         for name in pt.KEYPOINTS[cat]:
             for pose in POSES:
                 sel = [r for r in records if r["category"] == cat and r["pose"] == pose]
-                seen = [r for r in sel if r["n_valid_src"] > 0 and r["n_valid_tgt"] > 0]
-                if not sel:
-                    continue
-                err = np.array([r["keypoints"][name]["error_m"] for r in seen])
-                # Energy at the true point below the found point's: the optimiser missed it.
-                missed = np.array([
-                    r["keypoints"][name]["energy_at_true"] < r["keypoints"][name]["energy"]
-                    for r in seen
-                ])
-                row = {"category": cat, "keypoint": name, "pose": pose, "n": len(seen),
-                       "n_unseen": len(sel) - len(seen)}
-                if len(err):
-                    row.update(
-                        median_m=float(np.median(err)), mean_m=float(np.mean(err)),
-                        p90_m=float(np.percentile(err, 90)),
-                        **{f"within_{int(t * 100)}cm": float(np.mean(err <= t))
-                           for t in THRESHOLDS_M},
-                        true_lower=float(np.mean(missed)),
-                    )
-                rows.append(row)
+                if sel:
+                    rows.append(_row(cat, name, pose, sel))
+    for cat in cats:
+        for name in pt.KEYPOINTS[cat]:
+            arb = [r for r in records if r["category"] == cat and r["pose"] == "arbitrary"]
+            for label, up in (("arbitrary, axis up", True), ("arbitrary, axis down", False)):
+                sel = [r for r in arb if axis_up(r) == up]
+                if sel:
+                    rows.append(_row(cat, name, label, sel))
     return rows
 
 
@@ -282,7 +300,18 @@ def markdown_table(rows: list[dict], cfg: StatsConfig, which: str) -> str:
         "| <= 2 cm | E(true) < E(found) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    header_at = len(lines) - 2
+    split_done = False
     for r in rows:
+        if r["pose"].startswith("arbitrary, ") and not split_done:
+            split_done = True
+            lines += [
+                "",
+                "Arbitrary target poses split by the direction of the target's axis (base to "
+                "top): above or below horizontal.",
+                "",
+                *lines[header_at : header_at + 2],
+            ]
         if r["n"] == 0:
             lines.append(f"| {r['category']} | {r['keypoint']} | {r['pose']} | 0 | - | - | - | - "
                          "| - | - |")
@@ -354,29 +383,47 @@ def run(
     for cat in cats:
         records += run_category(cfg, cat, params, fns, timings)
     timings["total_s"] = time.perf_counter() - t_start
-    rows = summarise(records)
-    out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    pngs = []
-    for cat in cats:
-        png = out / f"point_transfer_hist_{cat}{cfg.tag}.png"
-        plot_histograms(records, cat, png, which)
-        pngs.append(str(png))
-    table = markdown_table(rows, cfg, which)
     payload = {
         "config": dataclasses.asdict(cfg), "cloud": dataclasses.asdict(cloud_cfg),
-        "transfer": dataclasses.asdict(tcfg), "weights": which, "summary": rows,
-        "timings": timings, "jax": jax.__version__, "pngs": pngs, "records": records,
+        "transfer": dataclasses.asdict(tcfg), "weights": which, "timings": timings,
+        "jax": jax.__version__, "records": records,
     }
-    stem = f"point_transfer_stats{cfg.tag}"
-    write_atomic(out / f"{stem}.json", json.dumps(payload, indent=1))
-    write_atomic(out / f"{stem}.md", table)
-    print(table)
+    write_outputs(cfg, payload)
     print(json.dumps(timings))
     return payload
 
 
+def write_outputs(cfg: StatsConfig, payload: dict) -> None:
+    """Summary, histograms, JSON and Markdown of a run's payload (records), written atomically."""
+    records, which = payload["records"], payload["weights"]
+    payload["summary"] = summarise(records)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    payload["pngs"] = []
+    for cat in sorted({r["category"] for r in records}, key=shapes.CATEGORIES.index):
+        png = out / f"point_transfer_hist_{cat}{cfg.tag}.png"
+        plot_histograms(records, cat, png, which)
+        payload["pngs"].append(str(png))
+    table = markdown_table(payload["summary"], cfg, which)
+    stem = f"point_transfer_stats{cfg.tag}"
+    write_atomic(out / f"{stem}.json", json.dumps(payload, indent=1))
+    write_atomic(out / f"{stem}.md", table)
+    print(table)
+
+
+def rewrite_from_json(path: str, out_dir: str | None = None) -> dict:
+    """Re-derives the summary, table and histograms of a saved run (no recomputation)."""
+    payload = json.loads(Path(path).read_text())
+    fields = {f.name for f in dataclasses.fields(StatsConfig)}
+    saved = {k: v for k, v in payload["config"].items() if k in fields}
+    cfg = StatsConfig(**{**saved, "out_dir": out_dir or saved["out_dir"], "from_json": None})
+    write_outputs(cfg, payload)
+    return payload
+
+
 def main(cfg: StatsConfig) -> dict:
+    if cfg.from_json:
+        return rewrite_from_json(cfg.from_json, cfg.out_dir)
     net_cfg, params, which = pt.load_network(cfg.weights, cfg.random_weights, cfg.seed)
     return run(cfg, net_cfg, params, which)
 

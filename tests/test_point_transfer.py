@@ -158,27 +158,50 @@ def _tiny_setup():
     return net_cfg, params, cloud_cfg, tcfg
 
 
-def test_stats_pipeline_runs_on_a_tiny_network(tmp_path):
-    net_cfg, params, cloud_cfg, tcfg = _tiny_setup()
-    cfg = st.StatsConfig(out_dir=str(tmp_path), seed=0, n_pairs=3, n_sources=2, chunk=2,
-                         tag="_tiny")
-    payload = st.run(cfg, net_cfg, params, "random", cloud_cfg=cloud_cfg, transfer_cfg=tcfg)
-    records = json.loads((tmp_path / "point_transfer_stats_tiny.json").read_text())["records"]
-    assert len(records) == len(payload["records"]) == 3 * 3 * 2  # categories x pairs x poses
+def _check_outputs(tmp_path, cfg, payload, poses):
+    stem = f"point_transfer_stats{cfg.tag}"
+    records = json.loads((tmp_path / f"{stem}.json").read_text())["records"]
+    assert len(records) == len(payload["records"]) == 3 * cfg.n_pairs * len(poses)
     for rec in records:
+        assert rec["pose"] in poses
         assert set(rec["keypoints"]) == set(pt.KEYPOINTS[rec["category"]])
         for kp in rec["keypoints"].values():
             assert np.isfinite(kp["error_m"]) and np.isfinite(kp["energy"])
     # Pair i uses source i mod n_sources; distinct test instances per pair.
-    mugs = [r for r in records if r["category"] == "mug" and r["pose"] == "upright"]
+    mugs = [r for r in records if r["category"] == "mug" and r["pose"] == poses[0]]
     s0, s1 = shapes.split_seeds("train", 2)
     assert [r["src_seed"] for r in mugs] == [s0, s1, s0]
     assert len({r["tgt_seed"] for r in mugs}) == 3
-    table = (tmp_path / "point_transfer_stats_tiny.md").read_text()
-    assert table.count("\n| mug |") == 2 * len(pt.KEYPOINTS["mug"])
+    table = (tmp_path / f"{stem}.md").read_text()
+    assert table.count("\n| mug |") == len(poses) * len(pt.KEYPOINTS["mug"])
     for cat in shapes.CATEGORIES:
-        assert (tmp_path / f"point_transfer_hist_{cat}_tiny.png").stat().st_size > 0
+        assert (tmp_path / f"point_transfer_hist_{cat}{cfg.tag}.png").stat().st_size > 0
     assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_stats_pipeline_runs_on_a_tiny_network(tmp_path):
+    # One target pose, so one compilation of each stage (the ray caster's dominates).
+    net_cfg, params, cloud_cfg, tcfg = _tiny_setup()
+    cfg = st.StatsConfig(out_dir=str(tmp_path), seed=0, n_pairs=3, n_sources=2, chunk=2,
+                         poses="upright", tag="_tiny")
+    payload = st.run(cfg, net_cfg, params, "random", cloud_cfg=cloud_cfg, transfer_cfg=tcfg)
+    _check_outputs(tmp_path, cfg, payload, ["upright"])
+    # Rewriting from the saved JSON reproduces the table without recomputing anything.
+    again = tmp_path / "again"
+    st.main(st.StatsConfig(from_json=str(tmp_path / "point_transfer_stats_tiny.json"),
+                           out_dir=str(again)))
+    assert (again / "point_transfer_stats_tiny.md").read_text() == (
+        tmp_path / "point_transfer_stats_tiny.md"
+    ).read_text()
+
+
+@pytest.mark.slow
+def test_stats_pipeline_both_poses_on_a_tiny_network(tmp_path):
+    net_cfg, params, cloud_cfg, tcfg = _tiny_setup()
+    cfg = st.StatsConfig(out_dir=str(tmp_path), seed=0, n_pairs=3, n_sources=2, chunk=2,
+                         tag="_tiny")
+    payload = st.run(cfg, net_cfg, params, "random", cloud_cfg=cloud_cfg, transfer_cfg=tcfg)
+    _check_outputs(tmp_path, cfg, payload, ["upright", "arbitrary"])
 
 
 @pytest.mark.slow
