@@ -119,7 +119,6 @@ def test_rim_error_about_the_axis_circle_for_bowls_chord_for_mugs():
         pt.keypoint_obj(shapes.sample_params("mug", 0), "neck")
 
 
-@pytest.mark.slow  # ~15 s alone, ~45 s on the shared 2-core machine: the full network compiles
 def test_self_transfer_with_shipped_weights_lands_on_the_reference_point():
     # The energy is exactly 0 at the reference point itself when the cloud is the same, so the
     # argmin is x_ref; the optimiser must find it. Handle and hole only: on a mug's rim the
@@ -173,7 +172,11 @@ def _check_outputs(tmp_path, cfg, payload, poses):
     assert [r["src_seed"] for r in mugs] == [s0, s1, s0]
     assert len({r["tgt_seed"] for r in mugs}) == 3
     table = (tmp_path / f"{stem}.md").read_text()
-    assert table.count("\n| mug |") == len(poses) * len(pt.KEYPOINTS["mug"])
+    mug_rows = [line.split(" | ") for line in table.splitlines() if line.startswith("| mug |")]
+    assert sum(row[2] in poses for row in mug_rows) == len(poses) * len(pt.KEYPOINTS["mug"])
+    # Arbitrary poses are also split by the target's axis direction (an empty half has no row).
+    n_split = sum(row[2].startswith("arbitrary, axis") for row in mug_rows)
+    assert n_split == 0 if "arbitrary" not in poses else 4 <= n_split <= 8
     for cat in shapes.CATEGORIES:
         assert (tmp_path / f"point_transfer_hist_{cat}{cfg.tag}.png").stat().st_size > 0
     assert not list(tmp_path.glob(".*partial*"))
