@@ -109,6 +109,33 @@ class Mesh:
 Primitive = Box | Cylinder | Mesh
 
 
+def _geom_primitive(model, gid: int, T: np.ndarray, meshes: bool) -> Primitive | None:
+    """One MuJoCo geom as a primitive at pose T (box, cylinder, capsule, sphere as a capsule of
+    zero length and, if `meshes`, mesh); None for other types. Colour from its material if any."""
+    import mujoco
+
+    gt = mujoco.mjtGeom
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
+    matid = int(model.geom_matid[gid])
+    rgba = tuple(float(v) for v in (model.mat_rgba[matid] if matid >= 0
+                                    else model.geom_rgba[gid]))
+    size = np.asarray(model.geom_size[gid], np.float64)
+    gtype = int(model.geom_type[gid])
+    if gtype == gt.mjGEOM_BOX:
+        return Box(name, T, tuple(size), rgba)
+    if gtype in (gt.mjGEOM_CYLINDER, gt.mjGEOM_CAPSULE):
+        return Cylinder(name, T, size[0], size[1], rgba, capsule=gtype == gt.mjGEOM_CAPSULE)
+    if gtype == gt.mjGEOM_SPHERE:
+        return Cylinder(name, T, size[0], 0.0, rgba, capsule=True)
+    if meshes and gtype == gt.mjGEOM_MESH:
+        mid = int(model.geom_dataid[gid])
+        v0, nv = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
+        f0, nf = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
+        return Mesh(name, T, np.array(model.mesh_vert[v0:v0 + nv], np.float64),
+                    np.array(model.mesh_face[f0:f0 + nf], np.int64), rgba)
+    return None
+
+
 def scene_primitives_from_mujoco(model, data, geom_ids: Iterable[int]) -> list[Box | Cylinder]:
     """Box/Cylinder primitives for MuJoCo geoms (e.g. Scene.table_geoms | Scene.rack_geoms).
 
@@ -123,27 +150,14 @@ def scene_primitives_from_mujoco(model, data, geom_ids: Iterable[int]) -> list[B
     Returns:
       Primitives named after the geoms (`geom<id>` for unnamed ones).
     """
-    import mujoco
-
-    gt = mujoco.mjtGeom
     prims: list[Box | Cylinder] = []
     for gid in sorted(int(g) for g in geom_ids):
-        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
         T = np.eye(4)
         T[:3, :3] = np.asarray(data.geom_xmat[gid], np.float64).reshape(3, 3)
         T[:3, 3] = data.geom_xpos[gid]
-        matid = int(model.geom_matid[gid])
-        rgba = tuple(float(v) for v in (model.mat_rgba[matid] if matid >= 0
-                                        else model.geom_rgba[gid]))
-        size = np.asarray(model.geom_size[gid], np.float64)
-        gtype = int(model.geom_type[gid])
-        if gtype == gt.mjGEOM_BOX:
-            prims.append(Box(name, T, tuple(size), rgba))
-        elif gtype in (gt.mjGEOM_CYLINDER, gt.mjGEOM_CAPSULE):
-            prims.append(Cylinder(name, T, size[0], size[1], rgba,
-                                  capsule=gtype == gt.mjGEOM_CAPSULE))
-        elif gtype == gt.mjGEOM_SPHERE:
-            prims.append(Cylinder(name, T, size[0], 0.0, rgba, capsule=True))
+        prim = _geom_primitive(model, gid, T, meshes=False)
+        if prim is not None:
+            prims.append(prim)
     return prims
 
 
@@ -168,7 +182,6 @@ def body_geometry_from_mujoco(model, body_frames: Mapping[int, str],
     """
     import mujoco
 
-    gt = mujoco.mjtGeom
     out: dict[str, list[Primitive]] = {}
     for body, frame in body_frames.items():
         prims: list[Primitive] = []
@@ -176,29 +189,13 @@ def body_geometry_from_mujoco(model, body_frames: Mapping[int, str],
             gid = int(gid)
             if int(model.geom_group[gid]) not in geom_groups:
                 continue
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
             T = np.eye(4)
             R = np.zeros(9)
             mujoco.mju_quat2Mat(R, np.asarray(model.geom_quat[gid], np.float64))
             T[:3, :3], T[:3, 3] = R.reshape(3, 3), model.geom_pos[gid]
-            matid = int(model.geom_matid[gid])
-            rgba = tuple(float(v) for v in (model.mat_rgba[matid] if matid >= 0
-                                            else model.geom_rgba[gid]))
-            size = np.asarray(model.geom_size[gid], np.float64)
-            gtype = int(model.geom_type[gid])
-            if gtype == gt.mjGEOM_BOX:
-                prims.append(Box(name, T, tuple(size), rgba))
-            elif gtype in (gt.mjGEOM_CYLINDER, gt.mjGEOM_CAPSULE):
-                prims.append(Cylinder(name, T, size[0], size[1], rgba,
-                                      capsule=gtype == gt.mjGEOM_CAPSULE))
-            elif gtype == gt.mjGEOM_SPHERE:
-                prims.append(Cylinder(name, T, size[0], 0.0, rgba, capsule=True))
-            elif gtype == gt.mjGEOM_MESH:
-                mid = int(model.geom_dataid[gid])
-                v0, nv = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
-                f0, nf = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
-                prims.append(Mesh(name, T, np.array(model.mesh_vert[v0:v0 + nv], np.float64),
-                                  np.array(model.mesh_face[f0:f0 + nf], np.int64), rgba))
+            prim = _geom_primitive(model, gid, T, meshes=True)
+            if prim is not None:
+                prims.append(prim)
         out[frame] = prims
     return out
 

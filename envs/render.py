@@ -142,7 +142,25 @@ def _chosen_cameras(scene: Scene, cfg: RenderConfig) -> tuple[cameras_lib.Camera
     return tuple(out)
 
 
-class DepthCameras:
+class _OwnsRenderer:
+    """A context manager that closes its `mujoco.Renderer` (`self._renderer`) on exit."""
+
+    _renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Frees the GL context (safe to call twice)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class DepthCameras(_OwnsRenderer):
     """Renders depth and geom-id images of a scene's cameras.
 
     Holds a mujoco.Renderer for the "gl" backend (call close() or use as a context manager).
@@ -162,16 +180,6 @@ class DepthCameras:
             self._option = mujoco.MjvOption()
             self._option.sitegroup[:] = 0  # sites are markers, not surfaces
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     def render(self) -> tuple[CameraImages, ...]:
         """Depth and geom-id images of every chosen camera at the scene's current state.
@@ -343,7 +351,7 @@ def _free_camera(spec: cameras_lib.CameraSpec) -> mujoco.MjvCamera:
     return cam
 
 
-class ColorCamera:
+class ColorCamera(_OwnsRenderer):
     """Renders (H, W, 3) uint8 colour images of one camera from a qpos vector.
 
     The images come from a private MjData set to the given qpos and forwarded, never from the
@@ -374,16 +382,6 @@ class ColorCamera:
                                f"libegl-mesa0 libgl1-mesa-dri libgbm1), or MUJOCO_GL=osmesa "
                                f"with libosmesa6 (original error: {e!r})") from e
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     def render(self, qpos: np.ndarray) -> np.ndarray:
         """The image of the scene at joint positions `qpos` (nq,), as (H, W, 3) uint8."""
