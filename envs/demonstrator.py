@@ -36,7 +36,6 @@ import pathlib
 import tempfile
 import time
 import zipfile
-from typing import Any
 
 import mujoco
 import numpy as np
@@ -729,11 +728,3 @@ def load_demos(folder: str | os.PathLike, task: str | None = None,
                                   "place_success_physical False); the policy learns from "
                                   "successful demonstrations only: remove them")
     return demos
-
-
-def demo_summary(demo: Demo) -> dict[str, Any]:
-    """A small JSON-ready summary of a demo (for logs and reports)."""
-    return {"task": demo.task, "seed": demo.seed, "n_cloud": int(demo.cloud_world.shape[0]),
-            "grasp_success": demo.grasp_success,
-            "place_success_teleport": demo.place_success_teleport,
-            "place_success_physical": demo.place_success_physical}

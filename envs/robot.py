@@ -583,19 +583,6 @@ def iter_ik_solutions(
             yield q
 
 
-def ik_candidates(
-    model: mujoco.MjModel,
-    T_world_tcp_target: np.ndarray,
-    q_init: np.ndarray,
-    cfg: IKConfig,
-    max_candidates: int = 4,
-    finger_opening_m: float | None = None,
-) -> list[np.ndarray]:
-    """Up to max_candidates distinct IK solutions (see `iter_ik_solutions`); empty if none."""
-    it = iter_ik_solutions(model, T_world_tcp_target, q_init, cfg, finger_opening_m)
-    return list(itertools.islice(it, max_candidates))
-
-
 def ik_config_for_scene(scene: Any, **overrides: Any) -> IKConfig:
     """IKConfig with collision avoidance between the hand/fingers and table, rack and shelf.
 
@@ -1101,17 +1088,6 @@ def place_waypoints(T_world_tcp_place: np.ndarray, cfg: MotionConfig,
     T_pre = T_place.copy()
     T_pre[:3, 3] += off
     return T_pre, [T_place, _offset_along_z(T_place, -cfg.retreat_offset_m)]
-
-
-def move_to_pose(ex: Executor, T_world_tcp: np.ndarray, reason: str) -> PhaseResult:
-    """Free joint-space move to a TCP pose (IK with restarts). Fails with `reason`."""
-    res = ex.ik(T_world_tcp, ex.q_arm())
-    if not res.success:
-        return PhaseResult(False, reason)
-    err = ex.move_joints(res.q, ex.cfg.speed_scale)
-    if err > ex.cfg.track_tol_rad:
-        return PhaseResult(False, reason.replace("ik_", "") + "_blocked")
-    return _OK
 
 
 def move_line(ex: Executor, T_world_tcp: np.ndarray, reason: str) -> PhaseResult:
