@@ -732,17 +732,44 @@ def result_path(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None) -> p
     return out / f"{name}.json"
 
 
+def check_writable(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None,
+                   overwrite: bool = False) -> pathlib.Path:
+    """The run's result path, after checking that writing it destroys nothing: an existing file
+    of the same run is replaced only with `overwrite` (`--force`), one of another run never.
+    Call it before the run, so that a refusal costs no computation.
+
+    Raises:
+      ValueError: the file exists (and overwrite is off) or holds another run.
+    """
+    js = result_path(cfg, out_dir)
+    if js.is_file():
+        try:
+            old = row_label(json.loads(js.read_text())["config"])
+        except (ValueError, KeyError):
+            old = None
+        if old is not None and old != row_label(dataclasses.asdict(cfg)):
+            raise ValueError(f"{js} holds another run ({old}); give this one a --tag so that it "
+                             "does not overwrite it")
+        if not overwrite:
+            raise ValueError(f"{js} exists (results of this run, seed {cfg.seed}); pass --force "
+                             "to replace it, or --out-dir another folder")
+    return js
+
+
 def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: dict,
-                  out_dir: str | pathlib.Path | None = None) -> pathlib.Path:
+                  out_dir: str | pathlib.Path | None = None,
+                  overwrite: bool = True) -> pathlib.Path:
     """Writes one run's results/eval_<task>_<pose>[_<tag>]_s<seed>.json (config, summary, phase
     wall times, every record), atomically. `experiments.eval_report` pools runs into tables
-    and figures.
+    and figures. `overwrite=False` refuses to replace an existing file (`check_writable`).
 
     Returns:
       The JSON path.
     """
     js = result_path(cfg, out_dir)
     js.parent.mkdir(parents=True, exist_ok=True)
+    if not overwrite:
+        check_writable(cfg, out_dir, overwrite=False)
     if js.is_file():
         try:
             old = row_label(json.loads(js.read_text())["config"])

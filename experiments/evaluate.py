@@ -33,14 +33,19 @@ def main(cfg: evaluation.EvalConfig) -> dict:
     return run_cells([cfg])[0]
 
 
-def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = True) -> list[dict]:
+def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = True,
+              force: bool = False) -> list[dict]:
     """Evaluates several cells (same weights and preset) in one process and one worker pool.
 
     Args:
       cfgs: the cells (one per task, pose and seed).
       policy: (params, net_cfg, policy_cfg), or None for `evaluation.load_policy(cfgs[0])`.
       report: rebuild the pooled table and figures of each output folder afterwards.
+      force: replace result files of the same runs (checked before anything runs: without it an
+        existing file stops the whole call, so no result is lost and no time spent).
     """
+    for cfg in cfgs:
+        evaluation.check_writable(cfg, overwrite=force)
     t_all = time.perf_counter()
     params, net_cfg, policy_cfg = policy or evaluation.load_policy(cfgs[0])
     pool = evaluation.worker_pool(max(c.workers for c in cfgs))
@@ -129,6 +134,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p.add_argument("--weights", default="", help="weights folder (default shipped)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--tag", default="", help="suffix of the result files")
+    p.add_argument("--force", action="store_true",
+                   help="replace existing result files of the same runs")
     p.add_argument("--render-backend", default="gl", choices=("gl", "raycast"))
     p.add_argument("--solve-chunk", type=_int_at_least(1), default=None,
                    help="trials per jitted call")
@@ -158,7 +165,13 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights)
-    return expand(cfg, a.task, a.pose, seeds)
+    cfgs = expand(cfg, a.task, a.pose, seeds)
+    for c in cfgs:
+        try:
+            evaluation.check_writable(c, overwrite=a.force)
+        except ValueError as err:
+            p.error(str(err))
+    return cfgs
 
 
 def exit_status(summaries: list[dict]) -> int:
@@ -174,4 +187,5 @@ def exit_status(summaries: list[dict]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(exit_status(run_cells(parse_args())))
+    # parse_args refused existing result files unless --force: what is left may be replaced.
+    sys.exit(exit_status(run_cells(parse_args(), force=True)))

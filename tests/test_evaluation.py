@@ -180,6 +180,25 @@ def test_results_per_seed_and_the_pooled_report(tmp_path):
         eval_report.group_runs(eval_report.load_runs(tmp_path))
 
 
+def test_existing_results_are_replaced_only_with_force(tmp_path, capsys):
+    from experiments import evaluate
+
+    cfg = evaluation.EvalConfig(task="mug", pose="upright", trials=1, seed=1,
+                                out_dir=str(tmp_path))
+    recs = [dict(_rec(True, True, True), seed=1)]
+    evaluation.write_results(cfg, recs, evaluation.summarise(recs), {})
+    argv = ["--task", "mug", "--pose", "upright", "--seeds", "1", "--out-dir", str(tmp_path)]
+    with pytest.raises(SystemExit):  # refused before anything runs
+        evaluate.parse_args(argv)
+    assert "pass --force to replace it" in capsys.readouterr().err
+    assert [c.seed for c in evaluate.parse_args(argv + ["--force"])] == [1]
+    with pytest.raises(ValueError, match="exists"):
+        evaluate.run_cells([cfg], policy=(None, None, None))
+    with pytest.raises(ValueError, match="exists"):
+        evaluation.write_results(cfg, recs, evaluation.summarise(recs), {}, overwrite=False)
+    assert json.loads(evaluation.result_path(cfg).read_text())["records"] == recs
+
+
 def test_evaluate_cli_seeds_and_flag_validation(capsys):
     from experiments import evaluate
 
@@ -194,6 +213,7 @@ def test_evaluate_cli_seeds_and_flag_validation(capsys):
             evaluate.parse_args(bad)
         assert "must be >=" in capsys.readouterr().err
     ok = {"n": 2, "errors": 0, "first_error": ""}
+    assert evaluate.exit_status([ok]) == 0
     assert evaluate.exit_status([ok]) == 0
     assert evaluate.exit_status([ok, {"n": 3, "errors": 3, "first_error": "error: x"}]) == 1
     assert "3 of 5 trials ended in an error; the first: error: x" in capsys.readouterr().err
