@@ -7,7 +7,8 @@ their label (task, pose, preset, selection, options, tag: everything but the see
 their trials: one row for the test seeds (every seed but the development seed 0) and one for
 the development seed, so the two are never mixed (docs/EVALUATION.md). Writes
   RESULTS_TABLE.md     rates with 95% Wilson intervals over the pooled trials, the per-seed
-                       spread of overall physical success, the largest failure stages;
+                       spread of overall physical success, the largest failure stages, and
+                       for runs on external meshes a row per mesh;
   eval_summary.png     grasp / overall teleport / overall physical per cell, with intervals
                        (test seeds);
   eval_failures.png    first failing stage counts per cell (test seeds).
@@ -123,7 +124,28 @@ def table_markdown(groups: Sequence[Group]) -> str:
         lines.append(f"| {g.label} | {g.kind} {seeds} | {s['n']} | {_fmt(s['grasp'])} | "
                      f"{_fmt(s['overall_teleport'])} | {_fmt(s['overall_teleport_lax'])} | "
                      f"{_fmt(s['overall_physical'])} | {_spread(s)} | {fails} |\n")
+    lines.extend(_per_object_lines(groups))
     return "".join(lines)
+
+
+def _per_object_lines(groups: Sequence[Group]) -> list[str]:
+    """Per-object rows for runs on external meshes (procedural trials each have their own
+    instance, so only meshes repeat)."""
+    out = []
+    for g in groups:
+        if not g.config.get("meshes"):
+            continue
+        if not out:
+            out.append("\n## Per object (external meshes)\n\n| run | seeds | object | n | grasp | "
+                       "overall teleport | overall physical | failures |\n"
+                       "|---|---|---|---|---|---|---|---|\n")
+        seeds = ",".join(str(x) for x in sorted(g.seeds))
+        for obj, r in g.summary["per_object"].items():
+            fails = ", ".join(f"{k} {v}" for k, v in r["failures"].items()) or "-"
+            out.append(f"| {g.label} | {g.kind} {seeds} | {pathlib.Path(obj).name} | {r['n']} | "
+                       f"{r['grasp']['k']}/{r['n']} | {r['overall_teleport']['k']}/{r['n']} | "
+                       f"{r['overall_physical']['k']}/{r['n']} | {fails} |\n")
+    return out
 
 
 def _plot_summary(groups: Sequence[Group], path: pathlib.Path) -> None:

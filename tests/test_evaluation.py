@@ -173,6 +173,18 @@ def test_results_per_seed_and_the_pooled_report(tmp_path):
     assert len(rows) == 3 and any("| test 1,2 | 4 |" in r for r in rows)
     assert all((tmp_path / n).stat().st_size > 1000 for n in ("eval_summary.png",
                                                                "eval_failures.png"))
+    assert "Per object" not in (tmp_path / "RESULTS_TABLE.md").read_text()  # no meshes here
+    # A run on external meshes gets a row per mesh.
+    mesh_cfg = evaluation.EvalConfig(task="mug", pose="upright", trials=3, preset="cpu", seed=1,
+                                     meshes=("/m/a.obj", "/m/b.stl"), tag="mine")
+    mrecs = [dict(_rec(True, True, True), seed=1, mesh_path="/m/a.obj"),
+             dict(_rec(True, False, False, "place_miss"), seed=1, mesh_path="/m/a.obj"),
+             dict(_rec(False, None, None, "grasp_miss"), seed=1, mesh_path="/m/b.stl")]
+    evaluation.write_results(mesh_cfg, mrecs, evaluation.summarise(mrecs), {}, out_dir=tmp_path)
+    eval_report.write_report(tmp_path)
+    text = (tmp_path / "RESULTS_TABLE.md").read_text()
+    assert "| a.obj | 2 | 2/2 | 1/2 | 1/2 | place_miss 1 |" in text
+    assert "| b.stl | 1 | 0/1 | 0/1 | 0/1 | grasp_miss 1 |" in text
     # The same run twice is an error, not a silent double count.
     dup = json.loads((tmp_path / "eval_bowl_upright_s1.json").read_text())
     (tmp_path / "eval_bowl_upright_copy_s1.json").write_text(json.dumps(dup))
