@@ -16,13 +16,9 @@ little-endian float32, so arrays round-trip bit-exactly. Other numbers are JSON 
 float repr round-trips float64 exactly); non-finite numbers in JSON are written as `null` and read
 back as NaN, because JSON has no NaN.
 
-Time: every `log_time`, `publish_time` and Foxglove `timestamp` is nanoseconds of SIMULATED time;
-the API takes seconds (`t`). Within one topic, times must not decrease (checked on write).
-
-Crash safety: the file is written as `.<name>.partial` in the target folder and renamed to the
-final name by `close()`. If the `with` block raises, the file is finalised (footer and index
-written, plus a Metadata record "error") and kept as `<stem>.failed.mcap`; the exception
-propagates. No partial file ever sits under the final name.
+Time (simulated, nanoseconds in the file, seconds in the API) and crash safety (written as
+`.<name>.partial`, renamed on close, kept as `<stem>.failed.mcap` on an exception): see
+envs/episode_writer.py.
 """
 
 

@@ -766,18 +766,8 @@ def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: di
     Returns:
       The JSON path.
     """
-    js = result_path(cfg, out_dir)
+    js = check_writable(cfg, out_dir, overwrite)  # another run's file is never replaced
     js.parent.mkdir(parents=True, exist_ok=True)
-    if not overwrite:
-        check_writable(cfg, out_dir, overwrite=False)
-    if js.is_file():
-        try:
-            old = row_label(json.loads(js.read_text())["config"])
-        except (ValueError, KeyError):
-            old = None
-        if old is not None and old != row_label(dataclasses.asdict(cfg)):
-            raise ValueError(f"{js} holds another run ({old}); give this one a --tag so that it "
-                             "does not overwrite it")
     payload = {"config": dataclasses.asdict(cfg), "summary": summary, "phase_wall_s": times,
                "records": records}
     write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
