@@ -742,18 +742,47 @@ def check_writable(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None,
       ValueError: the file exists (and overwrite is off) or holds another run.
     """
     js = result_path(cfg, out_dir)
-    if js.is_file():
+    for f in (js, gz_path(js)):
+        if not f.is_file():
+            continue
         try:
-            old = row_label(json.loads(js.read_text())["config"])
-        except (ValueError, KeyError):
+            old = row_label(read_results(f)["config"])
+        except (ValueError, KeyError, OSError):
             old = None
         if old is not None and old != row_label(dataclasses.asdict(cfg)):
-            raise ValueError(f"{js} holds another run ({old}); give this one a --tag so that it "
+            raise ValueError(f"{f} holds another run ({old}); give this one a --tag so that it "
                              "does not overwrite it")
+        if f != js:  # a compressed copy would be pooled with the new file: never both
+            raise ValueError(f"{f} exists (results of this run, seed {cfg.seed}, compressed); "
+                             "move it away first, or --out-dir another folder")
         if not overwrite:
             raise ValueError(f"{js} exists (results of this run, seed {cfg.seed}); pass --force "
                              "to replace it, or --out-dir another folder")
     return js
+
+
+def gz_path(js: str | pathlib.Path) -> pathlib.Path:
+    """The gzip-compressed name of a results file (`x.json` -> `x.json.gz`): the committed
+    results are kept compressed (`gzip results/eval_*.json`); every reader takes both."""
+    return pathlib.Path(f"{js}.gz")
+
+
+def read_results(path: str | pathlib.Path) -> dict:
+    """One results file as written by `write_results`, plain (`.json`) or gzip-compressed
+    (`.json.gz`).
+
+    Raises:
+      ValueError: the file is not valid JSON (or not valid gzip), naming it.
+    """
+    import gzip
+
+    path = pathlib.Path(path)
+    try:
+        raw = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
+        return json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError, gzip.BadGzipFile, EOFError) as err:
+        raise ValueError(f"{path} is not a valid results file ({err}); rerun that evaluation "
+                         "or move the file away") from None
 
 
 def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: dict,

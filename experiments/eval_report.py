@@ -2,10 +2,10 @@
 
     python -m experiments.eval_report [--dir results]
 
-Reads every results/eval_*_s<seed>.json that `experiments.evaluate` wrote, groups the runs by
-their label (task, pose, preset, selection, options, tag: everything but the seed) and pools
-their trials: one row for the test seeds (every seed but the development seed 0) and one for
-the development seed, so the two are never mixed (docs/EVALUATION.md). Writes
+Reads every results/eval_*_s<seed>.json (or .json.gz) that `experiments.evaluate` wrote, groups
+the runs by their label (task, pose, preset, selection, options, tag: everything but the seed)
+and pools their trials: one row for the test seeds (every seed but the development seed 0) and
+one for the development seed, so the two are never mixed (docs/EVALUATION.md). Writes
   RESULTS_TABLE.md     rates with 95% Wilson intervals over the pooled trials, the per-seed
                        spread of overall physical success, the largest failure stages, and
                        for runs on external meshes a row per mesh;
@@ -18,7 +18,6 @@ the development seed, so the two are never mixed (docs/EVALUATION.md). Writes
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import re
@@ -26,21 +25,24 @@ from collections.abc import Sequence
 
 from envs import evaluation
 
-_RESULT = re.compile(r"^eval_.+_s(\d+)\.json$")
+_RESULT = re.compile(r"^eval_.+_s(\d+)\.json(\.gz)?$")
 _POSE_ORDER = {p: i for i, p in enumerate(evaluation.POSE_MODES)}
 
 
 def load_runs(folder: str | os.PathLike) -> list[dict]:
-    """Every run JSON (eval_*_s<seed>.json) in `folder`, as loaded, with "path" added."""
+    """Every run file (eval_*_s<seed>.json, or .json.gz as committed) in `folder`, as loaded,
+    with "path" added.
+
+    Raises:
+      ValueError: a file is not valid, has no config/records, or a run is there both plain and
+        compressed (it would be counted twice).
+    """
     runs = []
-    for f in sorted(pathlib.Path(folder).glob("eval_*_s*.json")):
-        if not _RESULT.match(f.name):
-            continue
-        try:
-            payload = json.loads(f.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{f} is not valid JSON ({err}); rerun that evaluation or move "
-                             "the file away") from None
+    files = sorted(f for f in pathlib.Path(folder).glob("eval_*_s*.json*") if _RESULT.match(f.name))
+    for f in files:
+        if f.suffix == ".gz" and f.with_suffix("") in files:
+            raise ValueError(f"{f.with_suffix('')} and {f} are the same run; delete one")
+        payload = evaluation.read_results(f)
         if not {"config", "records"} <= payload.keys():
             raise ValueError(f"{f} has no config/records: not written by experiments.evaluate")
         payload["path"] = str(f)

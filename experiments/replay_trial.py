@@ -15,7 +15,6 @@ lift, place, settled) and optionally an MCAP log. Headless machines: MUJOCO_GL=e
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 
 import numpy as np
@@ -28,7 +27,7 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
     path = pathlib.Path(path)
     if not path.is_file():
         raise SystemExit(f"{path} does not exist; run python -m experiments.evaluate first")
-    payload = json.loads(path.read_text())
+    payload = evaluation.read_results(path)
     cfg = evaluation.EvalConfig(**{**payload["config"],
                                    "meshes": tuple(payload["config"].get("meshes", ()))})
     recs = {r["trial"]: r for r in payload["records"]}

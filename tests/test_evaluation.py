@@ -211,6 +211,37 @@ def test_existing_results_are_replaced_only_with_force(tmp_path, capsys):
     assert json.loads(evaluation.result_path(cfg).read_text())["records"] == recs
 
 
+def test_compressed_results_are_read_and_guarded(tmp_path):
+    """Committed results are gzipped: the report and the replay read them unchanged, a new run
+    of the same label is refused while the compressed copy is there (it would count twice), and
+    a plain and a compressed copy of one run side by side are an error."""
+    import gzip
+    import shutil
+
+    from experiments import eval_report, replay_trial
+
+    cfg = evaluation.EvalConfig(task="bowl", pose="upright", trials=2, preset="cpu", seed=1,
+                                out_dir=str(tmp_path))
+    recs = [dict(_rec(True, True, True), seed=1, trial=i) for i in range(2)]
+    js = evaluation.write_results(cfg, recs, evaluation.summarise(recs), {})
+    plain = eval_report.table_markdown(eval_report.group_runs(eval_report.load_runs(tmp_path)))
+    with open(js, "rb") as src, gzip.open(evaluation.gz_path(js), "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    with pytest.raises(ValueError, match="same run"):
+        eval_report.load_runs(tmp_path)
+    js.unlink()
+    runs = eval_report.load_runs(tmp_path)
+    assert [r["records"] for r in runs] == [recs]
+    assert eval_report.table_markdown(eval_report.group_runs(runs)) == plain
+    with pytest.raises(ValueError, match="compressed"):
+        evaluation.check_writable(cfg, overwrite=True)
+    with pytest.raises(SystemExit, match="no trial 5"):  # replay reads .gz too
+        replay_trial.load_trial(evaluation.gz_path(js), 5)
+    evaluation.gz_path(js).write_bytes(b"not gzip")
+    with pytest.raises(ValueError, match="not a valid results file"):
+        eval_report.load_runs(tmp_path)
+
+
 def test_evaluate_cli_seeds_and_flag_validation(capsys):
     from experiments import evaluate
 
