@@ -3,7 +3,7 @@
 An `Executor` is the mutable context of one episode (scene, model addresses, the trajectory log,
 time accounting). Its primitives are bounded: `follow` a timed joint trajectory then settle,
 `move_joints` through knots, `gripper` to an opening, `line` (plan a straight TCP line from the
-current state) and `plan_entry` (with the executor's IK settings), `object_in_hand`. The motions
+current state) and `plan_entry` (with the executor's IK solver), `object_in_hand`. The motions
 built from them (grasp, lift, place) are in `envs/motions.py`.
 """
 
@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
+from envs.ik import IKSolver
 from envs.robot_model import (
     FINGER_PAD_GEOMS,
     GRIPPER_OPEN_M,
@@ -28,8 +29,8 @@ from envs.trajectory import (
     CartesianPath,
     JointTrajectory,
     TrajectoryLog,
-    plan_cartesian_line,
-    plan_entry,
+    cartesian_line,
+    entry_plan,
     sample_trajectory,
     time_parametrize,
 )
@@ -39,11 +40,22 @@ if TYPE_CHECKING:  # motions imports this module; the config is only an annotati
 
 
 class Executor:
-    """Mutable execution context of one episode: scene, indices, log and time accounting."""
+    """Mutable execution context of one episode: scene, indices, IK, log and time accounting.
 
-    def __init__(self, scene: Any, cfg: MotionConfig, log: TrajectoryLog | None = None):
+    Args:
+        scene: an `envs.scene.Scene` (model, data, object_geoms).
+        cfg: motion settings (`cfg.ik` gives the joint speed limits of the trajectories).
+        log: the trajectory log to append to (None: a new one at `cfg.log_hz`).
+        ik: the IK solver of the motions (None: `IKSolver(scene.model, cfg.ik)`, the default task
+            and limit lists, built here); pass one to reuse it across the episodes of a scene or
+            to plan with other tasks or limits.
+    """
+
+    def __init__(self, scene: Any, cfg: MotionConfig, log: TrajectoryLog | None = None,
+                 ik: IKSolver | None = None):
         self.scene = scene
         self.cfg = cfg
+        self.ik = IKSolver(scene.model, cfg.ik) if ik is None else ik
         self.idx = robot_index(scene.model)
         self.vmax = velocity_limits(scene.model, cfg.ik.velocity_limits)
         self.log = log if log is not None else TrajectoryLog(cfg.log_hz)
@@ -72,14 +84,8 @@ class Executor:
         # Start the line from the commanded pose of the current joint state.
         q0 = self.q_arm()
         f = self.finger_opening()
-        path = plan_cartesian_line(
-            self.scene.model,
-            q0,
-            tcp_pose(self.scene.model, q0, f),
-            T_goal,
-            self.cfg.ik,
-            finger_opening_m=f,
-        )
+        path = cartesian_line(self.ik, q0, tcp_pose(self.scene.model, q0, f), T_goal,
+                              finger_opening_m=f)
         self.ik_s += time.perf_counter() - t0
         self.ik_cpu_s += time.process_time() - c0
         self.ik_iters += path.iters
@@ -94,9 +100,8 @@ class Executor:
             (q_start, paths, n_ok) as `plan_entry`.
         """
         t0, c0 = time.perf_counter(), time.process_time()
-        q_start, paths, n_ok, iters = plan_entry(
-            self.scene.model, T_start, T_line_goals, self.q_arm(), self.cfg.ik, finger_m,
-            self.cfg.n_entry_candidates)
+        q_start, paths, n_ok, iters = entry_plan(
+            self.ik, T_start, T_line_goals, self.q_arm(), finger_m, self.cfg.n_entry_candidates)
         self.ik_iters += iters
         self.ik_s += time.perf_counter() - t0
         self.ik_cpu_s += time.process_time() - c0

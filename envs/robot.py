@@ -8,12 +8,15 @@ and mink; nothing is jitted):
                        FINGER_PAD_GEOMS, TCP_SITE, HOME_KEY, HOME_Q, PANDA_VMAX, GRIPPER_OPEN_M,
                        RobotIndex, robot_index, hand_geom_ids, tcp_pose, site_pose, pose_error,
                        check_pose, velocity_limits
-  envs/ik.py           IK of the TCP with mink: IKConfig, IKResult, solve_ik, iter_ik_solutions,
-                       ik_config_for_scene, SCENE_ENV_GEOM_FIELDS
+  envs/ik.py           IK of the TCP as lists of mink tasks and limits: IKSolver (held by the
+                       caller), default_tasks, default_limits, arm_only_constraints, IKConfig,
+                       IKResult, ik_config_for_scene, SCENE_ENV_GEOM_FIELDS; the model-keyed
+                       forms solve_ik, iter_ik_solutions and their cached_solver
   envs/trajectory.py   joint paths and their timing, straight TCP lines, entry plans, the log:
                        JointTrajectory, time_parametrize, sample_trajectory, interpolate_poses,
-                       CartesianPath, plan_cartesian_line, plan_entry, TrajectoryLog,
-                       trajectory_samples
+                       CartesianPath, cartesian_line, entry_plan (given an IKSolver),
+                       plan_cartesian_line, plan_entry (their model-keyed forms),
+                       TrajectoryLog, trajectory_samples
   envs/executor.py     the physics executor of one episode: Executor
   envs/motions.py      pick-and-place phases: MotionConfig, PhaseResult, grasp_waypoints,
                        place_waypoints, offset_along_z, move_line, grasp, lift, place,
@@ -27,6 +30,11 @@ from envs.ik import (
     SCENE_ENV_GEOM_FIELDS,
     IKConfig,
     IKResult,
+    IKSolver,
+    arm_only_constraints,
+    cached_solver,
+    default_limits,
+    default_tasks,
     ik_config_for_scene,
     iter_ik_solutions,
     solve_ik,
@@ -69,6 +77,8 @@ from envs.trajectory import (
     CartesianPath,
     JointTrajectory,
     TrajectoryLog,
+    cartesian_line,
+    entry_plan,
     interpolate_poses,
     plan_cartesian_line,
     plan_entry,
@@ -94,12 +104,19 @@ __all__ = [
     "Executor",
     "IKConfig",
     "IKResult",
+    "IKSolver",
     "JointTrajectory",
     "MotionConfig",
     "MotionResult",
     "PhaseResult",
     "RobotIndex",
     "TrajectoryLog",
+    "arm_only_constraints",
+    "cached_solver",
+    "cartesian_line",
+    "default_limits",
+    "default_tasks",
+    "entry_plan",
     "check_pose",
     "execute_pick_place",
     "grasp",

@@ -1,11 +1,12 @@
 """Joint trajectories: time parametrisation, sampling, straight TCP lines, entry plans, the log.
 
 Motions interpolate between IK solutions in joint space, or along straight Cartesian lines (IK on
-interpolated TCP poses with warm starts and a continuity check: `plan_cartesian_line`), and are
+interpolated TCP poses with warm starts and a continuity check: `cartesian_line`), and are
 timed with a minimum-jerk profile within the joint speed limits (`time_parametrize`).
-`plan_entry` finds a start configuration from which a chain of straight lines works (the
+`entry_plan` finds a start configuration from which a chain of straight lines works (the
 pre-grasp -> grasp -> lift and pre-place -> place -> retreat motions). `TrajectoryLog` records
-what the physics executed, at a fixed rate, for the episode log.
+what the physics executed, at a fixed rate, for the episode log. The planners take an
+`envs.ik.IKSolver`; `plan_cartesian_line` and `plan_entry` are their model-keyed forms.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import mujoco
 import numpy as np
 
 from envs import scene as scene_lib
-from envs.ik import IKConfig, iter_ik_solutions, solve_ik
+from envs.ik import IKConfig, IKSolver, cached_solver
 from envs.robot_model import PANDA_VMAX, RobotIndex, pose_error, site_pose, tcp_pose
 
 
@@ -124,6 +125,85 @@ class CartesianPath(NamedTuple):
     iters: int
 
 
+def cartesian_line(
+    solver: IKSolver,
+    q_start: np.ndarray,
+    T_world_tcp_start: np.ndarray,
+    T_world_tcp_goal: np.ndarray,
+    step_m: float = 0.01,
+    step_rad: float = 0.05,
+    max_joint_jump_rad: float = 0.25,
+    finger_opening_m: float | None = None,
+) -> CartesianPath:
+    """IK along a straight TCP line, warm-starting each waypoint from the previous one.
+
+    Args:
+        solver: the IK; restarts are not used along the line (a restart would jump).
+        q_start: (7,) arm q at the start of the line (rad).
+        T_world_tcp_start, T_world_tcp_goal: (4, 4) ends of the line.
+        step_m, step_rad: waypoint spacing in translation (m) and rotation (rad).
+        max_joint_jump_rad: largest allowed joint change between consecutive waypoints.
+        finger_opening_m: finger opening for collision avoidance (see `IKSolver.solve`).
+
+    Returns:
+        `CartesianPath`.
+    """
+    dist_m, dist_rad = pose_error(T_world_tcp_start, T_world_tcp_goal)
+    n = int(max(2, np.ceil(max(dist_m / step_m, dist_rad / step_rad)) + 1))
+    poses = interpolate_poses(T_world_tcp_start, T_world_tcp_goal, n)
+    knots = [np.asarray(q_start, dtype=np.float64)]
+    iters = 0
+    for T in poses[1:]:
+        res = solver.solve(T, knots[-1], finger_opening_m, restarts=False)
+        iters += res.iters
+        if not res.success:
+            return CartesianPath(np.array(knots), False, "ik", iters)
+        if np.max(np.abs(res.q - knots[-1])) > max_joint_jump_rad:
+            return CartesianPath(np.array(knots), False, "discontinuous", iters)
+        knots.append(res.q)
+    return CartesianPath(np.array(knots), True, "ok", iters)
+
+
+def entry_plan(
+    solver: IKSolver,
+    T_start: np.ndarray,
+    T_line_goals: Sequence[np.ndarray],
+    q_from: np.ndarray,
+    finger_m: float,
+    n_candidates: int,
+) -> tuple[np.ndarray | None, list[CartesianPath], int, int]:
+    """Finds an IK solution of T_start from which straight lines through T_line_goals work.
+
+    Tries up to `n_candidates` distinct IK solutions of T_start (`IKSolver.solutions` from
+    q_from first) and plans the lines from each in turn. The motion routines (`grasp`, `place`)
+    and the policy's candidate selection both use it, so a selected candidate is one whose motion
+    execution will find.
+
+    Returns:
+        (q_start, paths, n_ok, ik_iters): q_start None when T_start has no IK solution; paths
+        the line plans of the best start; n_ok the number of lines that succeeded for it
+        (== len(T_line_goals) on success); ik_iters the IK steps spent on lines.
+    """
+    cands = itertools.islice(solver.solutions(T_start, q_from, finger_m), n_candidates)
+    best: tuple[np.ndarray | None, list[CartesianPath], int] = (None, [], -1)
+    iters = 0
+    for q_start in cands:
+        paths: list[CartesianPath] = []
+        q, T = q_start, tcp_pose(solver.model, q_start, finger_m)
+        for T_goal in T_line_goals:
+            path = cartesian_line(solver, q, T, T_goal, finger_opening_m=finger_m)
+            iters += path.iters
+            if not path.success:
+                break
+            paths.append(path)
+            q, T = path.q_knots[-1], T_goal
+        if len(paths) > best[2]:
+            best = (q_start, paths, len(paths))
+        if len(paths) == len(T_line_goals):
+            break
+    return best[0], best[1], max(best[2], 0), iters
+
+
 def plan_cartesian_line(
     model: mujoco.MjModel,
     q_start: np.ndarray,
@@ -135,35 +215,9 @@ def plan_cartesian_line(
     max_joint_jump_rad: float = 0.25,
     finger_opening_m: float | None = None,
 ) -> CartesianPath:
-    """IK along a straight TCP line, warm-starting each waypoint from the previous one.
-
-    Args:
-        model: the model.
-        q_start: (7,) arm q at the start of the line (rad).
-        T_world_tcp_start, T_world_tcp_goal: (4, 4) ends of the line.
-        cfg: IK settings; restarts are disabled along the line (a restart would jump).
-        step_m, step_rad: waypoint spacing in translation (m) and rotation (rad).
-        max_joint_jump_rad: largest allowed joint change between consecutive waypoints.
-        finger_opening_m: finger opening for collision avoidance (see `solve_ik`).
-
-    Returns:
-        `CartesianPath`.
-    """
-    dist_m, dist_rad = pose_error(T_world_tcp_start, T_world_tcp_goal)
-    n = int(max(2, np.ceil(max(dist_m / step_m, dist_rad / step_rad)) + 1))
-    poses = interpolate_poses(T_world_tcp_start, T_world_tcp_goal, n)
-    cfg_line = cfg.without_restarts()
-    knots = [np.asarray(q_start, dtype=np.float64)]
-    iters = 0
-    for T in poses[1:]:
-        res = solve_ik(model, T, knots[-1], cfg_line, finger_opening_m)
-        iters += res.iters
-        if not res.success:
-            return CartesianPath(np.array(knots), False, "ik", iters)
-        if np.max(np.abs(res.q - knots[-1])) > max_joint_jump_rad:
-            return CartesianPath(np.array(knots), False, "discontinuous", iters)
-        knots.append(res.q)
-    return CartesianPath(np.array(knots), True, "ok", iters)
+    """`cartesian_line` with the default IK lists of (model, cfg) (`envs.ik.cached_solver`)."""
+    return cartesian_line(cached_solver(model, cfg), q_start, T_world_tcp_start, T_world_tcp_goal,
+                          step_m, step_rad, max_joint_jump_rad, finger_opening_m)
 
 
 def plan_entry(
@@ -175,37 +229,9 @@ def plan_entry(
     finger_m: float,
     n_candidates: int,
 ) -> tuple[np.ndarray | None, list[CartesianPath], int, int]:
-    """Finds an IK solution of T_start from which straight lines through T_line_goals work.
-
-    Tries up to `n_candidates` distinct IK solutions of T_start (`iter_ik_solutions` from
-    q_from first) and plans the lines from each in turn. The motion routines (`grasp`, `place`)
-    and the policy's candidate selection both use it, so a selected candidate is one whose motion
-    execution will find.
-
-    Returns:
-        (q_start, paths, n_ok, ik_iters): q_start None when T_start has no IK solution; paths
-        the line plans of the best start; n_ok the number of lines that succeeded for it
-        (== len(T_line_goals) on success); ik_iters the IK steps spent on lines.
-    """
-    cands = itertools.islice(iter_ik_solutions(model, T_start, q_from, ik_cfg, finger_m),
-                             n_candidates)
-    best: tuple[np.ndarray | None, list[CartesianPath], int] = (None, [], -1)
-    iters = 0
-    for q_start in cands:
-        paths: list[CartesianPath] = []
-        q, T = q_start, tcp_pose(model, q_start, finger_m)
-        for T_goal in T_line_goals:
-            path = plan_cartesian_line(model, q, T, T_goal, ik_cfg, finger_opening_m=finger_m)
-            iters += path.iters
-            if not path.success:
-                break
-            paths.append(path)
-            q, T = path.q_knots[-1], T_goal
-        if len(paths) > best[2]:
-            best = (q_start, paths, len(paths))
-        if len(paths) == len(T_line_goals):
-            break
-    return best[0], best[1], max(best[2], 0), iters
+    """`entry_plan` with the default IK lists of (model, ik_cfg) (`envs.ik.cached_solver`)."""
+    return entry_plan(cached_solver(model, ik_cfg), T_start, T_line_goals, q_from, finger_m,
+                      n_candidates)
 
 
 class TrajectoryLog:

@@ -1,4 +1,5 @@
-"""Tests of envs/robot.py: mink IK of the Panda TCP, restarts, trajectories, a physical grasp.
+"""Tests of the robot modules through the envs.robot facade (robot_model, ik, trajectory, executor,
+motions): mink IK of the Panda TCP, restarts, trajectories, physical grasps and pick-and-place.
 
 IK targets are forward kinematics of random joint configurations, so they are reachable by
 construction; the returned configurations are checked by an independent forward kinematics pass.
