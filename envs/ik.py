@@ -21,9 +21,10 @@ CollisionAvoidanceLimit in the list (the limit itself is linearised).
                       limits=[lim for lim in default_limits(model, cfg) if ...])
     res = solver.solve(T_world_tcp, q_init)
 
-`solve_ik(model, T, q_init, cfg)` and `iter_ik_solutions` are the model-keyed forms kept for
-callers that hold no solver: they look an `IKSolver` (default lists) up in a small bounded cache
-keyed by (model, cfg), the one module-level cache of the robot modules. New code holds a solver.
+`solve_ik(model, T, q_init, cfg)` (and `plan_cartesian_line`, `plan_entry` in envs/trajectory.py)
+are the model-keyed forms kept for callers that hold no solver: they look an `IKSolver` (default
+lists) up in a small bounded cache keyed by (model, cfg), `cached_solver`, the one module-level
+cache of the robot modules. New code holds a solver.
 """
 
 from __future__ import annotations
@@ -520,20 +521,6 @@ def solve_ik(
     Restarts follow `cfg` (`cfg.without_restarts()` for one attempt).
     """
     return cached_solver(model, cfg).solve(T_world_tcp_target, q_init, finger_opening_m)
-
-
-def iter_ik_solutions(
-    model: mujoco.MjModel,
-    T_world_tcp_target: np.ndarray,
-    q_init: np.ndarray,
-    cfg: IKConfig,
-    finger_opening_m: float | None = None,
-    distinct_rad: float = 0.3,
-) -> Iterator[np.ndarray]:
-    """`IKSolver.solutions` with the default task and limit lists of (model, cfg)."""
-    return cached_solver(model, cfg).solutions(
-        T_world_tcp_target, q_init, finger_opening_m, distinct_rad
-    )
 
 
 # The scene fields whose geoms `ik_config_for_scene` keeps the hand away from when the caller

@@ -11,7 +11,7 @@ and mink; nothing is jitted):
   envs/ik.py           IK of the TCP as lists of mink tasks and limits: IKSolver (held by the
                        caller), default_tasks, default_limits, arm_only_constraints, IKConfig,
                        IKResult, ik_config_for_scene, SCENE_ENV_GEOM_FIELDS; the model-keyed
-                       forms solve_ik, iter_ik_solutions and their cached_solver
+                       form solve_ik and its cached_solver
   envs/trajectory.py   joint paths and their timing, straight TCP lines, entry plans, the log:
                        JointTrajectory, time_parametrize, sample_trajectory, interpolate_poses,
                        CartesianPath, cartesian_line, entry_plan (given an IKSolver),
@@ -36,7 +36,6 @@ from envs.ik import (
     default_limits,
     default_tasks,
     ik_config_for_scene,
-    iter_ik_solutions,
     solve_ik,
 )
 from envs.motions import (
@@ -124,7 +123,6 @@ __all__ = [
     "hand_geom_ids",
     "ik_config_for_scene",
     "interpolate_poses",
-    "iter_ik_solutions",
     "lift",
     "move_line",
     "offset_along_z",
