@@ -136,7 +136,7 @@ class IKConfig:
 
 
 class IKResult(NamedTuple):
-    """Result of `solve_ik`.
+    """Result of `IKSolver.solve` (and `solve_ik`).
 
     Attributes:
         q: (7,) arm joint positions (rad) of the best attempt; within the joint limits.
@@ -254,8 +254,8 @@ class IKSolver:
         limits: mink limits. None: `default_limits(model, cfg)`.
         fade_out: tasks of `tasks` switched off (cost 0) once the error is below
             `cfg.posture_off_score` tolerances and restored at each attempt: they shape the path
-            and the choice among solutions, not the accuracy of the converged pose. None: every
-            mink.PostureTask in `tasks`.
+            and the choice among solutions, not the accuracy of the converged pose; "on" is each
+            task's cost when the solver is built. None: every mink.PostureTask in `tasks`.
         constraints: mink equality tasks. None: `arm_only_constraints(model)` (only the arm moves).
     """
 
@@ -410,7 +410,7 @@ class IKSolver:
                     reason = "converged"
                 break
             if faded_on and score < cfg.posture_off_score:
-                # The posture pull biases the converged pose by ~mm; drop it for the final steps.
+                # A posture pull biases the converged pose by ~mm; drop it for the final steps.
                 self._set_faded(False)
                 faded_on = False
                 last_progress_score = score
