@@ -1,26 +1,18 @@
-"""Scripted expert for the three tasks, and the demonstration file format.
+"""Scripted expert for every task, and the demonstration file format.
 
 The expert knows each training instance's true geometry (ndfjax.shapes.semantic_frames, the
-shape's SDF) and the object's true start pose (upright, random yaw, near the table centre). It
-chooses
-  * a grasp pose T_world_tcp (tcp: z = approach, y = the fingers' closing line, origin between
-    the pad centres):
-      mug    on the rim, from above, one finger in the cavity and one outside, closing
-             radially, the pads centred on the wall, at the rim point that is straight above the
-             mug's axis once the mug hangs on the peg (~50 degrees from the handle; at 90 degrees
-             gravity rolls the thin wall between the pads when the mug is turned on its side);
-      bowl   on the rim likewise, at the rim point nearest the robot (or the farthest);
-      bottle from the side, closing horizontally across the neck when the neck is tall enough
-             for the pads (2.2 cm), else across the upper body when it fits the gripper's 8 cm
-             opening (diameter <= 7 cm), else no grasp; the approach is horizontal, or tilted
-             20 degrees down when no horizontal one is reachable;
-  * a place pose T_world_obj (envs.tasks: mug hung by its handle on the peg; bowl and bottle
-    upright on the shelf, centred), with the rigid transform T_place_rel = T_world_obj_place @
-    inv(T_world_obj_start) that carries object and gripper from grasp to place;
-checks each candidate's grasp, pre-grasp, lifted, place, pre-place and retreat poses for IK
-solutions, and executes the first feasible one with envs.robot's phases (grasp with a two-stage
-close, see `grasp_two_stage`; lift; place). A demonstration is kept only when the grasp check and
-the physical place check (envs.tasks) succeed; the teleport place check is run and recorded too.
+shape's SDF) and the object's true start pose (upright, random yaw, near the table centre). Its
+candidates come from the task (`Task.expert_plans`, envs/tasks/<task>.py, built from the grasp
+geometry of envs/tasks/grasps.py): each a grasp pose T_world_tcp (tcp: z = approach, y = the
+fingers' closing line, origin between the pad centres), e.g. on a mug's or bowl's rim from above
+or across a bottle's neck from the side, and a place pose T_world_obj (a mug hung by its handle
+on the peg; an object upright on the shelf), with the rigid transform T_place_rel =
+T_world_obj_place @ inv(T_world_obj_start) that carries object and gripper from grasp to place.
+The expert checks each candidate's grasp, pre-grasp, lifted, place, pre-place and retreat poses
+for IK solutions, and executes the first feasible one with envs.robot's phases (grasp with a
+two-stage close, see `grasp_two_stage`; lift; place). A demonstration is kept only when the
+grasp check and the physical place check (envs.tasks) succeed; the teleport place check is run
+and recorded too.
 
 Demonstration file (`save_demo`, `load_demo`; docs/DEMOS.md documents every field): a compressed
 .npz with the object cloud the cameras saw at the start, the grasp and place poses, the fixture
@@ -43,23 +35,27 @@ import numpy as np
 from envs import render as render_lib
 from envs import robot, tasks
 from envs import scene as scene_lib
+from envs.tasks.grasps import (  # noqa: F401  (the expert's grasp geometry, used to live here)
+    BOTTLE_MAX_BODY_DIAMETER_M,
+    BOTTLE_MIN_NECK_M,
+    FINGER_TIP_BEYOND_TCP_M,
+    MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG,
+    PAD_HALF_HEIGHT_M,
+    PRECLOSE_GAP_M,
+    RIM_GRASP_DEPTH_M,
+    Plan,
+    bottle_grasp_height,
+    rim_grasps,
+    side_grasp,
+    wall_radii,
+)
 from ndfjax import shapes, validate
 
 FORMAT_VERSION = 1
 N_QUERY_POINTS = 500  # query points per frame, as in the reference implementation
 QUERY_SEED = 0  # one fixed set of query points shared by every demo (targets average over demos)
 START_XY_HALF_RANGE_M = 0.05  # object start: uniform in a 10 x 10 cm square at the table centre
-RIM_GRASP_DEPTH_M = 0.012  # tcp (pad centre) below the rim top for rim grasps
-PAD_HALF_HEIGHT_M = 0.009  # the pads' half extent along the approach axis (mjcf/panda.xml)
-FINGER_TIP_BEYOND_TCP_M = 0.009  # the finger tips reach this far past the tcp along the approach
-BOTTLE_MIN_NECK_M = 0.022  # neck height that fits the pads (18 mm) with 2 mm to spare each side
-BOTTLE_MAX_BODY_DIAMETER_M = 0.07  # a body grasp leaves >= 5 mm per finger of the 8 cm opening
 EMPTY_CLOSE_M = 0.0005
-# Closing in one go drives the pads at ~0.7 m/s into a 3-6 mm rim; on sloped bowl walls they then
-# tunnel through the thin convex wall pieces (seen in 8 of 18 bowl episodes). The expert first
-# closes to this gap from the surface, then squeezes.
-PRECLOSE_GAP_M = 0.003
-MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG = 35.0  # keep the hand clear of the handle
 _HAND_GEOMS = ("hand_flange", "hand_body", "left_finger", "right_finger", "left_pad", "right_pad")
 
 
@@ -72,7 +68,7 @@ class DemoConfig:
     """Settings of one scripted episode.
 
     Attributes:
-      task: one of envs.tasks.TASKS.
+      task: a registered task name (envs.tasks.TASKS).
       render: camera and cloud settings (envs.render.RenderConfig; 4 cameras, 1000 points).
       start_xy_half_range_m: the object starts uniformly within +-this of the table centre.
       check_ik: check the IK of each candidate's key poses before executing it.
@@ -94,7 +90,7 @@ class DemoConfig:
     render_final_rgb: bool = False
 
     def __post_init__(self):
-        tasks.task_spec(self.task)
+        tasks.get(self.task)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +100,7 @@ class Demo:
 
     Attributes:
       format_version: FORMAT_VERSION of the file.
-      task, category, fixture: task name, shapes category, "rack" or "shelf".
+      task, category, fixture: task name, shapes category, the task's fixture name.
       seed: the episode seed (shape instance = shapes.sample_params(category, seed)).
       cloud_world: (N, 3) float32, the fused object cloud the cameras saw at the start.
       T_world_obj_start: (4, 4) object pose at the start.
@@ -191,178 +187,16 @@ def start_pose(seed: int, xy_half_range_m: float = START_XY_HALF_RANGE_M) -> np.
     return scene_lib.object_on_table_pose(yaw, xy)
 
 
-def wall_radii(params: shapes.ShapeParams, z_obj: float, step_m: float = 2.5e-4):
-    """(inner, outer) radius of the outermost material interval at height z, object frame.
-
-    Read along the object's +y direction (never the mug handle's side) from the shape's SDF.
-
-    Raises:
-      ValueError: no material at that height.
-    """
-    r = np.arange(0.0, 0.15, step_m)
-    pts = np.stack([np.zeros_like(r), r, np.full_like(r, z_obj)], -1)
-    inside = shapes.sdf_np(params, pts) < 0
-    if not inside.any():
-        raise ValueError(f"no material at height {z_obj:.4f} m of this object")
-    i_out = int(np.nonzero(inside)[0][-1])
-    i_in = i_out
-    while i_in > 0 and inside[i_in - 1]:
-        i_in -= 1
-    return float(r[i_in]), float(r[i_out])
-
-
-def _tcp_frame(z_world: np.ndarray, y_world: np.ndarray, p_world: np.ndarray) -> np.ndarray:
-    z = z_world / np.linalg.norm(z_world)
-    y = y_world - np.dot(y_world, z) * z
-    y /= np.linalg.norm(y)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
-    T[:3, 3] = p_world
-    return T
-
-
-def rim_grasps(params: shapes.ShapeParams, T_world_obj: np.ndarray,
-               radial_dirs_obj: list[np.ndarray]) -> tuple[list[np.ndarray], float]:
-    """Top-down rim grasps (4, 4) T_world_tcp, one per radial direction and finger order, and
-    the wall's half thickness at the tcp height (m).
-
-    The tcp sits RIM_GRASP_DEPTH_M below the rim (less for shallow objects, keeping the finger
-    tips 4 mm above the table) at the middle of the wall at that height; z = -object z,
-    y = +-radial direction.
-
-    Args:
-      params: a mug or bowl.
-      T_world_obj: (4, 4) object pose (upright).
-      radial_dirs_obj: unit horizontal directions (3,) from the axis to the grasp points, object
-        frame.
-
-    Returns:
-      (grasps, wall_half_thickness_m).
-    """
-    rim_z = float(shapes.semantic_frames(params)["rim_center"][2])
-    depth = float(np.clip(rim_z - FINGER_TIP_BEYOND_TCP_M - 0.004, 0.004, RIM_GRASP_DEPTH_M))
-    z_tcp = rim_z - depth
-    r_in, r_out = wall_radii(params, z_tcp)
-    r_mid = 0.5 * (r_in + r_out)
-    R, t = T_world_obj[:3, :3], T_world_obj[:3, 3]
-    out = []
-    for e in radial_dirs_obj:
-        e = np.asarray(e, np.float64) / np.linalg.norm(e)
-        p_world = R @ np.array([r_mid * e[0], r_mid * e[1], z_tcp]) + t
-        for sign in (1.0, -1.0):
-            out.append(_tcp_frame(-R[:, 2], sign * (R @ e), p_world))
-    return out, 0.5 * (r_out - r_in)
-
-
-def bottle_grasp_height(params: shapes.ShapeParams) -> float | None:
-    """Height (object frame, m) of a horizontal side grasp of a bottle, or None if none fits."""
-    f = shapes.semantic_frames(params)
-    nb, nt = float(f["neck_bottom_height"]), float(f["neck_top_height"])
-    if nt - nb >= BOTTLE_MIN_NECK_M:
-        return 0.5 * (nb + nt)
-    if 2.0 * float(f["body_radius"]) <= BOTTLE_MAX_BODY_DIAMETER_M:
-        return float(f["shoulder_height"]) - 0.015
-    return None
-
-
-def side_grasp(T_world_obj: np.ndarray, z_obj: float, approach_yaw_rad: float,
-               pitch_rad: float = 0.0) -> np.ndarray:
-    """Side grasp T_world_tcp across the object's axis at height z_obj, closing horizontally.
-
-    Approach (tcp z) along world (cos yaw cos pitch, sin yaw cos pitch, -sin pitch) (pitch > 0
-    tilts it downward), closing line (tcp y) horizontal, tcp x pointing down.
-    """
-    c = np.cos(pitch_rad)
-    a = np.array([np.cos(approach_yaw_rad) * c, np.sin(approach_yaw_rad) * c, -np.sin(pitch_rad)])
-    p = T_world_obj[:3, :3] @ np.array([0.0, 0.0, z_obj]) + T_world_obj[:3, 3]
-    return _tcp_frame(a, np.cross(np.array([0.0, 0.0, 1.0]), a), p)
-
-
-def _yaw_of(T: np.ndarray) -> float:
-    return float(np.arctan2(T[1, 0], T[0, 0]))
-
-
-@dataclasses.dataclass(frozen=True)
-class Plan:
-    """One candidate of the expert.
-
-    Attributes:
-      T_world_tcp_grasp: (4, 4) grasp pose.
-      T_world_obj_place: (4, 4) the object's place pose.
-      preplace_offset_world: (3,) pre-place offset from the place pose (world, m).
-      preclose_m: each finger's opening for the first, gentle closing stage: PRECLOSE_GAP_M
-        beyond the half width of what the pads will pinch.
-      label: a name for logs.
-    """
-
-    T_world_tcp_grasp: np.ndarray
-    T_world_obj_place: np.ndarray
-    preplace_offset_world: np.ndarray
-    preclose_m: float
-    label: str
-
-    def T_place_rel(self, T_world_obj_start: np.ndarray) -> np.ndarray:
-        return self.T_world_obj_place @ np.linalg.inv(T_world_obj_start)
-
-    def T_world_tcp_place(self, T_world_obj_start: np.ndarray) -> np.ndarray:
-        return self.T_place_rel(T_world_obj_start) @ self.T_world_tcp_grasp
-
-
-def candidate_plans(task: str, params: shapes.ShapeParams, T_world_obj_start: np.ndarray,
-                    scene_cfg: scene_lib.SceneConfig, com_obj: np.ndarray | None = None,
-                    ) -> list[Plan]:
-    """The expert's candidates in order of preference (empty when no grasp fits the object)."""
-    spec = tasks.task_spec(task)
+def candidate_plans(task: str | tasks.Task, params: shapes.ShapeParams,
+                    T_world_obj_start: np.ndarray, scene_cfg: scene_lib.SceneConfig,
+                    com_obj: np.ndarray | None = None) -> list[Plan]:
+    """The expert's candidates in order of preference (empty when no grasp fits the object):
+    the task's `expert_plans` (envs/tasks/<task>.py)."""
+    spec = tasks.get(task)
     if shapes.category_name(params) != spec.category:
-        raise ValueError(f"task {task!r} needs a {spec.category}, got a "
+        raise ValueError(f"task {spec.name!r} needs a {spec.category}, got a "
                          f"{shapes.category_name(params)}")
-    default_off = np.array([0.0, 0.0, 0.10])
-    plans = []
-    if task == "mug":
-        T_place = tasks.mug_place_pose(params, com_obj, scene_cfg.rack_pos_world)
-        _, d = tasks.peg_axis_world(scene_cfg.rack_pos_world)
-        off = tasks.MUG_PREPLACE_ALONG_PEG_M * d
-        # The rim point that is straight above the mug's axis once it hangs: there the closing
-        # line is vertical at the place, the centre of mass hangs below the pinch and gravity
-        # cannot roll the thin wall between the pads (it does at 90 degrees from the handle,
-        # where the pinch axis is 40 degrees from vertical). It lies ~50 degrees from the handle.
-        up_obj = T_place[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-        phi_up = float(np.arctan2(up_obj[1], up_obj[0]))
-        for dphi in (0.0, 0.35, -0.35):
-            phi = phi_up + dphi
-            if abs(np.angle(np.exp(1j * phi))) < np.deg2rad(MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG):
-                continue
-            e = np.array([np.cos(phi), np.sin(phi), 0.0])
-            grasps, half = rim_grasps(params, T_world_obj_start, [e])
-            for i, T_g in enumerate(grasps):
-                plans.append(Plan(T_g, T_place, off, half + PRECLOSE_GAP_M,
-                                  f"rim{np.rad2deg(phi):+.0f}deg_flip{i}"))
-    elif task == "bowl":
-        T_place = tasks.shelf_place_pose(params, _yaw_of(T_world_obj_start),
-                                         scene_cfg.shelf_pos_world)
-        R = T_world_obj_start[:3, :3]
-        toward_robot = R.T @ np.array([-1.0, 0.0, 0.0])
-        grasps, half = rim_grasps(params, T_world_obj_start, [toward_robot, -toward_robot])
-        for i, T_g in enumerate(grasps):
-            plans.append(Plan(T_g, T_place, default_off, half + PRECLOSE_GAP_M,
-                              f"rim{('near', 'far')[i // 2]}_flip{i % 2}"))
-    else:
-        z = bottle_grasp_height(params)
-        if z is None:
-            return []
-        _, half = wall_radii(params, z)  # the solid's radius at the grasp height
-        yaw0 = _yaw_of(T_world_obj_start)
-        # Horizontal approaches first; tilted 20 degrees down when no horizontal one is feasible
-        # (a horizontal hand pointing straight ahead 15 cm above the neck is out of reach).
-        for pitch in (0.0, 0.35):
-            for yaw_g in (0.5, -0.5, 0.0):  # approach from the robot's side
-                for yaw_p in (-0.5 * np.pi, -np.pi / 3, -0.25 * np.pi):  # from the open side
-                    T_place = tasks.shelf_place_pose(params, yaw0 + yaw_p - yaw_g,
-                                                     scene_cfg.shelf_pos_world)
-                    plans.append(Plan(side_grasp(T_world_obj_start, z, yaw_g, pitch), T_place,
-                                      default_off, half + PRECLOSE_GAP_M,
-                                      f"side_g{yaw_g:+.2f}_p{yaw_p:+.2f}_pitch{pitch:.2f}"))
-    return plans
+    return spec.expert_plans(params, T_world_obj_start, scene_cfg, com_obj)
 
 
 def plan_is_feasible(scene: scene_lib.Scene, plan: Plan, T_world_obj_start: np.ndarray,
@@ -479,7 +313,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
     """
     t0 = time.perf_counter()
     task = cfg.task
-    spec = tasks.task_spec(task)
+    spec = tasks.get(task)
     if shapes.split_of(seed) != "train":
         raise ValueError(f"seed {seed} is a test instance; demonstrations use training seeds "
                          f"(shapes.split_seeds('train', n))")
@@ -533,7 +367,8 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
     grasp_ok = grasp_chk is not None and grasp_chk.success
     phys_ok = phys is not None and phys.success
     demo = Demo(
-        format_version=FORMAT_VERSION, task=task, category=spec.category, fixture=spec.fixture,
+        format_version=FORMAT_VERSION, task=task, category=spec.category,
+        fixture=spec.fixture.name,
         seed=int(seed), cloud_world=cloud.points_world.astype(np.float32),
         T_world_obj_start=T_start, T_world_tcp_grasp=chosen.T_world_tcp_grasp,
         T_world_obj_place=chosen.T_world_obj_place, T_place_rel=chosen.T_place_rel(T_start),
@@ -548,16 +383,17 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
         final_rgb=rgb)
 
 
-def render_rgb(scene: scene_lib.Scene, task: str, width: int = 640, height: int = 480
+def render_rgb(scene: scene_lib.Scene, task: str | tasks.Task, width: int = 640, height: int = 480
                ) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of the scene from a free camera looking at the task's fixture."""
+    """(H, W, 3) uint8 RGB of the scene from the task's free camera (Task.view)."""
+    view = tasks.get(task).view
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     T = tasks.T_world_fixture(scene, task)
-    cam.lookat[:] = T[:3, 3] + np.array([0.0, 0.0, 0.2 if task == "mug" else 0.15])
-    cam.distance = 0.9
-    cam.azimuth = 200.0 if task == "mug" else 160.0
-    cam.elevation = -20.0
+    cam.lookat[:] = T[:3, 3] + np.array([0.0, 0.0, view.lookat_above_fixture_m])
+    cam.distance = view.distance_m
+    cam.azimuth = view.azimuth_deg
+    cam.elevation = view.elevation_deg
     with mujoco.Renderer(scene.model, height=height, width=width) as renderer:
         renderer.update_scene(scene.data, camera=cam)
         return renderer.render().copy()
@@ -631,11 +467,11 @@ def _validate(demo: Demo, where: str) -> None:
         raise DemoFormatError(f"{where}: {msg}")
 
     if demo.task not in tasks.TASKS:
-        bad(f"task {demo.task!r} is not one of {tasks.TASKS}")
-    spec = tasks.task_spec(demo.task)
-    if (demo.category, demo.fixture) != (spec.category, spec.fixture):
+        bad(f"task {demo.task!r} is not one of {tasks.names()}")
+    spec = tasks.get(demo.task)
+    if (demo.category, demo.fixture) != (spec.category, spec.fixture.name):
         bad(f"category {demo.category!r} and fixture {demo.fixture!r} do not match task "
-            f"{demo.task!r} ({spec.category!r}, {spec.fixture!r})")
+            f"{demo.task!r} ({spec.category!r}, {spec.fixture.name!r})")
     try:
         validate.point_cloud(demo.cloud_world, where="cloud_world")
         for k in ("query_pts_gripper_tcp", "query_pts_fixture"):
@@ -706,7 +542,7 @@ def load_demos(folder: str | os.PathLike, task: str | None = None,
     """
     folder = pathlib.Path(folder)
     if task is not None and task not in tasks.TASKS:
-        raise DemoFormatError(f"unknown task {task!r}; choose one of {tasks.TASKS}")
+        raise DemoFormatError(f"unknown task {task!r}; choose one of {tasks.names()}")
     files = sorted(folder.glob("demo_*.npz"))
     if not files:
         raise DemoFormatError(f"{folder}: no demo_*.npz files; run "

@@ -63,35 +63,24 @@ class DonTargets(NamedTuple):
     T_place_rel: np.ndarray
 
 
-def semantic_keypoints(params: shapes.ShapeParams) -> tuple[tuple[str, ...], np.ndarray]:
-    """(names, (P, 3) object-frame points) of an instance, from its semantic frames.
+def semantic_keypoints(params: shapes.ShapeParams, task: str | None = None
+                       ) -> tuple[tuple[str, ...], np.ndarray]:
+    """(names, (P, 3) object-frame points) of an instance: its task's `keypoints`
+    (envs/tasks/keypoints.py: rim, handle, floor, neck, body and base points).
 
-    mug: rim points at -x (opposite the handle), +x, +y, -y; the handle's outermost point and
-    its hole centre; the base centre. bowl: rim points at +-x, +-y; the inner floor centre; the
-    base centre. bottle: the top centre, a neck point, body points at +-x, +-y (mid body), the
-    base centre.
+    Args:
+      params: the instance.
+      task: the task whose keypoints to use (None: the first registered task of the instance's
+        category; tasks of one category share their keypoints).
     """
-    f = shapes.semantic_frames(params)
-    cat = shapes.category_name(params)
-    base = np.zeros(3)
-    if cat in ("mug", "bowl"):
-        r = 0.5 * float(f["rim_radius"] + f["rim_inner_radius"])
-        z = float(f["rim_center"][2])
-        pts = {"rim_-x": [-r, 0, z], "rim_+x": [r, 0, z], "rim_+y": [0, r, z],
-               "rim_-y": [0, -r, z]}
-        if cat == "mug":
-            pts["handle_outer"] = f["handle_grasp_point"]
-            pts["handle_hole"] = f["T_obj_handle"][:3, 3]
-        else:
-            pts["floor"] = f["bottom_center"]
-    else:
-        rb, zb = float(f["body_radius"]), float(f["grasp_point_body"][2])
-        pts = {"top": f["top_center"],
-               "neck": [float(f["neck_radius"]), 0.0, float(f["grasp_point_neck"][2])],
-               "body_+x": [rb, 0, zb], "body_-x": [-rb, 0, zb], "body_+y": [0, rb, zb],
-               "body_-y": [0, -rb, zb]}
-    pts["base"] = base
-    return tuple(pts), np.array([np.asarray(v, np.float64) for v in pts.values()])
+    from envs import tasks
+
+    if task is None:
+        cat = shapes.category_name(params)
+        task = next((t for t in tasks.TASKS.values() if t.category == cat), None)
+        if task is None:
+            raise ValueError(f"no registered task has objects of category {cat!r}")
+    return tasks.get(task).keypoints(params)
 
 
 def object_pixels(views: don_data.Views) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
@@ -165,7 +154,7 @@ def demo_keypoints(demo, params, net_cfg, downscale: int, task: str):
     scene_lib.reset_to_home(scene, demo.T_world_obj_start)
     views = don_data.render_views(scene, downscale)
     desc = view_descriptors(params, net_cfg, views)
-    names, kp_obj = semantic_keypoints(demo.params)
+    names, kp_obj = semantic_keypoints(demo.params, task)
     kp_world = kp_obj @ demo.T_world_obj_start[:3, :3].T + demo.T_world_obj_start[:3, 3]
     pts, (v, r, c) = object_pixels(views)
     if len(pts) == 0:
@@ -181,7 +170,7 @@ def task_targets(task: str, demos_dir: str, weights: str):
     category's DON weights; the second mirrors envs.evaluation.task_targets."""
     from envs import demonstrator, tasks
 
-    params, cfg = load_weights(weights, tasks.task_spec(task).category)
+    params, cfg = load_weights(weights, tasks.get(task).category)
     folder = demos_dir or str(pathlib.Path(__file__).resolve().parent.parent / "demos" / task)
     demos = demonstrator.load_demos(folder, task)
     per = [demo_keypoints(d, params, cfg.net, cfg.downscale, task) for d in demos]

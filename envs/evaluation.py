@@ -7,7 +7,7 @@ Phases (so that 100 trials are cheap):
   3. Worker processes run selection, IK, execution and the checks (`execute_trial`).
 Every random draw comes from the trial's own seeds (instance seed, pose rng, render rng, solve
 key), so the records do not depend on the number of workers. Workers run no JAX computation;
-they do import JAX as a side effect of `ndfjax.shapes` (imported by envs/tasks.py), which
+they do import JAX as a side effect of `ndfjax.shapes` (imported by envs/tasks/), which
 initialises no backend.
 
 Randomisation (the reference's, in metric units):
@@ -168,7 +168,7 @@ class TrialSpec(NamedTuple):
 
     Attributes:
       index: trial index (0..trials-1).
-      task: "mug", "bowl" or "bottle".
+      task: a registered task name (envs.tasks.TASKS).
       pose_mode: one of POSE_MODES.
       seed: the evaluation seed.
       instance_seed: ndfjax.shapes seed of the instance (-1 for an external mesh).
@@ -223,10 +223,9 @@ def make_trials(task: str, pose_mode: str, n: int, seed: int,
 
     Seed s draws its own block of test instances (disjoint blocks for seeds 0-3 at n <= 10,000).
     """
-    from envs.scene import TASKS
+    from envs import tasks
 
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of {TASKS}")
+    tasks.get(task)  # ValueError naming the registered tasks
     if pose_mode not in POSE_MODES:
         raise ValueError(f"unknown pose {pose_mode!r}; choose one of {POSE_MODES}")
     if n < 1:
@@ -246,6 +245,13 @@ def make_trials(task: str, pose_mode: str, n: int, seed: int,
     return [TrialSpec(i, task, pose_mode, seed, s, "") for i, s in enumerate(seeds)]
 
 
+def _task(spec: TrialSpec):
+    """The envs.tasks.Task of a trial."""
+    from envs import tasks
+
+    return tasks.get(spec.task)
+
+
 def _rng(spec: TrialSpec, stream: int) -> np.random.Generator:
     # Independent streams per (seed, trial, purpose): no dependence on order or workers.
     return np.random.default_rng([spec.seed, spec.index, stream])
@@ -260,7 +266,8 @@ def trial_asset(spec: TrialSpec):
 
         # Proportions kept: native size when it lies in the category's range, else the
         # largest dimension drawn in the range (mesh_io.metric_scale).
-        inst = mesh_io.load_mesh_instance(spec.mesh_path, spec.task, up_axis=spec.up_axis,
+        inst = mesh_io.load_mesh_instance(spec.mesh_path, _task(spec).category,
+                                          up_axis=spec.up_axis,
                                           size_u=float(_rng(spec, 3).uniform()))
         asset = scene_lib.ObjectAsset(np.asarray(inst.mesh.vertices, np.float64),
                                       np.asarray(inst.mesh.faces, np.int32), tuple(inst.pieces),
@@ -269,7 +276,7 @@ def trial_asset(spec: TrialSpec):
         return asset, f"{inst.name}@{largest:.3f}m"
     from ndfjax import shapes
 
-    params = shapes.sample_params(spec.task, spec.instance_seed)
+    params = shapes.sample_params(_task(spec).category, spec.instance_seed)
     return scene_lib.object_asset_from_shape(params), f"test-{spec.instance_seed}"
 
 
@@ -310,7 +317,7 @@ def sample_start_pose(spec: TrialSpec, vertices_obj: np.ndarray) -> np.ndarray:
         return T
     lim = np.pi / 3
     roll, pitch = rng.uniform(-lim, lim, 2)
-    yaw0 = rng.uniform(-lim, lim) if spec.task == "mug" else 0.0
+    yaw0 = rng.uniform(-lim, lim) if _task(spec).start_spin_in_arbitrary else 0.0
     R = _rot(2, rng.uniform(-np.pi, np.pi)) @ _rot(2, yaw0) @ _rot(1, pitch) @ _rot(0, roll)
     z_low = float(np.min(vertices_obj @ R[2]))
     T[:3, :3] = R
@@ -448,10 +455,9 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
 
         path = policy_env.ensure_parent(
             pathlib.Path(wcfg.mcap_dir) / f"{spec.task}_{spec.pose_mode}_{spec.index:04d}.mcap")
-        writer = episode_log.EpisodeWriter(path, task=spec.task, seed=spec.seed,
-                                           metadata={"trial": spec.index, "object": name,
-                                                     "object_category": spec.task,
-                                                     "pose_mode": spec.pose_mode})
+        meta = {"trial": spec.index, "object": name, "object_category": _task(spec).category,
+                "pose_mode": spec.pose_mode}
+        writer = episode_log.EpisodeWriter(path, task=spec.task, seed=spec.seed, metadata=meta)
     try:
         if writer is not None:
             policy_env.log_observation(writer, scene, obs.get("images"), obs["cloud"])

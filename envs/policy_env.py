@@ -411,7 +411,7 @@ def select_candidates(
 
     Args:
       scene: the scene (for the environment geoms and IK).
-      task: one of tasks.TASKS.
+      task: a registered task name (tasks.TASKS).
       T_world_tcp_grasp_all: (Mg, 4, 4) grasp starts' poses.
       grasp_energy: (Mg,).
       T_rel_all: (Mp, 4, 4) place starts' object motions.
@@ -648,12 +648,10 @@ def motion_config(scene: scene_lib.Scene, cfg: EpisodeConfig) -> robot.MotionCon
 
 
 def preplace_offset(scene: scene_lib.Scene, task: str) -> np.ndarray:
-    """(3,) pre-place offset from the place pose, world metres: a mug comes in along the peg
-    (from beyond its tip, threading the handle, as the demonstrator does), others from above."""
-    if tasks.task_spec(task).fixture == "rack":
-        _, d = tasks.peg_axis_world(scene.cfg.rack_pos_world)
-        return tasks.MUG_PREPLACE_ALONG_PEG_M * d
-    return np.array([0.0, 0.0, 0.10])
+    """(3,) pre-place offset from the place pose, world metres: the task's approach
+    (Task.preplace_offset_world, as the demonstrator's; a mug comes in along the peg, threading
+    the handle, others from above)."""
+    return tasks.get(task).preplace_offset_world(scene.cfg)
 
 
 class EpisodeInputs(NamedTuple):
@@ -775,7 +773,7 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
 
     Args:
       scene: the trial's scene, reset with the object held at T_world_obj_start.
-      task: one of tasks.TASKS.
+      task: a registered task name (tasks.TASKS).
       inputs: cloud and solve outputs (None fields: the earlier stage failed, recorded already).
       record: the record to fill (its failure_stage may already be set, e.g. "no_cloud").
       cfg: episode settings.
@@ -918,20 +916,21 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = 500, seed: 
                          ) -> np.ndarray:
     """n points uniform in a box around the fixture's functional part, in the fixture frame.
 
-    Rack: the bounding box of the peg, grown by 2 cm (the handle must go around it). Shelf: the
-    plate and the back wall, from 2 cm below the plate top up to the wall top (where an object
-    stands). The reference samples its query points in the rack or shelf mesh's bounding box; our
-    rack's pole and base are far from where the mug hangs, so the box is restricted to the peg.
+    The box is the joint bounding box of the fixture's `query_geoms`, adjusted by its
+    `query_box` (envs/tasks/fixtures.py). Rack: the peg's box, grown by 2 cm (the handle must go
+    around it). Shelf: the plate and the back wall, from 2 cm below the plate top up to the wall
+    top (where an object stands). The reference samples its query points in the rack or shelf
+    mesh's bounding box; our rack's pole and base are far from where the mug hangs, so the box
+    is restricted to the peg.
 
     Returns:
       (n, 3) float32 metres in the frame of tasks.T_world_fixture.
     """
     mujoco.mj_forward(scene.model, scene.data)
     T_fix = tasks.T_world_fixture(scene, task)
-    names = ("rack_peg",) if tasks.task_spec(task).fixture == "rack" else ("shelf_plate",
-                                                                           "shelf_wall")
+    fixture = tasks.get(task).fixture
     corners = []
-    for name in names:
+    for name in fixture.query_geoms:
         g = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_GEOM, name)
         if g < 0:
             raise ValueError(f"the scene has no geom {name!r} for task {task!r}")
@@ -940,11 +939,7 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = 500, seed: 
         s = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
         corners.append((s * h) @ prim.T_world_geom[:3, :3].T + prim.T_world_geom[:3, 3])
     c = np.concatenate(corners)
-    lo, hi = c.min(0), c.max(0)
-    if names[0] == "rack_peg":
-        lo, hi = lo - 0.02, hi + 0.02
-    else:
-        lo[2] = scene.cfg.shelf_pos_world[2] - 0.02
+    lo, hi = fixture.query_box(c.min(0), c.max(0), scene.cfg)
     pts_world = np.random.default_rng(seed).uniform(lo, hi, (n, 3))
     T_fix_world = np.linalg.inv(T_fix)
     return (pts_world @ T_fix_world[:3, :3].T + T_fix_world[:3, 3]).astype(np.float32)
@@ -991,7 +986,7 @@ def _record_task(d, where: str, task: str | None) -> str | None:
     if rec_task is not None:
         rec_task = str(rec_task)
         if rec_task not in tasks.TASKS:
-            raise ValueError(f"{where}: task {rec_task!r} is not one of {tasks.TASKS}")
+            raise ValueError(f"{where}: task {rec_task!r} is not one of {tasks.names()}")
         if task is not None and rec_task != task:
             raise ValueError(f"{where} is a {rec_task!r} demonstration, not {task!r}; one demo "
                              "set holds one task's demonstrations")
@@ -1019,7 +1014,7 @@ def demo_set_from_records(demos: Sequence[Any], task: str | None = None,
         raise ValueError(f"no demonstrations given{' in ' + source if source else ''}; record "
                          "some with python -m experiments.collect_demos")
     if task is not None and task not in tasks.TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of {tasks.TASKS}")
+        raise ValueError(f"unknown task {task!r}; choose one of {tasks.names()}")
     clouds, Tg, Trel, Tf = [], [], [], []
     for i, d in enumerate(demos):
         where = f"{source + ': ' if source else ''}demonstration {i}"
@@ -1067,7 +1062,7 @@ def load_demo_set(folder: str | pathlib.Path, task: str | None = None) -> DemoSe
     from envs import demonstrator  # written by another engineer; imported when demos are used
 
     if task is not None and task not in tasks.TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of {tasks.TASKS}")
+        raise ValueError(f"unknown task {task!r}; choose one of {tasks.names()}")
     folder = pathlib.Path(folder)
     if not folder.is_dir():
         raise ValueError(f"demo folder {folder} does not exist; record demos with "
@@ -1138,7 +1133,7 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
 
     Args:
       scene: the scene, reset with the object held at T_world_obj_start.
-      task: one of tasks.TASKS.
+      task: a registered task name (tasks.TASKS).
       params, net_cfg: the network.
       policy_cfg: ndfjax.policy.PolicyConfig.
       targets: ndfjax.policy.Targets.
@@ -1163,7 +1158,7 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
         writer = episode_log.EpisodeWriter(
             ensure_parent(mcap_path), task=task, seed=int(record.seed),
             metadata={"trial": record.trial, "object": record.object_name,
-                      "object_category": tasks.task_spec(task).category,
+                      "object_category": tasks.get(task).category,
                       "pose_mode": record.pose_mode})
     try:
         t0 = time.perf_counter()

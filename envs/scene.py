@@ -33,8 +33,6 @@ from ndfjax import cameras as cameras_lib
 
 PANDA_XML = pathlib.Path(__file__).resolve().parent.parent / "mjcf" / "panda.xml"
 
-TASKS = ("mug", "bowl", "bottle")
-
 # Table: the top is the plane z = 0; 1.4 x 1.0 m so that the Panda's base plate (which reaches
 # 0.15 m behind the base axis) stands fully on it at x = -0.55.
 TABLE_HEIGHT = 0.75
@@ -66,11 +64,6 @@ SHELF_PLATE_HALF = (0.15, 0.07, 0.01)
 SHELF_WALL_HEIGHT = 0.12
 SHELF_WALL_THICKNESS = 0.02
 
-# Object densities (kg/m^3) by category; the meshes of ndfjax.shapes are the material volume
-# (thin walls for mugs and bowls), so the material density applies: glazed ceramic ~2000 kg/m^3.
-# Bottles: a solid shape standing for a filled bottle, water-like 1000 kg/m^3.
-DEFAULT_DENSITY_KG_M3 = {"mug": 2000.0, "bowl": 2000.0, "bottle": 1000.0}
-
 # Sliding friction of the object's collision pieces: ceramic/plastic on rubber pads; the pads (1.8)
 # dominate in grasps since MuJoCo takes the larger coefficient of a pair.
 OBJECT_FRICTION = (1.0, 0.005, 0.0001)
@@ -88,11 +81,11 @@ class SceneConfig:
     """How to build a scene.
 
     Attributes:
-      task: one of TASKS; "mug" places the rack, "bowl" and "bottle" the shelf.
-      include_rack_and_shelf: place both fixtures whatever the task.
+      task: a registered task name (envs.tasks.TASKS); the scene holds its fixture.
+      include_rack_and_shelf: place every fixture (envs.tasks.FIXTURES) whatever the task.
       rack_pos_world: (x, y, z) of the rack's base centre on the table, metres.
       shelf_pos_world: (x, y) of the shelf plate centre and z of its top surface, metres.
-      object_density_kg_m3: density of the object; None takes DEFAULT_DENSITY_KG_M3[task].
+      object_density_kg_m3: density of the object; None takes the task's density_kg_m3.
       timestep: physics timestep, seconds.
       cone: "elliptic" (better grasp stability, the default) or "pyramidal".
       impratio: frictional-to-normal impedance ratio (>1 reduces slip with elliptic cones).
@@ -116,8 +109,11 @@ class SceneConfig:
     hold_solref_timeconst: float = 0.004
 
     def __post_init__(self):
-        if self.task not in TASKS:
-            raise ValueError(f"SceneConfig.task={self.task!r}; choose one of {TASKS}")
+        # envs.tasks imports this module (layout constants, contacts), so it is imported here.
+        from envs import tasks
+
+        if self.task not in tasks.TASKS:
+            raise ValueError(f"SceneConfig.task={self.task!r}; choose one of {tasks.names()}")
         if self.cone not in ("elliptic", "pyramidal"):
             raise ValueError(f"SceneConfig.cone={self.cone!r}; choose 'elliptic' or 'pyramidal'")
         if self.timestep <= 0:
@@ -271,50 +267,6 @@ def _add_world_geoms(spec: mujoco.MjSpec) -> None:
                     material="table_mat", contype=1, conaffinity=1)
 
 
-def _add_rack(spec: mujoco.MjSpec, pos_world) -> None:
-    body = spec.worldbody.add_body(name="rack", pos=list(pos_world))
-    kw = dict(material="fixture_mat", contype=1, conaffinity=1)
-    body.add_geom(name="rack_base", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(RACK_BASE_HALF),
-                  pos=[0, 0, RACK_BASE_HALF[2]], **kw)
-    z0 = 2 * RACK_BASE_HALF[2]
-    # Capsule end caps: the axis stops one radius short so that the pole top is at 38 cm.
-    body.add_geom(name="rack_pole", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                  size=[RACK_POLE_RADIUS, 0, 0],
-                  fromto=[0, 0, z0, 0, 0, RACK_POLE_HEIGHT - RACK_POLE_RADIUS], **kw)
-    el = np.deg2rad(RACK_PEG_ELEVATION_DEG)
-    dxy = np.asarray(RACK_PEG_DIR_XY, float) / np.linalg.norm(RACK_PEG_DIR_XY)
-    direction = np.array([dxy[0] * np.cos(el), dxy[1] * np.cos(el), np.sin(el)])
-    start = np.array([0.0, 0.0, RACK_PEG_HEIGHT])
-    # The peg starts on the pole axis; it sticks out RACK_PEG_LENGTH from the pole surface.
-    end = start + direction * (RACK_POLE_RADIUS + RACK_PEG_LENGTH - RACK_PEG_RADIUS)
-    body.add_geom(name="rack_peg", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[RACK_PEG_RADIUS, 0, 0],
-                  fromto=[*start, *end], **kw)
-    body.add_site(name="rack_peg_base", pos=list(start + direction * RACK_POLE_RADIUS),
-                  size=[0.005, 0, 0], group=5)
-    body.add_site(name="rack_peg_tip", pos=list(end + direction * RACK_PEG_RADIUS),
-                  size=[0.005, 0, 0], group=5)
-
-
-def _add_shelf(spec: mujoco.MjSpec, pos_world) -> None:
-    x, y, top = (float(v) for v in pos_world)
-    if top <= 2 * SHELF_PLATE_HALF[2]:
-        raise ValueError(f"shelf top height {top} m must be above the plate thickness "
-                         f"{2 * SHELF_PLATE_HALF[2]} m")
-    body = spec.worldbody.add_body(name="shelf", pos=[x, y, 0.0])
-    kw = dict(material="fixture_mat", contype=1, conaffinity=1)
-    px, py, pz = SHELF_PLATE_HALF
-    body.add_geom(name="shelf_plate", type=mujoco.mjtGeom.mjGEOM_BOX, size=[px, py, pz],
-                  pos=[0, 0, top - pz], **kw)
-    wall_half = [px, 0.5 * SHELF_WALL_THICKNESS, 0.5 * SHELF_WALL_HEIGHT]
-    body.add_geom(name="shelf_wall", type=mujoco.mjtGeom.mjGEOM_BOX, size=wall_half,
-                  pos=[0, -py + wall_half[1], top + wall_half[2]], **kw)
-    leg_half = 0.5 * (top - 2 * pz)
-    for i, sx in enumerate((-1, 1)):
-        body.add_geom(name=f"shelf_leg{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                      size=[0.01, py, leg_half], pos=[sx * (px - 0.01), 0, leg_half], **kw)
-    body.add_site(name="shelf_surface", pos=[0, 0, top], size=[0.005, 0, 0], group=5)
-
-
 def _add_object(spec: mujoco.MjSpec, asset: ObjectAsset, density: float, cfg: SceneConfig) -> float:
     import trimesh  # host-side geometry only
 
@@ -397,14 +349,15 @@ def build_spec(cfg: SceneConfig, obj: ObjectAsset | None = None) -> tuple[mujoco
                                   quat=_mat_to_quat(cam.R_world_cam).tolist(), fovy=cam.fovy_deg,
                                   resolution=[cam.width, cam.height])
 
+    from envs import tasks  # imported here: envs.tasks imports this module
+
+    task = tasks.get(cfg.task)
     _add_world_geoms(spec)
-    if cfg.task == "mug" or cfg.include_rack_and_shelf:
-        _add_rack(spec, cfg.rack_pos_world)
-    if cfg.task != "mug" or cfg.include_rack_and_shelf:
-        _add_shelf(spec, cfg.shelf_pos_world)
+    for fixture in tasks.FIXTURES if cfg.include_rack_and_shelf else (task.fixture,):
+        fixture.build(spec, cfg)
     mass = 0.0
     if obj is not None:
-        density = (DEFAULT_DENSITY_KG_M3[cfg.task] if cfg.object_density_kg_m3 is None
+        density = (task.density_kg_m3 if cfg.object_density_kg_m3 is None
                    else float(cfg.object_density_kg_m3))
         if density <= 0:
             raise ValueError(f"object density {density} kg/m^3 must be positive")
@@ -421,6 +374,11 @@ def _geoms_of_bodies(model: mujoco.MjModel, pred) -> frozenset[int]:
 def _geoms_named(model: mujoco.MjModel, pred) -> frozenset[int]:
     return frozenset(g for g in range(model.ngeom)
                      if pred(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""))
+
+
+def geoms_with_prefix(model: mujoco.MjModel, prefix: str) -> frozenset[int]:
+    """Ids of the geoms whose names start with `prefix` (a fixture's "rack_", "shelf_")."""
+    return _geoms_named(model, lambda n: n.startswith(prefix))
 
 
 def build_scene(cfg: SceneConfig | None = None, obj: ObjectAsset | None = None) -> Scene:
@@ -465,8 +423,8 @@ def build_scene(cfg: SceneConfig | None = None, obj: ObjectAsset | None = None) 
         finger_geoms=_geoms_of_bodies(model, lambda n: n in finger_bodies),
         table_geoms=_geoms_named(model, lambda n: n.startswith("table_")),
         floor_geom=gid("floor"),
-        rack_geoms=_geoms_named(model, lambda n: n.startswith("rack_")),
-        shelf_geoms=_geoms_named(model, lambda n: n.startswith("shelf_")),
+        rack_geoms=geoms_with_prefix(model, "rack_"),
+        shelf_geoms=geoms_with_prefix(model, "shelf_"),
         object_geoms=object_geoms, object_visual_geom=visual,
         default_contype=model.geom_contype.copy(),
         default_conaffinity=model.geom_conaffinity.copy())

@@ -37,7 +37,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 @dataclasses.dataclass(frozen=True)
 class CollectConfig:
     """Attributes:
-      task: one of envs.tasks.TASKS.
+      task: a registered task name (envs.tasks.TASKS).
       n: demonstrations to keep.
       out_dir: output folder; default demos/<task>.
       seed: offset into the training seeds (the first episode uses split_seeds("train")[seed]).
@@ -153,7 +153,7 @@ def main(cfg: CollectConfig) -> dict:
     """
     from envs import tasks
 
-    tasks.task_spec(cfg.task)
+    tasks.get(cfg.task)
     out = pathlib.Path(cfg.out_dir or f"demos/{cfg.task}")
     png = pathlib.Path(f"results/demo_{cfg.task}.png" if cfg.png is None else cfg.png) \
         if cfg.png != "" else None
@@ -248,7 +248,7 @@ if __name__ == "__main__":
     from envs import tasks as tasks_lib
 
     if args.task not in tasks_lib.TASKS:
-        parser.error(f"unknown --task {args.task!r}; choose one of {list(tasks_lib.TASKS)}")
+        parser.error(f"unknown --task {args.task!r}; choose one of {list(tasks_lib.names())}")
     try:
         cfg = CollectConfig(task=args.task, n=args.n, out_dir=args.out, seed=args.seed,
                             workers=args.workers, max_attempts=args.max_attempts, png=args.png,

@@ -82,9 +82,9 @@ def group_runs(runs: Sequence[dict]) -> list[Group]:
         g = groups.setdefault((label, kind), Group(label, kind, cfg))
         g.records.extend(run["records"])
         g.seeds.append(seed)
-    from envs.scene import TASKS
+    from envs import tasks
 
-    order = {t: i for i, t in enumerate(TASKS)}
+    order = {t: i for i, t in enumerate(tasks.TASKS)}
     return sorted(groups.values(), key=lambda g: (
         g.kind != "test", order.get(g.config["task"], 99), _POSE_ORDER.get(g.config["pose"], 9),
         g.label))

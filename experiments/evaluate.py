@@ -25,7 +25,7 @@ import sys
 import time
 
 from envs import evaluation
-from envs.scene import TASKS
+from envs import tasks as tasks_lib
 
 
 def main(cfg: evaluation.EvalConfig) -> dict:
@@ -89,8 +89,9 @@ def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = Tru
 
 def expand(cfg: evaluation.EvalConfig, task: str, pose: str,
            seeds=None) -> list[evaluation.EvalConfig]:
-    """The cells of `--task` x `--pose` x `--seeds` ("all" = every task / pose)."""
-    tasks = TASKS if task == "all" else (task,)
+    """The cells of `--task` x `--pose` x `--seeds` ("all" = the reference's three tasks,
+    envs.tasks.PAPER_TASKS, and every pose; another registered task is named on its own)."""
+    tasks = tasks_lib.PAPER_TASKS if task == "all" else (task,)
     poses = evaluation.POSE_MODES if pose == "all" else (pose,)
     seeds = (cfg.seed,) if seeds is None else tuple(seeds)
     return [dataclasses.replace(cfg, task=t, pose=p, seed=s)
@@ -112,7 +113,8 @@ def _int_at_least(lo: int):
 
 def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="mug", choices=(*TASKS, "all"))
+    p.add_argument("--task", default="mug", choices=(*tasks_lib.TASKS, "all"),
+                   help="a registered task, or all = the reference's three (mug bowl bottle)")
     p.add_argument("--pose", default="upright", choices=(*evaluation.POSE_MODES, "all"))
     p.add_argument("--trials", type=_int_at_least(1), default=100, help="per cell and seed")
     p.add_argument("--seeds", type=_int_at_least(0), nargs="+",
@@ -158,8 +160,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         p.error(f"--mesh: {err}")
     seeds = [a.seed] if a.seed is not None else a.seeds
     cfg = evaluation.EvalConfig(
-        task=TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials, seed=seeds[0],
-        workers=a.workers,
+        task=tasks_lib.PAPER_TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials,
+        seed=seeds[0], workers=a.workers,
         preset=a.preset, select=not a.no_select, grasp_refine=True if a.grasp_refine else None,
         physical=not a.teleport_only, meshes=meshes, demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,

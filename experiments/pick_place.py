@@ -54,7 +54,7 @@ class PickPlaceConfig:
 
         unknown = [t for t in self.tasks if t not in tasks.TASKS]
         if unknown or not self.tasks:
-            raise ValueError(f"unknown tasks {unknown}; choose from {list(tasks.TASKS)}.")
+            raise ValueError(f"unknown tasks {unknown}; choose from {list(tasks.names())}.")
         if self.preset not in ("cpu", "gpu", "reference"):
             raise ValueError(f"unknown preset {self.preset!r}; choose cpu, gpu or reference.")
         if self.pose not in ("upright", "arbitrary"):
@@ -114,7 +114,8 @@ def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
 
     p = argparse.ArgumentParser(prog="python -m experiments.pick_place",
                                 description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=list(tasks_lib.TASKS), choices=tasks_lib.TASKS)
+    p.add_argument("--tasks", nargs="+", default=list(tasks_lib.PAPER_TASKS),
+                   choices=tasks_lib.names())
     p.add_argument("--preset", default="cpu", choices=("cpu", "gpu", "reference"))
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (>= 0)")
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))

@@ -22,6 +22,7 @@ import numpy as np
 
 from envs import render as render_lib
 from envs import scene as scene_lib
+from envs import tasks as tasks_lib
 from ndfjax import shapes
 
 
@@ -32,7 +33,7 @@ class ShowSceneConfig:
     camera: str = "cam0"
     seed: int = 0
     out_dir: str = "results"
-    tasks: tuple[str, ...] = scene_lib.TASKS
+    tasks: tuple[str, ...] = tasks_lib.PAPER_TASKS
     width: int = 640
     height: int = 480
     bench: bool = False
@@ -52,7 +53,8 @@ def main(cfg: ShowSceneConfig) -> list[pathlib.Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for task in cfg.tasks:
-        asset = scene_lib.object_asset_from_shape(shapes.sample_params(task, cfg.seed))
+        category = tasks_lib.get(task).category
+        asset = scene_lib.object_asset_from_shape(shapes.sample_params(category, cfg.seed))
         sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task), asset)
         rgb = render_rgb(sc, cfg.camera, cfg.width, cfg.height)
         path = out / f"scene_{task}.png"

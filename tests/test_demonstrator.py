@@ -27,7 +27,7 @@ def _synthetic_demo(task="bowl", seed=4) -> demo_lib.Demo:
     T_place = tasks.shelf_place_pose(shapes.sample_params(spec.category, seed))
     return demo_lib.Demo(
         format_version=demo_lib.FORMAT_VERSION, task=task, category=spec.category,
-        fixture=spec.fixture, seed=seed,
+        fixture=spec.fixture.name, seed=seed,
         cloud_world=(rng.normal(size=(1000, 3)) * 0.05).astype(np.float32),  # metres
         T_world_obj_start=T, T_world_tcp_grasp=T @ T, T_world_obj_place=T_place,
         T_place_rel=T_place @ np.linalg.inv(T), T_world_fixture=np.eye(4),

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from envs import scene as scene_lib
+from envs import tasks
 from ndfjax import cameras as cameras_lib
 
 _POSE_TOL = 1e-9  # qpos round trip through a quaternion, float64
@@ -39,12 +40,14 @@ def box_scene():
                                  scene_lib.box_asset((0.03, 0.02, 0.05)))
 
 
-@pytest.mark.parametrize("task", scene_lib.TASKS)
+@pytest.mark.parametrize("task", tasks.TASKS)
 def test_compiles_per_task_with_fixtures_and_names(task):
-    """Each task compiles; mug has the rack, bowl/bottle the shelf; named geom sets are filled."""
+    """Each task compiles with its own fixture only (mug: the rack, bowl/bottle: the shelf);
+    named geom sets are filled."""
     sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task))
-    assert (len(sc.rack_geoms) > 0) == (task == "mug")
-    assert (len(sc.shelf_geoms) > 0) == (task != "mug")
+    for fixture in tasks.FIXTURES:
+        assert bool(fixture.geoms(sc)) == (fixture is tasks.get(task).fixture), fixture.name
+    assert sc.rack_geoms == tasks.RACK.geoms(sc) and sc.shelf_geoms == tasks.SHELF.geoms(sc)
     assert len(sc.robot_geoms) > 10 and sc.finger_pad_geoms <= sc.finger_geoms <= sc.robot_geoms
     assert len(sc.table_geoms) == 5 and sc.floor_geom >= 0
     assert not sc.has_object and sc.model.nmat >= 1
@@ -94,7 +97,7 @@ def test_object_insertion_and_pose_round_trip(box_scene):
     """The stand-in box gets mass = volume x density, and set/get pose round-trips."""
     sc = box_scene
     vol = 0.06 * 0.04 * 0.10
-    assert sc.object_mass_kg == pytest.approx(vol * scene_lib.DEFAULT_DENSITY_KG_M3["mug"])
+    assert sc.object_mass_kg == pytest.approx(vol * tasks.get("mug").density_kg_m3)
     assert sc.model.body_mass[sc.object_body] == pytest.approx(sc.object_mass_kg)
     assert len(sc.object_geoms) == 1 and sc.object_visual_geom not in sc.object_geoms
     assert sc.model.geom_group[sc.object_visual_geom] <= 2
@@ -184,12 +187,12 @@ def _shapes_ready():
 
 
 @pytest.mark.skipif(not _shapes_ready(), reason="ndfjax.shapes has no mesh/collision_pieces yet")
-@pytest.mark.parametrize("task", scene_lib.TASKS)
+@pytest.mark.parametrize("task", tasks.TASKS)
 def test_shape_instances_insert_hold_and_rest(task):
     """A shapes.py instance of each category inserts, is held, and rests upright when released."""
     from ndfjax import shapes
 
-    params = shapes.sample_params(task, 0)
+    params = shapes.sample_params(tasks.get(task).category, 0)
     sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task),
                                scene_lib.object_asset_from_shape(params))
     assert sc.object_mass_kg > 0 and len(sc.object_geoms) >= 1

@@ -26,7 +26,7 @@ _SEED = 3  # a training instance; any seed works, fixed for reproducibility
 def scenes():
     out = {}
     for task in tasks.TASKS:
-        params = shapes.sample_params(task, _SEED)
+        params = shapes.sample_params(tasks.get(task).category, _SEED)
         sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task),
                                    scene_lib.object_asset_from_shape(params))
         out[task] = (sc, params)

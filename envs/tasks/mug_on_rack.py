@@ -1,0 +1,115 @@
+"""Task "mug": hang a mug on the rack's peg by its handle (the reference's mug task).
+
+Place pose (`mug_place_pose`): the handle's hole (`shapes.semantic_frames` T_obj_handle) centred
+on the peg axis, the hole axis along the peg, the mug turned about the peg so that its centre of
+mass hangs straight below the hole (the equilibrium, so the mug barely swings when released).
+Pre-place: back out along the peg beyond its tip, so that the straight place motion threads the
+handle onto the peg. Expert: rim grasps from above at the rim point that is straight above the
+mug's axis once it hangs (see `expert_plans`). Success: touching the rack, the centre of mass
+not below the peg base by more than 0.15 m; no upright condition.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from envs import scene as scene_lib
+from envs.tasks import fixtures, grasps, keypoints
+from envs.tasks.protocol import CameraView, Task
+from ndfjax import shapes
+
+# Where the mug's hole centre sits on the peg: distance along the peg axis from the pole axis (m).
+# The peg sticks out 0.15 m from the pole surface (0.175 m from its axis); 0.11 m leaves the
+# handle ring clear of both the pole and the tip.
+MUG_HOLE_ALONG_PEG_M = 0.11
+# Pre-place offset of the mug: back out along the peg, beyond the tip, so that the straight
+# place motion threads the handle onto the peg.
+MUG_PREPLACE_ALONG_PEG_M = 0.12
+
+
+def mug_place_pose(params: shapes.ShapeParams, com_obj: np.ndarray | None = None,
+                   rack_pos_world: Sequence[float] = scene_lib.RACK_POS_WORLD,
+                   hole_along_peg_m: float = MUG_HOLE_ALONG_PEG_M) -> np.ndarray:
+    """T_world_obj (4, 4) of a mug hung on the peg: handle hole centred on the peg axis.
+
+    The handle frame's z (the hole axis) points along the peg toward the pole, its origin (the
+    hole centre) lies on the peg axis `hole_along_peg_m` from the pole axis, and the mug is turned
+    about the peg so that its centre of mass lies straight below the hole (in the plane across the
+    peg), where gravity exerts no torque about the peg.
+
+    Args:
+      params: a mug's ShapeParams.
+      com_obj: (3,) centre of mass in the object frame; None computes it from shapes.mesh.
+      rack_pos_world: (3,) rack base centre, metres.
+      hole_along_peg_m: hole centre's distance from the pole axis along the peg, metres.
+    """
+    if shapes.category_name(params) != "mug":
+        raise ValueError(f"mug_place_pose needs a mug, got a {shapes.category_name(params)}")
+    frames = shapes.semantic_frames(params)
+    T_obj_handle = frames["T_obj_handle"]
+    if com_obj is None:
+        com_obj = np.asarray(shapes.mesh(params).center_mass)
+    origin, d = fixtures.peg_axis_world(rack_pos_world)
+    up = np.array([0.0, 0.0, 1.0])
+    u = up - np.dot(up, d) * d  # world up, projected across the peg
+    u /= np.linalg.norm(u)
+    # Base frame B: x = u (from the mug body toward the handle = up), z = -d (hole axis).
+    z_b = -d
+    x_b = u
+    R_world_b = np.stack([x_b, np.cross(z_b, x_b), z_b], axis=1)
+    # Centre of mass relative to the hole, in the handle frame; turn about z by alpha so that its
+    # component across the hole axis points along -x_B (straight down across the peg).
+    c_h = T_obj_handle[:3, :3].T @ (np.asarray(com_obj, np.float64) - T_obj_handle[:3, 3])
+    alpha = np.pi - np.arctan2(c_h[1], c_h[0])
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+    T_world_handle = np.eye(4)
+    T_world_handle[:3, :3] = R_world_b @ Rz
+    T_world_handle[:3, 3] = origin + hole_along_peg_m * d
+    return T_world_handle @ np.linalg.inv(T_obj_handle)
+
+
+def preplace_offset_world(scene_cfg: scene_lib.SceneConfig) -> np.ndarray:
+    """(3,) world offset of the pre-place pose: MUG_PREPLACE_ALONG_PEG_M out along the peg."""
+    _, d = fixtures.peg_axis_world(scene_cfg.rack_pos_world)
+    return MUG_PREPLACE_ALONG_PEG_M * d
+
+
+def expert_plans(params: shapes.ShapeParams, T_world_obj_start: np.ndarray,
+                 scene_cfg: scene_lib.SceneConfig, com_obj: np.ndarray | None = None
+                 ) -> list[grasps.Plan]:
+    """Rim grasps at the rim point above the hung mug's axis (and +-20 degrees), both finger
+    orders, each with the hung place pose."""
+    T_place = mug_place_pose(params, com_obj, scene_cfg.rack_pos_world)
+    off = preplace_offset_world(scene_cfg)
+    # The rim point that is straight above the mug's axis once it hangs: there the closing
+    # line is vertical at the place, the centre of mass hangs below the pinch and gravity
+    # cannot roll the thin wall between the pads (it does at 90 degrees from the handle,
+    # where the pinch axis is 40 degrees from vertical). It lies ~50 degrees from the handle.
+    up_obj = T_place[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    phi_up = float(np.arctan2(up_obj[1], up_obj[0]))
+    plans = []
+    for dphi in (0.0, 0.35, -0.35):
+        phi = phi_up + dphi
+        if abs(np.angle(np.exp(1j * phi))) < np.deg2rad(
+                grasps.MUG_MIN_GRASP_ANGLE_FROM_HANDLE_DEG):
+            continue
+        e = np.array([np.cos(phi), np.sin(phi), 0.0])
+        gs, half = grasps.rim_grasps(params, T_world_obj_start, [e])
+        for i, T_g in enumerate(gs):
+            plans.append(grasps.Plan(T_g, T_place, off, half + grasps.PRECLOSE_GAP_M,
+                                     f"rim{np.rad2deg(phi):+.0f}deg_flip{i}"))
+    return plans
+
+
+TASK = Task(
+    name="mug", category="mug", fixture=fixtures.RACK, upright_required=False,
+    # A hung mug's centre of mass is at most ~0.1 m below the hole, which is above the peg base.
+    min_height_margin_m=0.15,
+    # The meshes of ndfjax.shapes are the material volume (thin walls): glazed ceramic.
+    density_kg_m3=2000.0,
+    expert_plans=expert_plans, preplace_offset_world=preplace_offset_world,
+    view=CameraView(lookat_above_fixture_m=0.2, azimuth_deg=200.0),
+    start_spin_in_arbitrary=True, keypoints=keypoints.mug_keypoints)

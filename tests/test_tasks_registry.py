@@ -1,0 +1,101 @@
+"""Tests of the task registry and protocol (envs/tasks/): lookups and their errors, registering
+a task, and properties every registered task must have (so a new task module is checked by
+these tests without new code): the expert has candidates whose place pose passes the task's own
+teleport check, and the expert's and the policy's pre-place approach are the task's one
+definition. Also that no code outside the task modules branches on a task's name."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import dataclasses
+import pathlib
+import re
+
+import numpy as np
+import pytest
+
+from envs import demonstrator as demo_lib
+from envs import policy_env, tasks
+from envs import scene as scene_lib
+from envs.tasks import registry
+from ndfjax import shapes
+
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_lookup_by_name_and_by_value():
+    for name, task in tasks.TASKS.items():
+        assert tasks.get(name) is task and tasks.get(task) is task and task.name == name
+    assert tasks.names()[:3] == tasks.PAPER_TASKS
+    assert tasks.task_spec is tasks.get  # the former name keeps working
+
+
+def test_unknown_task_error_lists_the_known_names():
+    with pytest.raises(ValueError) as err:
+        tasks.get("cup_on_saucer")
+    for name in tasks.names():
+        assert repr(name) in str(err.value)
+
+
+def test_register_adds_a_task_and_refuses_a_clash():
+    new = dataclasses.replace(tasks.get("bowl"), name="test_bowl_copy")
+    try:
+        assert tasks.register(new) is new
+        assert "test_bowl_copy" in tasks.TASKS and tasks.get("test_bowl_copy") is new
+        assert scene_lib.SceneConfig(task="test_bowl_copy").task == "test_bowl_copy"
+        tasks.register(new)  # the same value again is a no-op
+        with pytest.raises(ValueError, match="registered already"):
+            tasks.register(dataclasses.replace(new, density_kg_m3=1.0))
+        with pytest.raises(TypeError):
+            tasks.register("bowl")
+    finally:
+        registry._REGISTRY.pop("test_bowl_copy", None)
+    assert "test_bowl_copy" not in tasks.TASKS
+
+
+def _first_instance_with_plans(task, cfg):
+    for seed in shapes.split_seeds("train", 10):
+        params = shapes.sample_params(task.category, seed)
+        T0 = demo_lib.start_pose(seed)
+        plans = demo_lib.candidate_plans(task.name, params, T0, cfg)
+        if plans:
+            return seed, params, T0, plans
+    raise AssertionError(f"task {task.name!r}: no training instance of 10 has an expert plan")
+
+
+@pytest.mark.parametrize("name", tasks.TASKS)
+def test_every_task_has_expert_plans_that_its_teleport_check_accepts(name):
+    """The first candidate's place pose passes the task's teleport check, its grasp and place
+    poses are rigid, and every candidate approaches the place as the policy does."""
+    task = tasks.get(name)
+    cfg = scene_lib.SceneConfig(task=name)
+    seed, params, T0, plans = _first_instance_with_plans(task, cfg)
+    sc = scene_lib.build_scene(cfg, scene_lib.object_asset_from_shape(params))
+    scene_lib.reset_to_home(sc, T0)
+    for plan in plans:
+        for T in (plan.T_world_tcp_grasp, plan.T_world_obj_place):
+            np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+        np.testing.assert_array_equal(plan.preplace_offset_world,
+                                      policy_env.preplace_offset(sc, name))
+    chk = tasks.check_place_teleport(sc, name, plans[0].T_world_obj_place)
+    assert chk.success, (name, seed, chk.reason)
+    assert tasks.fixture_geoms(sc, name) == task.fixture.geoms(sc)
+
+
+# `task == "mug"`, `fixture == "rack"`, `cat in ("mug", ...)`, `"mug" == task` (not `task == "all"`,
+# the command lines' word for the paper's three tasks).
+_BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["'](?!all["'])"""
+                     r"""|\bin\s*\(\s*["'](mug|bowl|bottle)["']"""
+                     r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*(==|!=)""")
+
+
+def test_no_code_outside_the_task_modules_branches_on_a_task_name():
+    hits = []
+    for folder in ("envs", "experiments"):
+        for path in sorted((_ROOT / folder).glob("*.py")):
+            for i, line in enumerate(path.read_text().splitlines(), 1):
+                if _BRANCH.search(line):
+                    hits.append(f"{path.relative_to(_ROOT)}:{i}: {line.strip()}")
+    assert not hits, "branch on a task outside envs/tasks/ (use the Task's attributes):\n" + \
+        "\n".join(hits)
