@@ -242,14 +242,16 @@ def test_compressed_results_are_read_and_guarded(tmp_path):
         eval_report.load_runs(tmp_path)
 
 
-def test_evaluate_cli_seeds_and_flag_validation(capsys):
+def test_evaluate_cli_seeds_and_flag_validation(capsys, tmp_path):
     from experiments import evaluate
 
-    cfgs = evaluate.parse_args(["--task", "all", "--pose", "any", "--trials", "3"])
+    # An empty --out-dir: the committed results/ holds these cells (replaced only with --force).
+    out = ["--out-dir", str(tmp_path)]
+    cfgs = evaluate.parse_args(["--task", "all", "--pose", "any", "--trials", "3", *out])
     assert [(c.task, c.seed) for c in cfgs] == [(t, s) for s in evaluation.TEST_SEEDS
                                                 for t in ("mug", "bowl", "bottle")]
     assert {c.pose for c in cfgs} == {"any"}
-    assert [c.seed for c in evaluate.parse_args(["--seed", "0"])] == [0]
+    assert [c.seed for c in evaluate.parse_args(["--seed", "0", *out])] == [0]
     for bad in (["--workers", "0"], ["--workers", "-3"], ["--max-ik-checks", "-5"],
                 ["--seeds", "-1"], ["--trials", "0"]):
         with pytest.raises(SystemExit):
