@@ -7,9 +7,8 @@ Tasks (`TASKS`: name -> `Task`; `get(name)`):
 the reference's three (PAPER_TASKS: the evaluation's `--task all` and the committed tables), and
 any other task module of this package (docs/TASKS.md lists them). Each is a `protocol.Task`
 (fixture, place rule, pre-place approach, the expert's candidates, the checks' rules, camera
-view, ...); envs/tasks/fixtures.py holds the rack and the
-shelf, grasps.py the expert's grasp geometry, keypoints.py the DON baseline's keypoints and
-checks.py the grasp and place checks.
+view, ...); fixtures.py holds the rack and the shelf, grasps.py the expert's grasp geometry,
+keypoints.py the DON baseline's keypoints and checks.py the grasp and place checks.
 
 A new task is one module here that defines `TASK = Task(...)` (found at import, after the
 paper's three, by module name), or `register(Task(...))` from anywhere. Code outside the task
