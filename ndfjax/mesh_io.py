@@ -674,7 +674,7 @@ def grid_sdf(grid: VoxelGrid, p_obj: jax.Array) -> jax.Array:
     return val + dout
 
 
-def _greedy_boxes(occ: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def greedy_boxes(occ: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Cover the True voxels exactly by disjoint boxes [lo, hi) of voxel indices, greedily."""
     todo = occ.copy()
     boxes = []
@@ -704,7 +704,7 @@ def box_pieces(mesh, pitch_m: float) -> list[CollisionPiece]:
     occ_f = _column_occupancy(mesh, lo + 0.5 * fine, fine, tuple(2 * n))
     occ = occ_f.reshape(n[0], 2, n[1], 2, n[2], 2).any(axis=(1, 3, 5))
     pieces = []
-    for a, b in _greedy_boxes(occ):
+    for a, b in greedy_boxes(occ):
         box_lo, box_hi = lo + a * pitch_m, lo + b * pitch_m
         pieces.append(
             CollisionPiece(

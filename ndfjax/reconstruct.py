@@ -6,8 +6,8 @@ occupancy probability is evaluated on a regular grid around the cloud, and
 * `reconstruct` extracts the `level` iso-surface with marching cubes (PyMCubes, the classic
   Lorensen-Cline algorithm: `mcubes.marching_cubes`), keeping connected pieces of at least
   `min_component_frac` of the faces, so that specks of the field far from the object go;
-* `box_pieces` turns the occupied cells into a few axis-aligned boxes (greedy merging of runs,
-  then rows, then slabs of occupied voxels at `piece_voxel_m`), the convex pieces a physics
+* `box_pieces` turns the occupied cells into disjoint axis-aligned boxes (greedy merging of
+  voxels at `piece_voxel_m`, as `mesh_io` does for external meshes), the convex pieces a physics
   engine needs for a concave object (MuJoCo collides a mesh as its convex hull), in the
   `ndfjax.shapes.CollisionPiece` form the scene builds objects from;
 * `chamfer_mm` measures a reconstruction against a reference surface (evaluation only: the
@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import occnet, shapes, validate
+from ndfjax import mesh_io, occnet, shapes, validate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,8 +184,8 @@ def _pooled(grid: Grid, level: float, voxel_m: float) -> tuple[np.ndarray, np.nd
 
 def box_pieces(grid: Grid, level: float = 0.5, voxel_m: float = 0.006,
                origin_world=None) -> list[shapes.CollisionPiece]:
-    """Axis-aligned boxes covering the occupied voxels (greedy: a run along x, grown along y
-    while every cell of the row is free to take, then along z while the whole slab is).
+    """Disjoint axis-aligned boxes covering exactly the occupied voxels (greedy merging:
+    `ndfjax.mesh_io.greedy_boxes`, as for external meshes).
 
     Args:
       grid: occupancy grid (`occupancy_grid`, or `Reconstruction.grid`).
@@ -199,24 +199,9 @@ def box_pieces(grid: Grid, level: float = 0.5, voxel_m: float = 0.006,
     """
     occ, corner, side = _pooled(grid, level, voxel_m)
     origin = np.zeros(3) if origin_world is None else np.asarray(origin_world, np.float64)
-    todo = occ.copy()
     pieces = []
-    nx, ny, nz = occ.shape
-    for i, j, k in zip(*np.nonzero(todo), strict=True):
-        if not todo[i, j, k]:
-            continue
-        i1 = i + 1
-        while i1 < nx and todo[i1, j, k]:
-            i1 += 1
-        j1 = j + 1
-        while j1 < ny and todo[i:i1, j1, k].all():
-            j1 += 1
-        k1 = k + 1
-        while k1 < nz and todo[i:i1, j:j1, k1].all():
-            k1 += 1
-        todo[i:i1, j:j1, k:k1] = False
-        lo = corner + side * np.array([i, j, k], np.float64)
-        hi = corner + side * np.array([i1, j1, k1], np.float64)
+    for a, b in mesh_io.greedy_boxes(occ):  # the one box-merging definition (also external meshes)
+        lo, hi = corner + side * a, corner + side * b
         pieces.append(shapes.CollisionPiece("box", 0.5 * (lo + hi) - origin,
                                             np.array([1.0, 0.0, 0.0, 0.0]), 0.5 * (hi - lo)))
     return pieces

@@ -326,9 +326,9 @@ def test_collapsed_small_edge_is_still_accepted(tmp_path):
     assert abs(inst.mesh.volume - 0.04 * 0.05 * 0.06) < 1e-9
 
 
-def test_greedy_boxes_partition_voxels_exactly():
+def testgreedy_boxes_partition_voxels_exactly():
     occ = np.random.default_rng(2).uniform(size=(7, 6, 5)) < 0.6
     cover = np.zeros(occ.shape, int)
-    for a, b in mesh_io._greedy_boxes(occ):
+    for a, b in mesh_io.greedy_boxes(occ):
         cover[a[0] : b[0], a[1] : b[1], a[2] : b[2]] += 1
     np.testing.assert_array_equal(cover, occ.astype(int))
