@@ -1,8 +1,9 @@
 """ndfjax: Neural Descriptor Fields for few-shot category-level pick-and-place, in JAX.
 
 Pure array math: SE(3), Vector Neuron layers, the VN occupancy network, point and pose descriptor
-fields, Adam, multi-start pose optimisation, training, procedural shape categories and the
-ray-cast data pipeline. Nothing here imports MuJoCo; the simulated world lives in `envs`.
+fields, optimisers as values (Adam by default), multi-start pose optimisation, training,
+procedural shape categories and the ray-cast data pipeline. Nothing here imports MuJoCo; the
+simulated world lives in `envs`.
 
 Typical use::
 
@@ -15,10 +16,12 @@ Typical use::
 from ndfjax import (
     adam,
     cameras,
+    checkpoint,
     data,
     don,
     fields,
     occnet,
+    optim,
     policy,
     pose_opt,
     pretrained,
@@ -47,6 +50,7 @@ from ndfjax.occnet import (
     point_descriptor,
     point_descriptor_batch,
 )
+from ndfjax.optim import Optimizer
 from ndfjax.pose_opt import PoseOptConfig, PoseOptResult, optimize_poses
 from ndfjax.pretrained import load_pretrained
 from ndfjax.shapes import CATEGORIES, ShapeParams, sample_params, split_seeds

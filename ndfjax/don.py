@@ -20,17 +20,15 @@ object (other camera, other object pose) whose pixel correspondences follow from
   for object-object and object-background non-matches separately.
 * Registration (`kabsch`): the least-squares rigid transform between two point sets (SVD),
   NumPy float64, used by the keypoint policy (envs/don_policy.py).
-* Training (`DonTrainConfig`, `train`): Adam (ndfjax.adam) on batches of view pairs drawn from a
-  `Bank` of rendered views (envs/don_data.py renders it), one jitted step; checkpoints with the
-  checksummed atomic I/O of ndfjax.train.
+* Training (`DonTrainConfig`, `train`): an optimiser (`ndfjax.optim.Optimizer`, Adam by default)
+  on batches of view pairs drawn from a `Bank` of rendered views (envs/don_data.py renders it),
+  one jitted step; checkpoints with the checksummed atomic I/O of ndfjax.checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import json
 import math
 import os
 import time
@@ -42,12 +40,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import adam, shapes
+from ndfjax import checkpoint, optim, shapes, train_log
 from ndfjax import train as train_lib
 
 PyTree = Any
-CHECKPOINT_FORMAT = 1
-_STATE_FILE = "state.json"
+_STATE_FILE = checkpoint.STATE_FILE
 
 
 # ----------------------------------------------------------------------------------------------
@@ -517,14 +514,22 @@ class DonTrainConfig:
 
     @staticmethod
     def from_dict(d: Mapping) -> DonTrainConfig:
-        return train_lib.dataclass_from_dict(DonTrainConfig, d)
+        return checkpoint.dataclass_from_dict(DonTrainConfig, d)
 
 
-def init_state(cfg: DonTrainConfig) -> train_lib.TrainState:
-    """Fresh parameters, Adam state and PRNG key from cfg.seed."""
+def default_optimizer(cfg: DonTrainConfig) -> optim.Optimizer:
+    """Adam at cfg.lr (constant), with the PyTorch/optax default constants."""
+    return optim.adam(cfg.lr)
+
+
+def init_state(cfg: DonTrainConfig, optimizer: optim.Optimizer | None = None
+               ) -> train_lib.TrainState:
+    """Fresh parameters, optimiser state (None: `default_optimizer(cfg)`) and PRNG key from
+    cfg.seed."""
+    optimizer = optimizer or default_optimizer(cfg)
     key_init, key_run = jax.random.split(jax.random.key(cfg.seed))
     params = init(key_init, cfg.net)
-    return train_lib.TrainState(params=params, opt_state=adam.init(params),
+    return train_lib.TrainState(params=params, opt_state=optimizer.init(params),
                                 step=jnp.zeros((), jnp.int32), key=jax.random.key_data(key_run))
 
 
@@ -583,9 +588,11 @@ def _global_norm(tree: PyTree) -> jax.Array:
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
 
 
-def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig
-               ) -> tuple[train_lib.TrainState, dict]:
-    """One Adam step on cfg.batch_size pairs drawn from fold_in(state.key, state.step)."""
+def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig,
+               optimizer: optim.Optimizer | None = None) -> tuple[train_lib.TrainState, dict]:
+    """One optimiser step (None: `default_optimizer(cfg)`) on cfg.batch_size pairs drawn from
+    fold_in(state.key, state.step)."""
+    optimizer = optimizer or default_optimizer(cfg)
     key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
     images, samples, _ = _sample_batch(cfg, bank, key)
     b, _, h, w, c = images.shape
@@ -602,52 +609,41 @@ def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig
     gnorm = _global_norm(grads)
     scale = jnp.minimum(1.0, cfg.grad_clip_norm / jnp.maximum(gnorm, 1e-12))
     grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
-    updates, opt_state = adam.update(grads, state.opt_state, cfg.lr)
-    params = adam.apply_updates(state.params, updates)
+    updates, opt_state = optimizer.update(grads, state.opt_state)
+    params = optim.apply_updates(state.params, updates)
     metrics = {**metrics, "loss": loss, "grad_norm": gnorm}
     return state._replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
 
 @functools.lru_cache(maxsize=4)
-def _jitted_step(cfg: DonTrainConfig):
-    """The jitted train_step of a config (cached: a resumed run in the same process, as in the
-    tests, does not compile again)."""
-    return jax.jit(functools.partial(train_step, cfg=cfg))
+def _jitted_step(cfg: DonTrainConfig, optimizer: optim.Optimizer | None):
+    """The jitted train_step of a config and optimiser (cached: a resumed run in the same
+    process, as in the tests, does not compile again)."""
+    return jax.jit(functools.partial(train_step, cfg=cfg, optimizer=optimizer))
 
 
 def save_checkpoint(ckpt_dir: str | os.PathLike, state: train_lib.TrainState,
                     cfg: DonTrainConfig) -> Path:
-    """Writes state and cfg to ckpt_dir atomically (state.json last, as ndfjax.train does)."""
-    ckpt_dir = Path(ckpt_dir)
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    step = int(np.asarray(state.step))
-    files = {}
-    for name, tree in (("params", state.params), ("opt_mu", state.opt_state.mu),
-                       ("opt_nu", state.opt_state.nu)):
-        fname = f"{name}-{step:08d}.npz"
-        payload = train_lib.npz_bytes(train_lib.flatten_tree(tree))
-        train_lib.atomic_write_bytes(ckpt_dir / fname, payload)
-        files[name] = {"file": fname, "sha256": hashlib.sha256(payload).hexdigest()}
+    """Writes state and cfg to ckpt_dir atomically (`checkpoint.write_checkpoint`, state.json
+    last; the optimiser state by its pytree paths)."""
     key = np.asarray(state.key)
-    record = {"format": CHECKPOINT_FORMAT, "kind": "don", "step": step,
-              "key": [int(v) for v in key.reshape(-1)], "key_shape": list(key.shape),
-              "opt_count": int(np.asarray(state.opt_state.count)), "files": files,
-              "config": cfg.to_dict(), "saved_unix_s": time.time()}
-    train_lib.atomic_write_bytes(ckpt_dir / _STATE_FILE, json.dumps(record, indent=1).encode())
-    keep = {f["file"] for f in files.values()}
-    for old in ckpt_dir.glob("*-*.npz"):
-        if old.name not in keep:
-            old.unlink()
-    return ckpt_dir / _STATE_FILE
+    record = {"kind": "don", "key": [int(v) for v in key.reshape(-1)],
+              "key_shape": list(key.shape), "config": cfg.to_dict(), "saved_unix_s": time.time()}
+    trees = {"params": state.params, "opt_state": state.opt_state}
+    return checkpoint.write_checkpoint(ckpt_dir, int(np.asarray(state.step)), trees, record)
 
 
-def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False
+def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False,
+                    optimizer: optim.Optimizer | None = None
                     ) -> tuple[train_lib.TrainState, DonTrainConfig]:
-    """Reads a checkpoint of `save_checkpoint`, verifying checksums and structure.
+    """Reads a checkpoint of `save_checkpoint` (or of its format 1), verifying checksums and
+    structure.
 
     Args:
       ckpt_dir: the folder holding state.json.
-      params_only: skip the optimiser moments (their fields are None), for inference.
+      params_only: skip the optimiser state (opt_state is None), for inference.
+      optimizer: the optimiser whose state was saved (None: `default_optimizer` of the stored
+        config); its `init` gives the structure the stored state must have.
 
     Raises:
       ValueError: naming the file, when it is missing, corrupt, not a DON checkpoint or of
@@ -658,31 +654,30 @@ def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False
     if not path.is_file():
         raise ValueError(f"no DON checkpoint at {ckpt_dir}: {path} is missing; train one with "
                          "python -m experiments.train_don --category CAT --out RUN")
+    record = checkpoint.read_record(ckpt_dir, required=("key", "key_shape", "config"))
+    if record.get("kind") != "don":
+        raise ValueError(f"{path} is not a DON checkpoint (kind {record.get('kind')!r})")
     try:
-        record = json.loads(path.read_text())
         cfg = DonTrainConfig.from_dict(record["config"])
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as e:
+    except (TypeError, ValueError) as e:
         raise ValueError(f"{path} is corrupt or not a DON checkpoint: {e}") from e
-    if record.get("kind") != "don" or record.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a DON checkpoint of format {CHECKPOINT_FORMAT}")
     template = jax.eval_shape(lambda: init(jax.random.key(0), cfg.net))
-    trees = {}
-    for name in ("params",) if params_only else ("params", "opt_mu", "opt_nu"):
-        f = ckpt_dir / record["files"][name]["file"]
-        flat = train_lib.load_npz_verified(f, record["files"][name]["sha256"])
-        trees[name] = train_lib.unflatten_like(template, flat, source=str(f))
+    opt_state = None
+    if not params_only:
+        optimizer = optimizer or default_optimizer(cfg)
+        opt_state = checkpoint.read_opt_state(ckpt_dir, record,
+                                              jax.eval_shape(optimizer.init, template))
     state = train_lib.TrainState(
-        params=trees["params"],
-        opt_state=adam.AdamState(count=np.asarray(record["opt_count"], np.int32),
-                                 mu=trees.get("opt_mu"), nu=trees.get("opt_nu")),
+        params=checkpoint.read_tree(ckpt_dir, record, "params", template),
+        opt_state=opt_state,
         step=np.asarray(record["step"], np.int32),
         key=np.asarray(record["key"], np.uint32).reshape(record["key_shape"]))
     return state, cfg
 
 
 def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
-          opts: train_lib.RunOptions | None = None, val_bank: Bank | None = None
-          ) -> tuple[train_lib.TrainState, list[dict]]:
+          opts: train_lib.RunOptions | None = None, val_bank: Bank | None = None,
+          optimizer: optim.Optimizer | None = None) -> tuple[train_lib.TrainState, list[dict]]:
     """Trains (or resumes, with opts.resume) in out_dir: ckpt/, train_log.jsonl.
 
     The step count target is cfg.steps; opts.max_steps and opts.time_budget_s stop earlier with
@@ -692,6 +687,8 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
     With `val_bank` (views of other instances), `correspondence_error` on it is logged every
     cfg.eval_every steps and at the end (fixed pairs: the same key every time).
 
+    `optimizer` (None: `default_optimizer(cfg)`) must be the same when resuming.
+
     Returns:
       (the final state, the log records written by this invocation).
     """
@@ -700,15 +697,15 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
     out_dir = Path(out_dir)
     ckpt_dir = out_dir / "ckpt"
     if opts.resume and (ckpt_dir / _STATE_FILE).is_file():
-        state, ckpt_cfg = load_checkpoint(ckpt_dir)
+        state, ckpt_cfg = load_checkpoint(ckpt_dir, optimizer=optimizer)
         if dataclasses.replace(ckpt_cfg, steps=cfg.steps) != cfg:
             raise ValueError(f"{ckpt_dir} was trained with another config; resume it with the "
                              "same flags (only --steps may change) or use another --out")
     else:
-        state = init_state(cfg)
+        state = init_state(cfg, optimizer)
     state = jax.tree_util.tree_map(jnp.asarray, state)
     bank = jax.tree_util.tree_map(jnp.asarray, bank)  # on the device once, not every step
-    step_fn = _jitted_step(cfg)
+    step_fn = _jitted_step(cfg, optimizer)
     eval_fn = None
     if val_bank is not None:
         val_bank = jax.tree_util.tree_map(jnp.asarray, val_bank)
@@ -731,7 +728,7 @@ def train(cfg: DonTrainConfig, bank: Bank, out_dir: str | os.PathLike,
     from tqdm.auto import tqdm
 
     pbar = tqdm(total=end, initial=step, desc="train don", disable=not opts.progress)
-    with pbar, train_lib.JsonlLog(out_dir / "train_log.jsonl") as log:
+    with pbar, train_log.JsonlLog(out_dir / "train_log.jsonl") as log:
         log.write({"event": "start", "step": step, "end": end, "config": cfg.to_dict(),
                    "params": param_count(state.params)})
         while step < end:

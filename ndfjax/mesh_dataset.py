@@ -43,7 +43,7 @@ manifest, to retry).
 The held-out meshes (`heldout_fraction`, chosen by SHA-256 order, so independent of file names)
 are not trained on; the evaluation reports the IoU of the predicted occupancy (p > 0.5) on their
 uniform query points (exact labels), for an upright and an arbitrary pose, like the procedural
-`train.make_eval_fn`.
+`train_eval.make_eval_fn`.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import data, mesh_io, train
+from ndfjax import checkpoint, data, mesh_io, sharding, train, train_eval
 
 PREP_VERSION = 1  # bump when preprocessing changes what it writes: old caches are then ignored
 MANIFEST = "manifest.json"
@@ -391,7 +391,7 @@ class PreparedMeshes:
 
 
 def _write_json(path: Path, obj) -> None:
-    train.atomic_write_bytes(path, json.dumps(obj, indent=1).encode())
+    checkpoint.atomic_write_bytes(path, json.dumps(obj, indent=1).encode())
 
 
 def _read_manifest(path: Path) -> dict:
@@ -414,7 +414,7 @@ def _cache_is_good(npz: Path) -> bool:
 def _lookup(path: Path, folder: Path, prev: dict, seen: dict) -> tuple[str | None, dict | None]:
     """(sha256, entry) of a mesh file from what is known already; entry None: preprocess it."""
     try:
-        sha = train.sha256_file(path)
+        sha = checkpoint.sha256_file(path)
     except OSError as err:
         return None, {"sha256": None, "status": "skipped", "reason": f"cannot read the file: {err}"}
     if sha in seen:
@@ -439,7 +439,7 @@ def _preprocess_to_cache(path: Path, cfg: MeshPrepConfig, sha: str, folder: Path
     except Exception as err:  # noqa: BLE001 - a library failing on one odd mesh skips only it
         return {"sha256": sha, "status": "skipped",
                 "reason": f"preprocessing failed ({type(err).__name__}: {err})"}
-    train.atomic_write_bytes(folder / f"{sha}.npz", train.npz_bytes(arrays))
+    checkpoint.atomic_write_bytes(folder / f"{sha}.npz", checkpoint.npz_bytes(arrays))
     return {"sha256": sha, "status": "ok", "cache": f"{sha}.npz", **info,
             "seconds": round(time.monotonic() - t0, 2)}
 
@@ -589,10 +589,10 @@ def make_heldout_eval(heldout: MeshParams, category: str) -> Callable:
     labels). Meshes the cameras do not see are left out of the mean; "/n" counts the rest."""
 
     def make_eval(cfg: train.TrainConfig, mesh=None):
-        scfg = train.eval_sample_config(cfg.sample)
+        scfg = train_eval.eval_sample_config(cfg.sample)
         net = cfg.net
         key_eval = jax.random.fold_in(jax.random.key(cfg.seed), 0x5EED)
-        bank = train.put_replicated(heldout, mesh) if mesh is not None else heldout
+        bank = sharding.put_replicated(heldout, mesh) if mesh is not None else heldout
 
         def one(params, p, key):
             k_up, k_arb, k_cloud = jax.random.split(key, 3)
@@ -614,9 +614,9 @@ def make_heldout_eval(heldout: MeshParams, category: str) -> Callable:
             return jax.lax.map(lambda kp: one(params, kp[1], kp[0]), (keys, bank))
 
         def evaluate(params) -> dict:
-            ious, valid = (np.asarray(train._host(a)) for a in run(params, bank))  # (M, 2)
+            ious, valid = (np.asarray(checkpoint.host(a)) for a in run(params, bank))  # (M, 2)
             out = {}
-            for i, pose in enumerate(train.EVAL_POSES):
+            for i, pose in enumerate(train_eval.EVAL_POSES):
                 v = valid[:, i]
                 out[f"{category}/{pose}"] = float(np.mean(ious[v, i])) if v.any() else math.nan
                 out[f"{category}/{pose}/n"] = int(v.sum())

@@ -1,4 +1,4 @@
-"""Multi-start pose optimisation of an energy over SE(3), with Adam from `ndfjax.adam`.
+"""Multi-start pose optimisation of an energy over SE(3), with any `ndfjax.optim.Optimizer`.
 
 The optimiser knows nothing about networks: it minimises any JAX-traceable `energy_fn(T) -> ()`
 over rigid transforms T (4, 4), from many random starts at once (`jax.vmap` over starts, a
@@ -38,10 +38,18 @@ Translation init: uniform in the symmetric box center_world + U[-init_trans_m, i
 (the reference draws U[0, 0.1)^3, a box biased to the positive octant; a symmetric box of the same
 width is unbiased).
 
+The optimiser is an argument (`optimizer`, default `optim.adam(cfg.lr)`). One optimiser
+updates the stacked (M, 3) leaves of all starts at once; for an elementwise optimiser (Adam, SGD,
+momentum) that is exactly M independent runs sharing a step count. (An optimiser that mixes
+coordinates, e.g. with a global-norm clip, would couple the starts; vmapping it per start would
+not, but changes Adam's float32 results in the last bits, so the stacked form is kept.) Leaves
+of its state whose leading axis has length n_starts are per start; others (a step count) are
+shared.
+
 Pruning (optional, `prune_to`): all n_starts run `prune_after` iterations; the `prune_to` starts
-with the lowest energy then continue, with their Adam state, for the remaining
-n_iters - prune_after iterations. Many cheap short starts cover SO(3) better than a few long ones
-for the same compute.
+with the lowest energy then continue, with their optimiser state (sliced leaf by leaf with
+`jax.tree_util.tree_map`), for the remaining n_iters - prune_after iterations. Many cheap short
+starts cover SO(3) better than a few long ones for the same compute.
 """
 
 from __future__ import annotations
@@ -53,7 +61,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ndfjax import adam, se3
+from ndfjax import optim, se3
 
 _PARAMETRISATIONS = ("left", "right")
 
@@ -65,8 +73,9 @@ class PoseOptConfig:
     Attributes:
       n_starts: number of random starts M. 10, the reference's, until the GPU benchmark
         (experiments/bench_pose_opt.py: quality and time against M and pruning) says otherwise.
-      n_iters: Adam iterations per start (500, as in the reference's longest setting).
-      lr: Adam learning rate, shared by omega (radians) and t (metres); 1e-2 as in the reference.
+      n_iters: optimiser iterations per start (500, as in the reference's longest setting).
+      lr: learning rate of the default optimiser (Adam), shared by omega (radians) and t
+        (metres); 1e-2 as in the reference.
         Adam moves each coordinate by at most about lr per step, so a start ~pi rad from the
         optimum needs a few hundred steps just to get there.
       init_trans_m: half-width (metres) of the symmetric box around the cloud centre from which the
@@ -161,14 +170,17 @@ def optimize_poses(
     key: jax.Array,
     center_world: jax.Array,
     cfg: PoseOptConfig,
+    optimizer: optim.Optimizer | None = None,
 ) -> PoseOptResult:
-    """Minimise energy_fn over SE(3) from cfg.n_starts random starts with Adam.
+    """Minimise energy_fn over SE(3) from cfg.n_starts random starts.
 
     Args:
       energy_fn: T (4, 4) -> () scalar energy, traceable by JAX (differentiable in T).
       key: PRNG key for the starts.
       center_world: (3,) metres, centre of the translation init box (e.g. the cloud mean).
       cfg: PoseOptConfig (static).
+      optimizer: the optimiser, applied to the stacked `_Params` of (M, 3) leaves (static,
+        closed over); None: `optim.adam(cfg.lr)`.
 
     Returns:
       PoseOptResult (see its docstring).
@@ -189,21 +201,20 @@ def optimize_poses(
 
     energy_and_grad = jax.vmap(jax.value_and_grad(energy_one))
     energy_all_starts = jax.vmap(energy_one)
+    optimizer = optimizer or optim.adam(cfg.lr)
 
-    def run(params: _Params, state: adam.AdamState, R0: jax.Array, n: int):
+    def run(params: _Params, state, R0: jax.Array, n: int):
         def body(carry, _):
             params, state = carry
             energy, grads = energy_and_grad(params, R0)  # (m,), _Params of (m, 3)
-            # Adam is elementwise, so one update over the stacked (m, 3) leaves is exactly m
-            # independent Adam runs (they share the step count).
-            updates, state = adam.update(grads, state, cfg.lr)
-            params = adam.apply_updates(params, updates)
+            updates, state = optimizer.update(grads, state)
+            params = optim.apply_updates(params, updates)
             return (params, state), (energy if cfg.record_trajectory else None)
 
         (params, state), traj = jax.lax.scan(body, (params, state), None, length=n)
         return params, state, traj  # traj: (n, m) or None
 
-    state = adam.init(params)
+    state = optimizer.init(params)
     if cfg.prune_to is None:
         params, state, traj = run(params, state, R0, cfg.n_iters)
     else:
@@ -212,10 +223,9 @@ def optimize_poses(
         _, keep = jax.lax.top_k(-_nan_to_inf(energy_mid), cfg.prune_to)  # (prune_to,)
         take = lambda x: x[keep]  # noqa: E731
         params = jax.tree_util.tree_map(take, params)
-        state = adam.AdamState(
-            count=state.count,
-            mu=jax.tree_util.tree_map(take, state.mu),
-            nu=jax.tree_util.tree_map(take, state.nu),
+        # Per-start leaves (leading axis M) keep the survivors; shared ones (a count) stay.
+        state = jax.tree_util.tree_map(
+            lambda x: take(x) if jnp.ndim(x) > 0 and jnp.shape(x)[0] == M else x, state
         )
         R0 = R0[keep]
         params, state, traj2 = run(params, state, R0, cfg.n_iters - cfg.prune_after)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 
-from ndfjax import occnet, train
+from ndfjax import checkpoint, occnet, train, train_log
 
 DEFAULT_DIR = Path(__file__).resolve().parent / "weights" / "occnet"
 CHECKSUM_FILE = "SHA256SUMS"
@@ -85,7 +85,7 @@ def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNe
             if name in REQUIRED:
                 raise FileNotFoundError(f"pretrained weights: {f} is missing. {RETRAIN_HINT}")
             continue  # the log and the plot are documentation; the weights load without them
-        got = train.sha256_file(f)
+        got = checkpoint.sha256_file(f)
         if got != expected:
             raise ValueError(
                 f"pretrained weights: {f} is corrupted or truncated (SHA-256 {got[:16]}... "
@@ -93,14 +93,14 @@ def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNe
             )
     try:
         meta = json.loads((folder / "config.json").read_text())
-        net_cfg = train.dataclass_from_dict(occnet.OccNetConfig, meta["net"])
+        net_cfg = checkpoint.dataclass_from_dict(occnet.OccNetConfig, meta["net"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"pretrained weights: {folder / 'config.json'} is invalid: {e}. "
                          f"{RETRAIN_HINT}") from e
     template = jax.eval_shape(lambda: occnet.init(jax.random.key(0), net_cfg))
     try:
-        flat = train.load_npz_verified(folder / "params.npz", None)
-        params = train.unflatten_like(template, flat, source=str(folder / "params.npz"))
+        flat = checkpoint.load_npz_verified(folder / "params.npz", None)
+        params = checkpoint.unflatten_like(template, flat, source=str(folder / "params.npz"))
     except ValueError as e:
         raise ValueError(f"{e} {RETRAIN_HINT}") from e
     return net_cfg, params
@@ -122,21 +122,21 @@ def export_weights(ckpt_dir: str | os.PathLike, out_dir: str | os.PathLike) -> P
     ckpt_dir, out_dir = Path(ckpt_dir), Path(out_dir)
     state, cfg = train.load_checkpoint(ckpt_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    train.atomic_write_bytes(out_dir / "params.npz",
-                             train.npz_bytes(train.flatten_tree(state.params)))
+    checkpoint.atomic_write_bytes(out_dir / "params.npz",
+                             checkpoint.npz_bytes(checkpoint.flatten_tree(state.params)))
     meta = {
-        "net": train._to_jsonable(cfg.to_dict()["net"]),
+        "net": checkpoint.to_jsonable(cfg.to_dict()["net"]),
         "train": cfg.to_dict(),
         "step": int(state.step),
-        "n_params": int(sum(a.size for a in train.flatten_tree(state.params).values())),
+        "n_params": int(sum(a.size for a in checkpoint.flatten_tree(state.params).values())),
     }
-    train.atomic_write_bytes(out_dir / "config.json", json.dumps(meta, indent=1).encode())
+    checkpoint.atomic_write_bytes(out_dir / "config.json", json.dumps(meta, indent=1).encode())
     files = ["params.npz", "config.json"]
     log = ckpt_dir.parent / "train_log.jsonl"
     if log.is_file():
         shutil.copyfile(log, out_dir / "train_log.jsonl")
-        train.plot_curves(out_dir / "train_log.jsonl", out_dir / "curves.png")
+        train_log.plot_curves(out_dir / "train_log.jsonl", out_dir / "curves.png")
         files += ["train_log.jsonl", "curves.png"]
-    lines = [f"{train.sha256_file(out_dir / f)}  {f}" for f in files]
-    train.atomic_write_bytes(out_dir / CHECKSUM_FILE, ("\n".join(lines) + "\n").encode())
+    lines = [f"{checkpoint.sha256_file(out_dir / f)}  {f}" for f in files]
+    checkpoint.atomic_write_bytes(out_dir / CHECKSUM_FILE, ("\n".join(lines) + "\n").encode())
     return out_dir

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import occnet, train
+from ndfjax import checkpoint, occnet
 
 # The reference's constants that a state dict does not store (VNN_ResnetPointnet k=20,
 # VNNOccNet scaling=10.0, LeakyReLU slope 0.2, layers_equi EPS=1e-6).
@@ -370,7 +370,7 @@ def state_dict_to_params(state: dict[str, np.ndarray], source: str = "state dict
         state = {key[len("module."):]: value for key, value in state.items()}
     cfg = infer_config(state, source, k, scale)
     template = jax.eval_shape(lambda: occnet.init(jax.random.key(0), cfg))
-    names = {our: _torch_name(our) for our in train.flatten_tree(template)}
+    names = {our: _torch_name(our) for our in checkpoint.flatten_tree(template)}
     missing = sorted(t for t in names.values() if t not in state)
     extra = sorted(set(state) - set(names.values()))
     if missing or extra:
@@ -379,7 +379,7 @@ def state_dict_to_params(state: dict[str, np.ndarray], source: str = "state dict
             f"{cfg.hidden_dim}: missing {missing[:5]}, unexpected {extra[:5]}.")
     flat = {our: np.asarray(state[t], np.float32) for our, t in names.items()}
     try:
-        params = train.unflatten_like(template, flat, source=source)
+        params = checkpoint.unflatten_like(template, flat, source=source)
     except ValueError as e:
         raise TorchCheckpointError(str(e)) from e
     return cfg, jax.tree_util.tree_map(jnp.asarray, params)

@@ -1,37 +1,36 @@
-"""Training of the VN occupancy network: loss, data-parallel jitted step, evaluation, checkpoints.
+"""Training of the VN occupancy network: config, loss, the jitted step, checkpoints, the loop.
 
 The whole training step is ONE jitted call: it draws the batch's instances and per-example PRNG
 keys from `fold_in(state.key, state.step)`, generates the partial clouds and occupancy labels on
-the fly (`data.make_sample`, vmapped), runs the network forward and backward and applies Adam. So
-the run is a pure function of the seed and the step count: resuming from a checkpoint at step k
-and training on to step n gives bit-identical parameters to training straight to n.
+the fly (`data.make_sample`, vmapped), runs the network forward and backward and applies the
+optimiser. So the run is a pure function of the seed and the step count: resuming from a
+checkpoint at step k and training on to step n gives bit-identical parameters to training
+straight to n.
 
-Data parallelism: a 1-D `jax.sharding.Mesh` over the devices (axis "data"). The per-example keys
-(hence the generated batch) are sharded along "data" with `NamedSharding(P("data"))`; params and
-optimiser state are replicated (`NamedSharding(P())`). The compiler partitions the vmapped batch
-and inserts the all-reduce of the mean gradient. One code path serves 1 and many devices (and
-several processes after `jax.distributed.initialize`).
+The optimiser is a value (`ndfjax.optim.Optimizer`): `train`, `init_state`, `make_train_step`
+and `load_checkpoint` take one; None means `default_optimizer(cfg)`, Adam with the config's
+constants and learning-rate schedule.
 
-Checkpoints: a folder holding `params-<step>.npz`, `opt_mu-<step>.npz`, `opt_nu-<step>.npz` and
-`state.json` (step, PRNG key data, Adam count, config, SHA-256 of each array file). Every file is
-written to a temporary name in the same folder and `os.replace`d; `state.json` is written last,
-so it is the commit point: a crash mid-save leaves the previous checkpoint intact, and the array
-files of older steps are deleted only after the new `state.json` is in place. Arrays are stored
-as flat dicts keyed by '/'-joined pytree paths (each file under the 16 MiB transfer limit for
-the reference-size model: ~7 MB of float32 each).
+Neighbouring modules: data parallelism (mesh and shardings) in `ndfjax.sharding`; the IoU
+evaluation in `ndfjax.train_eval`; file formats, checksums and atomic writes in
+`ndfjax.checkpoint`; the JSON-lines log and its curves in `ndfjax.train_log`; the throughput
+benchmark in `ndfjax.train_bench`.
+
+Checkpoints (`save_checkpoint`): a folder holding `params-<step>.npz`, `opt_state-<step>.npz`
+and `state.json` (format 2: step, PRNG key data, config, SHA-256 of each array file), written by
+`checkpoint.write_checkpoint` (atomic files, state.json last as the commit point). The optimiser
+state is stored by its pytree key paths, whatever the optimiser. Format-1 folders (Adam's
+moments as `opt_mu-`/`opt_nu-` files, its count in state.json) still load. Each array file stays
+under the 16 MiB transfer limit for the reference-size model (~7 MB of float32 each).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import io
-import json
 import math
 import os
 import time
-import typing
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -39,16 +38,29 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import Mesh
 
-from ndfjax import adam, data, occnet, shapes, validate
+from ndfjax import checkpoint, data, occnet, optim, shapes, validate
+from ndfjax.checkpoint import (  # noqa: F401 - re-exported: experiments/ and tests use them
+    atomic_write_bytes,
+    dataclass_from_dict,
+    flatten_tree,
+)
+from ndfjax.checkpoint import host as _host
+from ndfjax.sharding import (  # noqa: F401 - re-exported: tests and mesh_dataset use them
+    batch_sharded,
+    make_mesh,
+    precision_ctx,
+    put_replicated,
+    replicated,
+)
+from ndfjax.train_eval import EVAL_POSES, make_eval_fn  # noqa: F401 - re-exported for tests
+from ndfjax.train_log import JsonlLog, plot_curves, read_log  # noqa: F401 - re-exported
 
 PyTree = Any
 
-CHECKPOINT_FORMAT = 1
 DATA_SOURCES = ("procedural", "meshes")
-_STATE_FILE = "state.json"
+_STATE_FILE = checkpoint.STATE_FILE
 
 
 # --------------------------------------------------------------------------------------------
@@ -204,7 +216,7 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         """JSON-ready dict (nested configs as dicts, tuples as lists)."""
-        return _to_jsonable(dataclasses.asdict(self))
+        return checkpoint.to_jsonable(dataclasses.asdict(self))
 
     @staticmethod
     def from_dict(d: Mapping) -> TrainConfig:
@@ -217,14 +229,14 @@ class TrainState(NamedTuple):
 
     Attributes:
       params: the network parameters (pytree of float32 arrays).
-      opt_state: adam.AdamState over params.
+      opt_state: the optimiser's state over params (a pytree; `adam.AdamState` for the default).
       step: () int32, optimiser steps done.
       key: (2,) uint32 raw PRNG key data (`jax.random.key_data`), so it round-trips through
         files bit-exactly; the step's randomness is `fold_in(key, step)`.
     """
 
     params: PyTree
-    opt_state: adam.AdamState
+    opt_state: PyTree
     step: jax.Array
     key: jax.Array
 
@@ -244,7 +256,7 @@ class DataSource(NamedTuple):
     make_eval: Callable | None = None
 
 
-def _bank_and_fns(cfg: TrainConfig, source: DataSource | None):
+def bank_and_fns(cfg: TrainConfig, source: DataSource | None):
     """(bank, shape_fns or None) of a run: the procedural bank, or the source's."""
     if source is None:
         if cfg.data_source != "procedural":
@@ -257,14 +269,26 @@ def _bank_and_fns(cfg: TrainConfig, source: DataSource | None):
     return source.bank, source.shape_fns
 
 
-def init_state(cfg: TrainConfig) -> TrainState:
-    """Fresh parameters, Adam state and PRNG key from `cfg.seed`."""
+def default_optimizer(cfg: TrainConfig) -> optim.Optimizer:
+    """Adam with cfg's constants; its learning rate follows `learning_rate(cfg, count)`.
+
+    The update count equals the training step (both start at 0 and advance together), so this is
+    the schedule of the step that is being taken.
+    """
+    return optim.adam(functools.partial(learning_rate, cfg), cfg.adam_b1, cfg.adam_b2,
+                      cfg.adam_eps)
+
+
+def init_state(cfg: TrainConfig, optimizer: optim.Optimizer | None = None) -> TrainState:
+    """Fresh parameters, optimiser state (None: `default_optimizer(cfg)`) and PRNG key from
+    `cfg.seed`."""
+    optimizer = optimizer or default_optimizer(cfg)
     key = jax.random.key(cfg.seed)
     key_init, key_run = jax.random.split(key)
     params = occnet.init(key_init, cfg.net)
     return TrainState(
         params=params,
-        opt_state=adam.init(params),
+        opt_state=optimizer.init(params),
         step=jnp.zeros((), jnp.int32),
         key=jax.random.key_data(key_run),
     )
@@ -385,57 +409,8 @@ def _global_norm(tree: PyTree) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------------
-# Devices and the jitted step
+# The jitted step
 # --------------------------------------------------------------------------------------------
-
-
-def make_mesh(cfg: TrainConfig) -> Mesh:
-    """1-D mesh (axis "data") over all devices, or over the first one when data_parallel is off.
-
-    Raises:
-      ValueError: if data_parallel is "on" with one device, or the global batch size does not
-        divide by the number of devices.
-    """
-    devices = jax.devices()
-    if cfg.data_parallel == "off":
-        devices = devices[:1]
-    elif cfg.data_parallel == "on" and len(devices) < 2:
-        raise ValueError(
-            "data_parallel='on' needs more than one device, but JAX sees "
-            f"{len(devices)} ({devices}). Use 'auto' or 'off'."
-        )
-    n = len(devices)
-    if cfg.batch_size % n:
-        raise ValueError(
-            f"The global batch_size {cfg.batch_size} does not divide by the {n} devices of the "
-            f"data-parallel mesh. Choose a batch size that is a multiple of {n}, or set "
-            "data_parallel='off'."
-        )
-    return Mesh(np.asarray(devices), ("data",))
-
-
-def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P())
-
-
-def batch_sharded(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P("data"))
-
-
-def put_replicated(tree: PyTree, mesh: Mesh) -> PyTree:
-    """Places host values on every device of the mesh (works across processes too)."""
-    sharding = replicated(mesh)
-
-    def put(x):
-        x = np.asarray(x)
-        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-    return jax.tree_util.tree_map(put, tree)
-
-
-def _precision_ctx(cfg: TrainConfig):
-    return jax.default_matmul_precision(cfg.matmul_precision)
-
 
 def make_batch_in_step(
     cfg: TrainConfig, bank: PyTree, key_step: jax.Array, mesh: Mesh | None = None,
@@ -472,14 +447,24 @@ def make_batch_in_step(
 
 def train_step(
     state: TrainState, bank: PyTree, cfg: TrainConfig, mesh: Mesh | None = None,
-    shape_fns: data.ShapeFns | None = None,
+    shape_fns: data.ShapeFns | None = None, optimizer: optim.Optimizer | None = None,
 ) -> tuple[TrainState, dict]:
-    """One optimiser step: batch generation, forward, backward, clipping, Adam (traceable).
+    """One optimiser step: batch generation, forward, backward, clipping, update (traceable).
+
+    Args:
+      state: the run's state (its opt_state made by `optimizer.init`).
+      bank: ShapeParams with a leading bank axis.
+      cfg: the run's config.
+      mesh: the data-parallel mesh (None: no sharding constraint).
+      shape_fns: the bank's shape functions (None: the procedural shapes).
+      optimizer: None: `default_optimizer(cfg)`.
 
     Returns:
-      (new_state, metrics) with metrics {"loss", "acc", "grad_norm", "lr"} of this step's batch.
+      (new_state, metrics) with metrics {"loss", "acc", "grad_norm", "lr"} of this step's batch
+      ("lr" is `learning_rate(cfg, step)`, the default optimiser's rate).
     """
-    with _precision_ctx(cfg):
+    optimizer = optimizer or default_optimizer(cfg)
+    with precision_ctx(cfg):
         key = jax.random.wrap_key_data(state.key)
         batch = make_batch_in_step(cfg, bank, jax.random.fold_in(key, state.step), mesh,
                                    shape_fns)
@@ -489,10 +474,8 @@ def train_step(
             scale = jnp.minimum(1.0, cfg.grad_clip_norm / jnp.maximum(grad_norm, 1e-12))
             grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
         lr = learning_rate(cfg, state.step)
-        updates, opt_state = adam.update(
-            grads, state.opt_state, lr, cfg.adam_b1, cfg.adam_b2, cfg.adam_eps
-        )
-        params = adam.apply_updates(state.params, updates)
+        updates, opt_state = optimizer.update(grads, state.opt_state)
+        params = optim.apply_updates(state.params, updates)
     new_state = TrainState(params, opt_state, state.step + 1, state.key)
     return new_state, dict(metrics, grad_norm=grad_norm, lr=lr)
 
@@ -507,336 +490,34 @@ def _step_relevant(cfg: TrainConfig) -> TrainConfig:
     return dataclasses.replace(cfg, **neutral)
 
 
-def make_train_step(cfg: TrainConfig, mesh: Mesh,
-                    shape_fns: data.ShapeFns | None = None) -> Callable:
+def make_train_step(cfg: TrainConfig, mesh: Mesh, shape_fns: data.ShapeFns | None = None,
+                    optimizer: optim.Optimizer | None = None) -> Callable:
     """The jitted step `(state, bank) -> (state, metrics)` with explicit shardings.
 
     State and bank are replicated, the batch inside is sharded along "data"; the state buffers
     are donated (the caller must not reuse the state it passes in). The jitted function is
-    cached on the fields that shape the step, so runs that differ only in cadence, length
-    (constant schedule) or bank contents share one compilation.
+    cached on the fields that shape the step (and on the optimiser, None for the default), so
+    runs that differ only in cadence, length (constant schedule) or bank contents share one
+    compilation.
     """
-    return _make_train_step_cached(_step_relevant(cfg), mesh, shape_fns)
+    return _make_train_step_cached(_step_relevant(cfg), mesh, shape_fns, optimizer)
 
 
 @functools.lru_cache(maxsize=8)
-def _make_train_step_cached(cfg: TrainConfig, mesh: Mesh, shape_fns) -> Callable:
+def _make_train_step_cached(cfg: TrainConfig, mesh: Mesh, shape_fns, optimizer) -> Callable:
     rep = replicated(mesh)
     return jax.jit(
-        lambda state, bank: train_step(state, bank, cfg, mesh, shape_fns),
+        lambda state, bank: train_step(state, bank, cfg, mesh, shape_fns, optimizer),
         in_shardings=(rep, rep),
         out_shardings=(rep, rep),
         donate_argnums=(0,),
     )
 
 
-# --------------------------------------------------------------------------------------------
-# Evaluation
-# --------------------------------------------------------------------------------------------
-
-EVAL_POSES = ("upright", "arbitrary")
-
-
-def eval_sample_config(sample_cfg: data.SampleConfig) -> data.SampleConfig:
-    """The training sample config without depth noise (the evaluation's clouds)."""
-    cloud = dataclasses.replace(sample_cfg.cloud, depth_noise_std_m=0.0)
-    return dataclasses.replace(sample_cfg, cloud=cloud)
-
-
-def _unit_grid(n: int) -> np.ndarray:
-    """(n^3, 3) cell-centre coordinates in [0, 1]^3."""
-    u = (np.arange(n, dtype=np.float32) + 0.5) / n
-    g = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1)
-    return g.reshape(-1, 3)
-
-
-def instance_iou(
-    params: PyTree,
-    cfg: TrainConfig,
-    shape_params: PyTree,
-    key: jax.Array,
-    T_world_obj: jax.Array,
-) -> tuple[jax.Array, jax.Array]:
-    """IoU of the predicted occupancy (p > 0.5) on a dense grid around one posed instance.
-
-    The cloud is made as in training (`data.sample_at_pose`, the same cameras and cloud
-    settings) without depth noise; the grid (cfg.eval_grid^3 cell centres) spans the object's
-    bounding box, grown by cfg.eval_pad per side, in the object frame, posed with T_world_obj;
-    the truth is `shapes.occupancy` at the grid points. Traceable.
-
-    Args:
-      params: network parameters.
-      cfg: the run's config.
-      shape_params: one instance's ShapeParams.
-      key: PRNG key of the cloud.
-      T_world_obj: (4, 4) the object's pose.
-
-    Returns:
-      (iou () float32 in [0, 1] (1 when prediction and truth are both empty),
-       valid () bool: the cameras saw enough points for a cloud).
-    """
-    sample = data.sample_at_pose(key, shape_params, T_world_obj, eval_sample_config(cfg.sample))
-    lo, hi = shapes.bounding_box(shape_params)
-    lo, hi = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
-    pad = cfg.eval_pad * (hi - lo)
-    grid_obj = (lo - pad) + jnp.asarray(_unit_grid(cfg.eval_grid)) * (hi - lo + 2 * pad)
-    grid_world = grid_obj @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
-    truth = jax.vmap(lambda p: shapes.occupancy(shape_params, p))(grid_obj).astype(bool)
-
-    latent = occnet.encode(params, cfg.net, sample.cloud)
-    n = grid_world.shape[0]
-    chunk = min(cfg.eval_chunk, n)
-    n_pad = -n % chunk
-    pts = jnp.concatenate([grid_world, jnp.zeros((n_pad, 3), grid_world.dtype)])
-    logits = jax.lax.map(
-        lambda c: jax.vmap(lambda x: occnet.occupancy_logit(params, cfg.net, latent, x))(c),
-        pts.reshape(-1, chunk, 3),
-    ).reshape(-1)[:n]  # (G^3,)
-    pred = logits > 0.0
-    inter = jnp.sum(pred & truth)
-    union = jnp.sum(pred | truth)
-    iou = jnp.where(union > 0, inter / jnp.maximum(union, 1), 1.0).astype(jnp.float32)
-    return iou, sample.valid
-
-
-def make_eval_fn(cfg: TrainConfig, mesh: Mesh | None = None) -> Callable[[PyTree], dict]:
-    """Builds `evaluate(params) -> {"<category>/<pose>": mean IoU, ...}` on test-split instances.
-
-    Each of cfg.eval_instances_per_category test instances (`shapes.split_seeds("test", n)`) of
-    every category is posed upright (random yaw) and arbitrarily (uniform rotation, held above
-    the table), with poses and clouds fixed by cfg.seed, so that numbers of two checkpoints are
-    comparable. Instances whose cloud the cameras do not see are left out of the mean;
-    "<category>/<pose>/n" holds how many counted. One jit for everything (the cloud pipeline is
-    traced once, vmapped over the two poses), instances looped with lax.map to bound memory.
-    """
-    seeds = shapes.split_seeds("test", cfg.eval_instances_per_category)
-    n_per = len(seeds)
-    items = [shapes.sample_params(cat, int(s), family=cfg.family)
-             for cat in cfg.categories for s in seeds]
-    bank = shapes.stack_params(items)
-    # Raw key data (hashable as a tuple) so that the jitted function can be cached.
-    key_eval = tuple(int(v) for v in np.asarray(
-        jax.random.key_data(jax.random.fold_in(jax.random.key(cfg.seed), 0x5EED))))
-    if mesh is not None:
-        bank = put_replicated(bank, mesh)
-    fn = _eval_jit(_eval_relevant(cfg), mesh, key_eval)
-
-    def evaluate(params: PyTree) -> dict:
-        ious, valid = (np.asarray(_host(a)) for a in fn(params, bank))  # (M, 2) each
-        out = {}
-        for c_idx, cat in enumerate(cfg.categories):
-            rows = slice(c_idx * n_per, (c_idx + 1) * n_per)
-            for p_idx, pose in enumerate(EVAL_POSES):
-                v = valid[rows, p_idx]
-                out[f"{cat}/{pose}"] = float(np.mean(ious[rows, p_idx][v])) if v.any() else math.nan
-                out[f"{cat}/{pose}/n"] = int(v.sum())
-        return out
-
-    return evaluate
-
-
-def _eval_relevant(cfg: TrainConfig) -> TrainConfig:
-    """cfg with the fields that cannot change the evaluation's computation neutralised."""
-    return dataclasses.replace(
-        cfg, lr=1.0, steps=0, eval_every=0, ckpt_every=0, log_every=1, warmup_steps=0,
-        lr_schedule="constant", min_lr_ratio=0.0, grad_clip_norm=0.0, batch_size=1,
-        train_instances_per_category=1, seed=0, data_parallel="auto", bce_eps=0.0,
-        categories=shapes.CATEGORIES[:1], eval_instances_per_category=1,
-    )
-
-
-@functools.lru_cache(maxsize=8)
-def _eval_jit(cfg: TrainConfig, mesh: Mesh | None, key_eval: tuple) -> Callable:
-    scfg = eval_sample_config(cfg.sample)
-
-    def per_instance(params, shape_params, key):
-        k_up, k_arb, k_cloud = jax.random.split(key, 3)
-        T_all = jnp.stack([
-            data.sample_pose(k_up, shape_params, "upright", scfg),
-            data.sample_pose(k_arb, shape_params, "arbitrary", scfg),
-        ])  # (2, 4, 4) in the order of EVAL_POSES
-        keys = jax.random.split(k_cloud, len(EVAL_POSES))
-        return jax.vmap(lambda k, T: instance_iou(params, cfg, shape_params, k, T))(keys, T_all)
-
-    def run(params, bank):
-        with _precision_ctx(cfg):
-            key = jax.random.wrap_key_data(jnp.asarray(key_eval, jnp.uint32))
-            keys = jax.random.split(key, _bank_size(bank))
-            return jax.lax.map(lambda kp: per_instance(params, kp[1], kp[0]), (keys, bank))
-
-    if mesh is None:
-        return jax.jit(run)
-    rep = replicated(mesh)
-    return jax.jit(run, in_shardings=(rep, rep), out_shardings=rep)
-
-
-# --------------------------------------------------------------------------------------------
-# Pytrees <-> flat dicts, configs <-> JSON
-# --------------------------------------------------------------------------------------------
-
-
-def _path_str(path) -> str:
-    parts = []
-    for k in path:
-        if isinstance(k, jax.tree_util.DictKey):
-            parts.append(str(k.key))
-        elif isinstance(k, jax.tree_util.SequenceKey):
-            parts.append(str(k.idx))
-        elif isinstance(k, jax.tree_util.GetAttrKey):
-            parts.append(str(k.name))
-        elif isinstance(k, jax.tree_util.FlattenedIndexKey):
-            parts.append(str(k.key))
-        else:
-            parts.append(str(k))
-    return "/".join(parts)
-
-
-def _host(x) -> np.ndarray:
-    """Host copy of a (replicated) array, also when other processes hold some of its devices."""
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        return np.asarray(x.addressable_data(0))
-    return np.asarray(x)
-
-
-def flatten_tree(tree: PyTree) -> dict[str, np.ndarray]:
-    """Pytree -> {'/'-joined key path: host array}."""
-    flat = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        name = _path_str(path)
-        if name in flat:
-            raise ValueError(f"two leaves share the path {name!r}; cannot flatten uniquely.")
-        flat[name] = _host(leaf)
-    return flat
-
-
-def unflatten_like(template: PyTree, flat: Mapping[str, np.ndarray], source: str = "") -> PyTree:
-    """{'path': array} -> a pytree with the structure, shapes and dtypes of `template`.
-
-    `template` may hold arrays or jax.ShapeDtypeStruct leaves (e.g. from jax.eval_shape).
-
-    Raises:
-      ValueError: naming `source`, if keys are missing or extra, or a shape or dtype differs.
-    """
-    leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(template)
-    names = [_path_str(p) for p, _ in leaves_with_path]
-    missing = sorted(set(names) - set(flat))
-    extra = sorted(set(flat) - set(names))
-    if missing or extra:
-        raise ValueError(
-            f"{source}: the stored arrays do not match the expected structure "
-            f"(missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-            f"unexpected {extra[:5]}{'...' if len(extra) > 5 else ''}). Was it written for a "
-            "different network config?"
-        )
-    out = []
-    for name, (_, t) in zip(names, leaves_with_path, strict=True):
-        a = np.asarray(flat[name])
-        if tuple(a.shape) != tuple(t.shape) or a.dtype != np.dtype(t.dtype):
-            raise ValueError(
-                f"{source}: array {name!r} has shape {a.shape} dtype {a.dtype}, expected "
-                f"{tuple(t.shape)} {np.dtype(t.dtype)}."
-            )
-        out.append(a)
-    return jax.tree_util.tree_unflatten(treedef, out)
-
-
-def _to_jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_to_jsonable(v) for v in x]
-    if isinstance(x, (np.generic,)):
-        return x.item()
-    return x
-
-
-def _to_tuples(x):
-    if isinstance(x, list):
-        return tuple(_to_tuples(v) for v in x)
-    return x
-
-
-def dataclass_from_dict(cls, d: Mapping):
-    """Rebuilds a (nested) frozen dataclass from `dataclasses.asdict`-style JSON data.
-
-    Lists become tuples; nested dataclass fields are rebuilt recursively.
-
-    Raises:
-      ValueError: on keys that `cls` does not have.
-    """
-    if not isinstance(d, Mapping):
-        raise ValueError(f"expected a JSON object for {cls.__name__}, got {type(d).__name__}.")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__} has no fields {unknown}; the config file is from a "
-                         "different version of ndfjax.")
-    kwargs = {}
-    for name, value in d.items():
-        hint = hints.get(name)
-        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            kwargs[name] = dataclass_from_dict(hint, value)
-        else:
-            kwargs[name] = _to_tuples(value)
-    return cls(**kwargs)
-
 
 # --------------------------------------------------------------------------------------------
 # Checkpoints
 # --------------------------------------------------------------------------------------------
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def atomic_write_bytes(path: str | os.PathLike, payload: bytes) -> None:
-    """Writes `payload` to a temporary file in the same folder, fsyncs, then os.replace()s."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def npz_bytes(flat: Mapping[str, np.ndarray]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **flat)
-    return buf.getvalue()
-
-
-def load_npz_verified(path: Path, expected_sha256: str | None) -> dict[str, np.ndarray]:
-    """Loads an .npz after checking its SHA-256.
-
-    Raises:
-      ValueError: naming the file, if it is missing, its checksum differs or it cannot be read.
-    """
-    if not path.is_file():
-        raise ValueError(f"checkpoint file {path} is missing.")
-    if expected_sha256 is not None:
-        got = sha256_file(path)
-        if got != expected_sha256:
-            raise ValueError(
-                f"checkpoint file {path} is corrupted or truncated: SHA-256 {got[:16]}... does not "
-                f"match the recorded {expected_sha256[:16]}.... Restore it, or delete the "
-                "checkpoint folder and retrain."
-            )
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001 - any read failure means a bad file
-        raise ValueError(f"checkpoint file {path} cannot be read as .npz: {e}") from e
 
 
 def save_checkpoint(ckpt_dir: str | os.PathLike, state: TrainState, cfg: TrainConfig) -> Path:
@@ -845,59 +526,32 @@ def save_checkpoint(ckpt_dir: str | os.PathLike, state: TrainState, cfg: TrainCo
     Only process 0 writes when several processes train together.
     """
     ckpt_dir = Path(ckpt_dir)
-    step = int(_host(state.step))
     if jax.process_index() != 0:
         return ckpt_dir / _STATE_FILE
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    groups = {
-        "params": state.params,
-        "opt_mu": state.opt_state.mu,
-        "opt_nu": state.opt_state.nu,
-    }
-    files = {}
-    for name, tree in groups.items():
-        fname = f"{name}-{step:08d}.npz"
-        payload = npz_bytes(flatten_tree(tree))
-        atomic_write_bytes(ckpt_dir / fname, payload)
-        files[name] = {"file": fname, "sha256": hashlib.sha256(payload).hexdigest()}
+    key = _host(state.key)
     record = {
-        "format": CHECKPOINT_FORMAT,
-        "step": step,
-        "key": [int(v) for v in _host(state.key).reshape(-1)],
-        "key_shape": list(_host(state.key).shape),
-        "opt_count": int(_host(state.opt_state.count)),
-        "files": files,
+        "key": [int(v) for v in key.reshape(-1)],
+        "key_shape": list(key.shape),
         "config": cfg.to_dict(),
         "saved_unix_s": time.time(),
     }
-    atomic_write_bytes(ckpt_dir / _STATE_FILE, json.dumps(record, indent=1).encode())
-    keep = {f["file"] for f in files.values()}
-    for old in ckpt_dir.glob("*-*.npz"):
-        if old.name not in keep:
-            old.unlink()
-    return ckpt_dir / _STATE_FILE
+    trees = {"params": state.params, "opt_state": state.opt_state}
+    return checkpoint.write_checkpoint(ckpt_dir, int(_host(state.step)), trees, record)
 
 
 def read_checkpoint_record(ckpt_dir: str | os.PathLike) -> dict:
     """The parsed state.json of a checkpoint folder (ValueError naming the file if bad)."""
-    path = Path(ckpt_dir) / _STATE_FILE
-    if not path.is_file():
-        raise ValueError(f"no checkpoint at {ckpt_dir}: {path} is missing.")
-    try:
-        record = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"checkpoint file {path} is corrupted or truncated: {e}") from e
-    for k in ("format", "step", "key", "opt_count", "files", "config"):
-        if k not in record:
-            raise ValueError(f"checkpoint file {path} lacks the entry {k!r}.")
-    if record["format"] != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint file {path} has format {record['format']}, this code reads "
-                         f"{CHECKPOINT_FORMAT}.")
-    return record
+    return checkpoint.read_record(ckpt_dir, required=("key", "config"))
 
 
-def load_checkpoint(ckpt_dir: str | os.PathLike) -> tuple[TrainState, TrainConfig]:
+def load_checkpoint(ckpt_dir: str | os.PathLike, optimizer: optim.Optimizer | None = None
+                    ) -> tuple[TrainState, TrainConfig]:
     """Reads a checkpoint written by `save_checkpoint`, verifying structure and checksums.
+
+    Args:
+      ckpt_dir: the folder holding state.json.
+      optimizer: the optimiser whose state was saved (None: `default_optimizer` of the stored
+        config); its `init` gives the structure the stored state must have.
 
     Returns:
       (state with host NumPy leaves, the run's config).
@@ -911,119 +565,16 @@ def load_checkpoint(ckpt_dir: str | os.PathLike) -> tuple[TrainState, TrainConfi
         cfg = TrainConfig.from_dict(record["config"])
     except (TypeError, ValueError) as e:
         raise ValueError(f"checkpoint file {ckpt_dir / _STATE_FILE}: bad config: {e}") from e
+    optimizer = optimizer or default_optimizer(cfg)
     template = jax.eval_shape(lambda: occnet.init(jax.random.key(0), cfg.net))
-    trees = {}
-    for name in ("params", "opt_mu", "opt_nu"):
-        entry = record["files"].get(name)
-        if entry is None:
-            raise ValueError(f"checkpoint file {ckpt_dir / _STATE_FILE} lists no {name!r} file.")
-        path = ckpt_dir / entry["file"]
-        flat = load_npz_verified(path, entry["sha256"])
-        trees[name] = unflatten_like(template, flat, source=str(path))
-    key = np.asarray(record["key"], np.uint32).reshape(record.get("key_shape", [-1]))
     state = TrainState(
-        params=trees["params"],
-        opt_state=adam.AdamState(
-            count=np.asarray(record["opt_count"], np.int32),
-            mu=trees["opt_mu"],
-            nu=trees["opt_nu"],
-        ),
+        params=checkpoint.read_tree(ckpt_dir, record, "params", template),
+        opt_state=checkpoint.read_opt_state(ckpt_dir, record,
+                                            jax.eval_shape(optimizer.init, template)),
         step=np.asarray(record["step"], np.int32),
-        key=key,
+        key=np.asarray(record["key"], np.uint32).reshape(record.get("key_shape", [-1])),
     )
     return state, cfg
-
-
-# --------------------------------------------------------------------------------------------
-# Logs and curves
-# --------------------------------------------------------------------------------------------
-
-
-class JsonlLog:
-    """Appends one JSON object per line, flushed at once; a context manager that closes on exit.
-
-    Only process 0 writes when several processes train together.
-    """
-
-    def __init__(self, path: str | os.PathLike):
-        self.path = Path(path)
-        self._f = None
-        if jax.process_index() == 0:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(self.path, "a")
-
-    def write(self, record: Mapping) -> None:
-        if self._f is None:
-            return
-        self._f.write(json.dumps(_to_jsonable(dict(record))) + "\n")
-        self._f.flush()
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
-
-
-def read_log(log_path: str | os.PathLike) -> list[dict]:
-    """The records of a JSON-lines log (a truncated last line, from a crash, is skipped)."""
-    out = []
-    for line in Path(log_path).read_text().splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
-def plot_curves(log_path: str | os.PathLike, png_path: str | os.PathLike) -> Path:
-    """Plots training loss / accuracy and evaluation IoU against step into a PNG (Agg backend)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records = read_log(log_path)
-    train = [r for r in records if "loss" in r]
-    evals = [r for r in records if "eval" in r]
-    fig, (ax_l, ax_i) = plt.subplots(1, 2, figsize=(11, 4))
-    if train:
-        steps = [r["step"] for r in train]
-        ax_l.plot(steps, [r["loss"] for r in train], label="BCE loss")
-        ax_l.set_yscale("log")
-        ax_a = ax_l.twinx()
-        ax_a.plot(steps, [r["acc"] for r in train], color="tab:orange", alpha=0.6, label="accuracy")
-        ax_a.set_ylabel("accuracy")
-        ax_l.legend(loc="upper left")
-        ax_a.legend(loc="upper right")
-    ax_l.set_xlabel("step")
-    ax_l.set_ylabel("loss (nats)")
-    ax_l.set_title("training")
-    if evals:
-        names = sorted({k for r in evals for k in r["eval"] if not k.endswith("/n")})
-        for name in names:
-            pts = [(r["step"], r["eval"][name]) for r in evals if name in r["eval"]]
-            ax_i.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=name)
-        ax_i.legend(fontsize=7)
-    ax_i.set_xlabel("step")
-    ax_i.set_ylabel("IoU (p > 0.5)")
-    ax_i.set_ylim(0.0, 1.0)
-    ax_i.set_title("evaluation, test instances")
-    fig.tight_layout()
-    png_path = Path(png_path)
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
-    return png_path
 
 
 # --------------------------------------------------------------------------------------------
@@ -1055,7 +606,7 @@ def _metrics_to_host(sums: dict, n: int) -> dict:
 
 
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None = None,
-          source: DataSource | None = None):
+          source: DataSource | None = None, optimizer: optim.Optimizer | None = None):
     """Trains (or resumes) a run in out_dir: ckpt/, train_log.jsonl, curves.png.
 
     Args:
@@ -1064,6 +615,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
       opts: RunOptions (None: defaults).
       source: the training shapes when `cfg.data_source` is not "procedural" (its `make_eval`
         replaces the procedural test-split evaluation).
+      optimizer: None: `default_optimizer(cfg)` (Adam). A resumed run must pass the optimiser
+        it was trained with.
 
     Returns:
       (final TrainState (device arrays), the config used, the last eval dict or None).
@@ -1073,15 +626,17 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
     out_dir = Path(out_dir)
     ckpt_dir = out_dir / "ckpt"
     if opts.resume and (ckpt_dir / _STATE_FILE).is_file():
-        host_state, ckpt_cfg = load_checkpoint(ckpt_dir)
+        host_state, ckpt_cfg = load_checkpoint(ckpt_dir, optimizer)
         cfg = dataclasses.replace(ckpt_cfg, steps=cfg.steps)
     else:
         host_state = None
     mesh = make_mesh(cfg)
-    state = put_replicated(host_state if host_state is not None else init_state(cfg), mesh)
-    bank, shape_fns = _bank_and_fns(cfg, source)
+    if host_state is None:
+        host_state = init_state(cfg, optimizer)
+    state = put_replicated(host_state, mesh)
+    bank, shape_fns = bank_and_fns(cfg, source)
     bank = put_replicated(bank, mesh)
-    step_fn = make_train_step(cfg, mesh, shape_fns)
+    step_fn = make_train_step(cfg, mesh, shape_fns, optimizer)
     if source is None:
         evaluate = make_eval_fn(cfg, mesh)
     else:
@@ -1168,33 +723,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
     return state, cfg, last_eval
 
 
-def benchmark(cfg: TrainConfig, n_steps: int, source: DataSource | None = None) -> dict:
-    """Times `n_steps` train steps after compilation; returns steps/s and samples/s."""
-    mesh = make_mesh(cfg)
-    state = put_replicated(init_state(cfg), mesh)
-    bank, shape_fns = _bank_and_fns(cfg, source)
-    bank = put_replicated(bank, mesh)
-    step_fn = make_train_step(cfg, mesh, shape_fns)
-    t0 = time.monotonic()
-    state, metrics = step_fn(state, bank)
-    jax.block_until_ready(metrics)
-    t_compile = time.monotonic() - t0
-    state, metrics = step_fn(state, bank)  # one more warm step outside the timing
-    jax.block_until_ready(metrics)
-    t0 = time.monotonic()
-    for _ in range(n_steps):
-        state, metrics = step_fn(state, bank)
-    jax.block_until_ready((state, metrics))
-    dt = time.monotonic() - t0
-    return {
-        "steps": n_steps,
-        "seconds": dt,
-        "steps_per_s": n_steps / dt,
-        "samples_per_s": n_steps * cfg.batch_size / dt,
-        "first_step_s_incl_compile": t_compile,
-        "devices": int(mesh.devices.size),
-        "device_kind": jax.devices()[0].device_kind,
-        "batch_size": cfg.batch_size,
-        "matmul_precision": cfg.matmul_precision,
-        "loss": float(_host(metrics["loss"])),
-    }
+def __getattr__(name: str):
+    # The benchmark lives in ndfjax.train_bench; experiments/train_occnet.py still reaches it as
+    # train.benchmark (imported lazily: train_bench imports this module).
+    if name == "benchmark":
+        from ndfjax import train_bench
+
+        return train_bench.benchmark
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

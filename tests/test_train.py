@@ -95,7 +95,7 @@ def test_checkpoint_round_trip_and_corruption(tmp_path):
 
     # A truncated array file is named in the error.
     rec = json.loads((ckpt / "state.json").read_text())
-    mu_file = ckpt / rec["files"]["opt_mu"]["file"]
+    mu_file = ckpt / rec["files"]["opt_state"]["file"]
     mu_file.write_bytes(mu_file.read_bytes()[:100])
     with pytest.raises(ValueError, match=mu_file.name):
         train.load_checkpoint(ckpt)

@@ -1,0 +1,189 @@
+"""The optimiser as a value (ndfjax.optim): a second optimiser runs through pose_opt and the
+training step, Adam as the default gives exactly the numbers of the former hard-wired code path,
+and checkpoints store any optimiser's state by its pytree paths while still loading the former
+Adam-only format (format 1).
+
+Tolerances: equality tests are bit-exact (the same float32 operations in the same order on the
+same device); the SGD convergence test allows 1e-4 rad / 1e-5 m on a noise-free quadratic.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ndfjax import adam, checkpoint, optim, pose_opt, se3, train
+
+_SGD_ROT_TOL_RAD = 1e-4
+_SGD_TRANS_TOL_M = 1e-5
+
+
+def _sgd(lr: float) -> optim.Optimizer:
+    """Plain gradient descent with a step counter, written here as an (init, update) pair."""
+
+    def init(params):
+        return {"count": jnp.zeros((), jnp.int32)}
+
+    def update(grads, state):
+        updates = jax.tree_util.tree_map(lambda g: -lr * g, grads)
+        return updates, {"count": state["count"] + 1}
+
+    return optim.Optimizer(init, update)
+
+
+def _quadratic_problem():
+    rng = np.random.default_rng(0)
+    pts_q = jnp.asarray(rng.normal(size=(10, 3)) * np.array([1.0, 0.6, 0.3]), jnp.float32)
+    T_true = se3.make_T(se3.exp_so3(jnp.array([0.2, -0.1, 0.15])), jnp.array([0.02, -0.01, 0.03]))
+    target = se3.transform_points(T_true, pts_q)
+
+    def energy_fn(T):
+        return jnp.sum((se3.transform_points(T, pts_q) - target) ** 2)
+
+    return energy_fn, T_true
+
+
+def test_sgd_runs_through_pose_opt_with_pruning():
+    energy_fn, T_true = _quadratic_problem()
+    cfg = pose_opt.PoseOptConfig(n_starts=6, n_iters=300, prune_to=2, prune_after=100,
+                                 init_trans_m=0.0)
+    res = jax.jit(lambda k: pose_opt.optimize_poses(energy_fn, k, jnp.zeros(3), cfg,
+                                                    optimizer=_sgd(0.04)))(jax.random.key(1))
+    assert res.T_all.shape == (2, 4, 4)
+    rot = float(se3.geodesic_distance(res.best_T[:3, :3], T_true[:3, :3]))
+    trans = float(jnp.linalg.norm(res.best_T[:3, 3] - T_true[:3, 3]))
+    assert rot < _SGD_ROT_TOL_RAD and trans < _SGD_TRANS_TOL_M, (rot, trans)
+
+
+def _old_pose_opt(energy_fn, key, center, cfg):
+    """The former code path: one Adam over the stacked (M, 3) leaves, shared count, pruning by
+    rebuilding AdamState field by field (rewritten here as the reference)."""
+    key_rot, key_trans = jax.random.split(key)
+    M = cfg.n_starts
+    R0 = jax.vmap(se3.random_rotation)(jax.random.split(key_rot, M))
+    t = center + jax.random.uniform(key_trans, (M, 3), minval=-cfg.init_trans_m,
+                                    maxval=cfg.init_trans_m)
+    params = (jnp.zeros((M, 3), jnp.float32), t)
+
+    def energy_one(p, R0_m):
+        return energy_fn(se3.make_T(se3.exp_so3(p[0]) @ R0_m, p[1]))
+
+    vg = jax.vmap(jax.value_and_grad(energy_one))
+
+    def run(params, state, R0, n):
+        def body(carry, _):
+            params, state = carry
+            _, g = vg(params, R0)
+            u, state = adam.update(g, state, cfg.lr)
+            return (adam.apply_updates(params, u), state), None
+
+        return jax.lax.scan(body, (params, state), None, length=n)[0]
+
+    params, state = run(params, adam.init(params), R0, cfg.prune_after)
+    e_mid = jax.vmap(energy_one)(params, R0)
+    _, keep = jax.lax.top_k(-e_mid, cfg.prune_to)
+    take = lambda x: x[keep]  # noqa: E731
+    state = adam.AdamState(state.count, jax.tree_util.tree_map(take, state.mu),
+                           jax.tree_util.tree_map(take, state.nu))
+    params, _ = run(jax.tree_util.tree_map(take, params), state, R0[keep],
+                    cfg.n_iters - cfg.prune_after)
+    return jax.vmap(lambda o, tt, r: se3.make_T(se3.exp_so3(o) @ r, tt))(*params, R0[keep])
+
+
+def test_default_adam_in_pose_opt_equals_the_former_stacked_adam_bitwise():
+    energy_fn, _ = _quadratic_problem()
+    cfg = pose_opt.PoseOptConfig(n_starts=8, n_iters=60, prune_to=3, prune_after=20)
+    key = jax.random.key(2)
+    new = jax.jit(lambda k: pose_opt.optimize_poses(energy_fn, k, jnp.zeros(3), cfg))(key)
+    old = jax.jit(lambda k: _old_pose_opt(energy_fn, k, jnp.zeros(3), cfg))(key)
+    np.testing.assert_array_equal(np.asarray(new.T_all), np.asarray(old))
+
+
+def _tiny_step_inputs():
+    cfg = train.TrainConfig.tiny(lr_schedule="cosine", warmup_steps=2, steps=10)
+    state = train.init_state(cfg)
+    bank = train.make_bank(cfg)[0]
+    return cfg, state, bank
+
+
+def test_default_optimizer_in_train_step_equals_adam_by_hand_bitwise():
+    cfg, state, bank = _tiny_step_inputs()
+    new_state, _ = jax.jit(lambda s, b: train.train_step(s, b, cfg))(state, bank)
+
+    def by_hand(state, bank):  # the former body of train_step: Adam named, lr from the step
+        with train.precision_ctx(cfg):
+            key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
+            batch = train.make_batch_in_step(cfg, bank, key)
+            grads, _ = jax.grad(train.loss_and_metrics, has_aux=True)(state.params, cfg, batch)
+            u, _ = adam.update(grads, state.opt_state, train.learning_rate(cfg, state.step),
+                               cfg.adam_b1, cfg.adam_b2, cfg.adam_eps)
+            return adam.apply_updates(state.params, u)
+
+    ref = jax.jit(by_hand)(state, bank)
+    for k, v in checkpoint.flatten_tree(ref).items():
+        np.testing.assert_array_equal(checkpoint.flatten_tree(new_state.params)[k], v, err_msg=k)
+
+
+def test_sgd_through_train_step_and_its_checkpoint(tmp_path):
+    cfg, _, bank = _tiny_step_inputs()
+    opt = _sgd(0.1)
+    state = train.init_state(cfg, opt)
+    new_state, m = jax.jit(lambda s, b: train.train_step(s, b, cfg, optimizer=opt))(state, bank)
+    assert int(new_state.opt_state["count"]) == 1 and np.isfinite(float(m["loss"]))
+    # The update is exactly -0.1 * grad: check it on one leaf against the gradient itself.
+    key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
+    with train.precision_ctx(cfg):
+        batch = train.make_batch_in_step(cfg, bank, key)
+        grads, _ = jax.grad(train.loss_and_metrics, has_aux=True)(state.params, cfg, batch)
+    p0, p1, g = (checkpoint.flatten_tree(t) for t in (state.params, new_state.params, grads))
+    name = sorted(p0)[0]
+    np.testing.assert_allclose(p1[name], p0[name] - 0.1 * g[name], rtol=0, atol=1e-6)
+    # Its state is checkpointed by its key path, whatever its structure.
+    train.save_checkpoint(tmp_path, new_state, cfg)
+    loaded, _ = train.load_checkpoint(tmp_path, optimizer=opt)
+    assert int(loaded.opt_state["count"]) == 1
+    with pytest.raises(ValueError, match="opt_state"):
+        train.load_checkpoint(tmp_path)  # the default (Adam) does not fit SGD's state
+
+
+def _write_format1(ckpt_dir, state, cfg):
+    """A checkpoint as the former code wrote it (format 1: Adam's moments in opt_mu/opt_nu files
+    and its count in state.json)."""
+    ckpt_dir.mkdir(parents=True)
+    files = {}
+    for name, tree in (("params", state.params), ("opt_mu", state.opt_state.mu),
+                       ("opt_nu", state.opt_state.nu)):
+        payload = checkpoint.npz_bytes(checkpoint.flatten_tree(tree))
+        (ckpt_dir / f"{name}-00000001.npz").write_bytes(payload)
+        files[name] = {"file": f"{name}-00000001.npz",
+                       "sha256": hashlib.sha256(payload).hexdigest()}
+    key = np.asarray(state.key)
+    record = {"format": 1, "step": int(state.step), "key": [int(v) for v in key.reshape(-1)],
+              "key_shape": list(key.shape), "opt_count": int(state.opt_state.count),
+              "files": files, "config": cfg.to_dict()}
+    (ckpt_dir / "state.json").write_text(json.dumps(record))
+
+
+def test_format1_adam_checkpoint_still_loads(tmp_path):
+    cfg, state, bank = _tiny_step_inputs()
+    state, _ = jax.jit(lambda s, b: train.train_step(s, b, cfg))(state, bank)
+    _write_format1(tmp_path / "ckpt", state, cfg)
+    loaded, cfg2 = train.load_checkpoint(tmp_path / "ckpt")
+    assert cfg2 == cfg and int(loaded.opt_state.count) == 1
+    for a, b in ((state.opt_state, loaded.opt_state), (state.params, loaded.params)):
+        fa, fb = checkpoint.flatten_tree(a), checkpoint.flatten_tree(b)
+        assert fa.keys() == fb.keys()
+        for k in fa:
+            np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+    # A format-2 save of the same state stores the same leaves under the same paths.
+    train.save_checkpoint(tmp_path / "ckpt2", loaded, cfg)
+    rec = json.loads((tmp_path / "ckpt2/state.json").read_text())
+    assert rec["format"] == checkpoint.FORMAT and set(rec["files"]) == {"params", "opt_state"}
+    flat = checkpoint.load_npz_verified(tmp_path / "ckpt2" / rec["files"]["opt_state"]["file"],
+                                        rec["files"]["opt_state"]["sha256"])
+    assert set(flat) == set(checkpoint.flatten_tree(state.opt_state))
