@@ -203,10 +203,6 @@ def _box_corners(lo: jax.Array, hi: jax.Array) -> jax.Array:
     return lo + bits * (hi - lo)
 
 
-def _transform(T_a_b: jax.Array, points_b: jax.Array) -> jax.Array:
-    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
-
-
 def _get_box(shape_fns: ShapeFns, params) -> tuple[jax.Array, jax.Array]:
     lo, hi = shape_fns.bounding_box(params)
     return jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
@@ -290,7 +286,7 @@ def camera_hits(
     """
     key_u, key_v, key_noise = jax.random.split(key, 3)
     lo, hi = _get_box(shape_fns, params)
-    corners_world = _transform(T_world_obj, _box_corners(lo, hi))
+    corners_world = se3.transform_points(T_world_obj, _box_corners(lo, hi))
     uv_corners, depth_corners = raycast.project_points(cam, corners_world)  # (8, 2), (8,)
     in_front = jnp.all(depth_corners > cam.near_m)
     # Pixel index i covers [i - 0.5, i + 0.5); a box partly behind the camera gets the full image.
@@ -416,7 +412,7 @@ def query_points(
     """
     if shape_fns.sample_queries is not None:
         query_obj, occ = shape_fns.sample_queries(key, params, cfg)
-        return _transform(T_world_obj, query_obj), jnp.asarray(occ, jnp.float32)
+        return se3.transform_points(T_world_obj, query_obj), jnp.asarray(occ, jnp.float32)
     key_unif, key_seed, key_small, key_large = jax.random.split(key, 4)
     q = cfg.n_query
     n_near = int(round(q * cfg.near_fraction))
@@ -448,7 +444,7 @@ def query_points(
     near_obj = surface_obj + std * offsets
     query_obj = jnp.concatenate([unif_obj, near_obj])  # (Q, 3)
     occ = jax.vmap(lambda p: shape_fns.occupancy(params, p))(query_obj).astype(jnp.float32)
-    return _transform(T_world_obj, query_obj), occ
+    return se3.transform_points(T_world_obj, query_obj), occ
 
 
 def _category(params) -> jax.Array:

@@ -204,3 +204,78 @@ def test_rpy_is_zyx_and_round_trips():
     R_lock = se3.rpy_to_mat(0.3, np.pi / 2, 0.5)
     back = se3.mat_to_rpy(R_lock)
     np.testing.assert_allclose(np.asarray(se3.rpy_to_mat(*back)), np.asarray(R_lock), atol=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# One module for NumPy and JAX (the `xp` argument)
+# ---------------------------------------------------------------------------------------------
+
+# NumPy and JAX (x64) run the same float64 formulas; only the order of a few reductions may
+# differ, so they agree to a few ulps of 1.
+_TOL_NP_JAX64 = 1e-13
+# Against MuJoCo's float64 conversions: different but exact formulas, a few ulps apart.
+_TOL_MUJOCO = 1e-12
+_ANGLES_NP = [0.0, 1e-9, 1e-4, 0.7, 2.0, 2.6, np.pi - 1e-7, np.pi]
+
+
+def _np_rotations():
+    rots = [_rodrigues64(a * _axis(i)) for i, a in enumerate(_ANGLES_NP)]
+    return rots + [_rodrigues64(np.array([0.3, -2.1, 0.9]))]
+
+
+def test_numpy_namespace_stays_float64_and_numpy():
+    R = _rodrigues64(np.array([0.1, 0.2, 0.3]))
+    for out in (se3.exp_so3(np.array([0.1, 0.2, 0.3]), xp=np), se3.make_T(R, [1.0, 2, 3], xp=np),
+                se3.inv_T(se3.make_T(R, [1.0, 2, 3], xp=np), xp=np),
+                se3.mat_to_quat(R, xp=np), se3.log_so3(R, xp=np)):
+        assert isinstance(out, np.ndarray) and out.dtype == np.float64
+
+
+@pytest.mark.parametrize("i", range(len(_ANGLES_NP) + 1))
+def test_numpy_and_jax_x64_agree(i):
+    R = _np_rotations()[i]
+    omega = se3.log_so3(R, xp=np)
+    q = se3.mat_to_quat(R, xp=np)
+    T = se3.make_T(R, np.array([0.3, -0.2, 0.5]), xp=np)
+    pts = np.random.default_rng(i).normal(size=(5, 3))
+    np_out = [omega, se3.exp_so3(omega, xp=np), q, se3.quat_to_mat(q, xp=np),
+              se3.rotation_angle(R, xp=np), se3.inv_T(T, xp=np),
+              se3.transform_points(T, pts, xp=np), se3.mat_to_rpy(R, xp=np)]
+    with jax.enable_x64(True):
+        Rj, Tj = jnp.asarray(R), jnp.asarray(T)
+        jax_out = [se3.log_so3(Rj), se3.exp_so3(jnp.asarray(omega)), se3.mat_to_quat(Rj),
+                   se3.quat_to_mat(jnp.asarray(q)), se3.rotation_angle(Rj), se3.inv_T(Tj),
+                   se3.transform_points(Tj, jnp.asarray(pts)), se3.mat_to_rpy(Rj)]
+        jax_out = [np.asarray(a) for a in jax_out]
+    for k, (a, b) in enumerate(zip(np_out, jax_out, strict=True)):
+        assert b.dtype == np.float64, k
+        np.testing.assert_allclose(a, b, rtol=0, atol=_TOL_NP_JAX64, err_msg=str(k))
+
+
+def test_numpy_namespace_against_mujoco_and_closed_forms():
+    import mujoco
+
+    for i, R in enumerate(_np_rotations()):
+        q = se3.mat_to_quat(R, xp=np)
+        q_mj = np.zeros(4)
+        mujoco.mju_mat2Quat(q_mj, R.reshape(9))
+        q_mj = q_mj if q_mj[0] >= 0 else -q_mj
+        if abs(q[0]) < 1e-6:  # at pi, q and -q with w = 0 are the same rotation
+            q_mj = q_mj * np.sign(q_mj @ q)
+        np.testing.assert_allclose(q, q_mj, atol=_TOL_MUJOCO, err_msg=str(i))
+        R_mj = np.zeros(9)
+        mujoco.mju_quat2Mat(R_mj, q)
+        np.testing.assert_allclose(se3.quat_to_mat(q, xp=np), R_mj.reshape(3, 3),
+                                   atol=_TOL_MUJOCO, err_msg=str(i))
+        # exp(log R) = R, and the angle of R is its Rodrigues angle (closed form).
+        np.testing.assert_allclose(se3.exp_so3(se3.log_so3(R, xp=np), xp=np), R,
+                                   atol=_TOL_MUJOCO * 10, err_msg=str(i))
+        if i < len(_ANGLES_NP):
+            assert abs(se3.rotation_angle(R, xp=np) - _ANGLES_NP[i]) < _TOL_MUJOCO
+    T = se3.make_T(_rodrigues64(np.array([0.4, 0.1, -1.0])), np.array([1.0, -2.0, 0.5]), xp=np)
+    np.testing.assert_allclose(se3.inv_T(T, xp=np), np.linalg.inv(T), atol=_TOL_MUJOCO)
+    yaw = 0.8
+    np.testing.assert_array_equal(se3.rot_z(yaw, xp=np), [[np.cos(yaw), -np.sin(yaw), 0],
+                                                         [np.sin(yaw), np.cos(yaw), 0],
+                                                         [0, 0, 1]])
+    assert se3.geodesic_distance(np.eye(3), se3.rot_z(yaw, xp=np), xp=np) == pytest.approx(yaw)
