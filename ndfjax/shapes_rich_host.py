@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from ndfjax import shapes as _v1
+from ndfjax import shapes_host as _v1_host
 from ndfjax import shapes_rich as rich
 
 _SECTORS = 16  # wedges per full turn (v1 uses 16 for mugs and bowls)
@@ -48,7 +49,7 @@ def _profile(params) -> np.ndarray:
 def _ring_count(params) -> int:
     """Points per quarter turn so that corner arcs of the largest rho keep the chord error."""
     r = float(np.max(_profile(params)[:, 0])) * float(np.max(np.asarray(params.scale_xy)))
-    return int(np.ceil(_v1._segments_for(r) / 4))
+    return int(np.ceil(_v1_host._segments_for(r) / 4))
 
 
 def _ring_xy(rho: float, core: np.ndarray, m: int, grow: float = 1.0) -> np.ndarray:
@@ -218,25 +219,25 @@ def _scaled(params, pts: np.ndarray) -> np.ndarray:
 def _hollow_pieces(params) -> list:
     outer, inner = rich.outer_wall(params), rich.inner_wall(params)
     rim = rich.rim_cap(params)
-    tol = _v1.RING_TOL_M[_v1.category_name(params)]
+    tol = _v1_host.RING_TOL_M[_v1.category_name(params)]
     core = _core_np(params, 0.0)[0]
-    rings = _v1._adaptive_rings(inner, tol)
+    rings = _v1_host._adaptive_rings(inner, tol)
     pieces = []
     for r_idx, (j0, j1) in enumerate(rings):
         rz = np.concatenate([outer[j0 : j1 + 1], inner[j0 : j1 + 1]])
         if r_idx == len(rings) - 1 and len(rim):
             rz = np.concatenate([rz, rim])
         for sec in _sectors(core):
-            pieces.append(_v1._mesh_piece(_scaled(params, _sector_points(rz, sec))))
+            pieces.append(_v1_host._mesh_piece(_scaled(params, _sector_points(rz, sec))))
     s, prof = int(params.wall_start), _profile(params)
     bottom = np.concatenate([prof[: s + 1], inner[:1], prof[-1:]])
-    pieces.append(_v1._mesh_piece(_scaled(params, _full_ring_points(bottom, params))))
+    pieces.append(_v1_host._mesh_piece(_scaled(params, _full_ring_points(bottom, params))))
     return pieces
 
 
 def _solid_pieces(params) -> list:
     """Convex pieces of a solid body: greedy chunks of the outer chain with a convex (rho, z)
-    polygon (as `shapes._solid_pieces`), each the hull of its circumscribed rings."""
+    polygon (as `shapes_host._solid_pieces`), each the hull of its circumscribed rings."""
     prof = _profile(params)
     chain = prof[1:-1]
     pieces, i = [], 0
@@ -246,7 +247,7 @@ def _solid_pieces(params) -> list:
             cand = np.concatenate(
                 [[(0.0, chain[i, 1])], chain[i : j + 2], [(0.0, chain[j + 1, 1])]]
             )
-            if not _v1._convex_rz(_v1._dedupe(cand)):
+            if not _v1_host._convex_rz(_v1_host._dedupe(cand)):
                 break
             j += 1
         rz = np.concatenate([[(0.0, chain[i, 1])], chain[i : j + 1], [(0.0, chain[j, 1])]])
@@ -254,7 +255,7 @@ def _solid_pieces(params) -> list:
             rz = np.concatenate([prof[:1], rz])
         if j == len(chain) - 1:
             rz = np.concatenate([rz, prof[-1:]])
-        pieces.append(_v1._mesh_piece(_scaled(params, _full_ring_points(rz, params))))
+        pieces.append(_v1_host._mesh_piece(_scaled(params, _full_ring_points(rz, params))))
         i = j
     return pieces
 
@@ -268,7 +269,7 @@ def _handle_collision(params) -> list:
             pts.append(pucks[i - 1])
         if i < len(pucks):
             pts.append(pucks[i])
-        out.append(_v1._mesh_piece(_scaled(params, np.concatenate(pts))))
+        out.append(_v1_host._mesh_piece(_scaled(params, np.concatenate(pts))))
     return out
 
 
