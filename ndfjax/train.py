@@ -41,21 +41,14 @@ import numpy as np
 from jax.sharding import Mesh
 
 from ndfjax import checkpoint, data, occnet, optim, shapes, validate
-from ndfjax.checkpoint import (  # noqa: F401 - re-exported: experiments/ and tests use them
-    atomic_write_bytes,
+from ndfjax.checkpoint import (
+    atomic_write_bytes,  # noqa: F401 - experiments/train_occnet.py
     dataclass_from_dict,
-    flatten_tree,
 )
-from ndfjax.checkpoint import host as _host
-from ndfjax.sharding import (  # noqa: F401 - re-exported: tests and mesh_dataset use them
-    batch_sharded,
-    make_mesh,
-    precision_ctx,
-    put_replicated,
-    replicated,
-)
-from ndfjax.train_eval import EVAL_POSES, make_eval_fn  # noqa: F401 - re-exported for tests
-from ndfjax.train_log import JsonlLog, plot_curves, read_log  # noqa: F401 - re-exported
+from ndfjax.checkpoint import host as _host  # also used by experiments/train_occnet.py
+from ndfjax.sharding import batch_sharded, make_mesh, precision_ctx, put_replicated, replicated
+from ndfjax.train_eval import make_eval_fn
+from ndfjax.train_log import JsonlLog, plot_curves
 
 PyTree = Any
 
@@ -605,6 +598,39 @@ def _metrics_to_host(sums: dict, n: int) -> dict:
     return {k: float(_host(v)) / n for k, v in sums.items()}
 
 
+def _set_up(cfg: TrainConfig, ckpt_dir: Path, opts: RunOptions, source: DataSource | None,
+            optimizer: optim.Optimizer | None):
+    """(cfg, mesh, state, bank, step_fn, evaluate) of a run, resumed from ckpt_dir if asked."""
+    host_state = None
+    if opts.resume and (ckpt_dir / _STATE_FILE).is_file():
+        host_state, ckpt_cfg = load_checkpoint(ckpt_dir, optimizer)
+        cfg = dataclasses.replace(ckpt_cfg, steps=cfg.steps)
+    mesh = make_mesh(cfg)
+    if host_state is None:
+        host_state = init_state(cfg, optimizer)
+    state = put_replicated(host_state, mesh)
+    bank, shape_fns = bank_and_fns(cfg, source)
+    bank = put_replicated(bank, mesh)
+    step_fn = make_train_step(cfg, mesh, shape_fns, optimizer)
+    if source is None:
+        evaluate = make_eval_fn(cfg, mesh)
+    else:
+        evaluate = source.make_eval(cfg, mesh) if source.make_eval is not None else None
+    return cfg, mesh, state, bank, step_fn, evaluate
+
+
+def _log_window(log: JsonlLog, pbar, cfg: TrainConfig, m: dict, step: int, n_steps: int,
+                dt_s: float, wall_s: float) -> float:
+    """Writes the log line of the steps since the last one (mean metrics m over n_steps steps
+    that took dt_s seconds); returns the measured seconds per step."""
+    sps = n_steps * cfg.batch_size / max(dt_s, 1e-9)
+    log.write({"step": step, "loss": m["loss"], "acc": m["acc"], "grad_norm": m["grad_norm"],
+               "lr": m["lr"], "samples_per_s": sps, "wall_s": wall_s})
+    if pbar is not None:
+        pbar.set_postfix(loss=f"{m['loss']:.4f}", acc=f"{m['acc']:.3f}", sps=f"{sps:.1f}")
+    return dt_s / max(n_steps, 1)
+
+
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None = None,
           source: DataSource | None = None, optimizer: optim.Optimizer | None = None):
     """Trains (or resumes) a run in out_dir: ckpt/, train_log.jsonl, curves.png.
@@ -625,23 +651,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
     t_start = time.monotonic()
     out_dir = Path(out_dir)
     ckpt_dir = out_dir / "ckpt"
-    if opts.resume and (ckpt_dir / _STATE_FILE).is_file():
-        host_state, ckpt_cfg = load_checkpoint(ckpt_dir, optimizer)
-        cfg = dataclasses.replace(ckpt_cfg, steps=cfg.steps)
-    else:
-        host_state = None
-    mesh = make_mesh(cfg)
-    if host_state is None:
-        host_state = init_state(cfg, optimizer)
-    state = put_replicated(host_state, mesh)
-    bank, shape_fns = bank_and_fns(cfg, source)
-    bank = put_replicated(bank, mesh)
-    step_fn = make_train_step(cfg, mesh, shape_fns, optimizer)
-    if source is None:
-        evaluate = make_eval_fn(cfg, mesh)
-    else:
-        evaluate = source.make_eval(cfg, mesh) if source.make_eval is not None else None
-
+    cfg, mesh, state, bank, step_fn, evaluate = _set_up(cfg, ckpt_dir, opts, source, optimizer)
     step = int(_host(state.step))
     end = cfg.steps if opts.max_steps is None else min(cfg.steps, step + opts.max_steps)
     log_path = out_dir / "train_log.jsonl"
@@ -680,15 +690,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
                 if step % cfg.log_every == 0 or step == end:
                     m = _metrics_to_host(sums, n_sum)  # blocks on the device
                     now = time.monotonic()
-                    sps = (step - step_window) * cfg.batch_size / max(now - t_window, 1e-9)
-                    t_step = (now - t_window) / max(step - step_window, 1)
-                    rec = {"step": step, "loss": m["loss"], "acc": m["acc"],
-                           "grad_norm": m["grad_norm"], "lr": m["lr"],
-                           "samples_per_s": sps, "wall_s": now - t_start}
-                    log.write(rec)
-                    if pbar is not None:
-                        pbar.set_postfix(loss=f"{m['loss']:.4f}", acc=f"{m['acc']:.3f}",
-                                         sps=f"{sps:.1f}")
+                    t_step = _log_window(log, pbar, cfg, m, step, step - step_window,
+                                         now - t_window, now - t_start)
                     sums, n_sum, t_window, step_window = None, 0, now, step
                 elif t_step is None and step == 1:
                     jax.block_until_ready(metrics)

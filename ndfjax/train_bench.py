@@ -9,15 +9,15 @@ import time
 
 import jax
 
-from ndfjax import checkpoint, train
+from ndfjax import checkpoint, sharding, train
 
 
 def benchmark(cfg: train.TrainConfig, n_steps: int, source: train.DataSource | None = None) -> dict:
     """Times `n_steps` train steps after compilation; returns steps/s and samples/s."""
-    mesh = train.make_mesh(cfg)
-    state = train.put_replicated(train.init_state(cfg), mesh)
+    mesh = sharding.make_mesh(cfg)
+    state = sharding.put_replicated(train.init_state(cfg), mesh)
     bank, shape_fns = train.bank_and_fns(cfg, source)
-    bank = train.put_replicated(bank, mesh)
+    bank = sharding.put_replicated(bank, mesh)
     step_fn = train.make_train_step(cfg, mesh, shape_fns)
     t0 = time.monotonic()
     state, metrics = step_fn(state, bank)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from ndfjax import data, mesh_dataset, mesh_io, pretrained, train
+from ndfjax import checkpoint, data, mesh_dataset, mesh_io, pretrained, train, train_eval, train_log
 
 # A category that is none of mug / bowl / bottle, with its own size range.
 _CFG = mesh_dataset.MeshPrepConfig(category="widget", size_range_m=(0.05, 0.20),
@@ -189,13 +189,13 @@ def test_train_steps_on_meshes_write_a_checkpoint(mesh_root, tmp_path):
     loaded, loaded_cfg = train.load_checkpoint(run / "ckpt")
     assert int(loaded.step) == 3 and loaded_cfg.categories == ("widget",)
     assert loaded_cfg.data_source == "meshes"
-    log = train.read_log(run / "train_log.jsonl")
+    log = train_log.read_log(run / "train_log.jsonl")
     assert all(np.isfinite(r["loss"]) for r in log if "loss" in r)
     # meshes -> weights: the folder `experiments.evaluate --weights` reads.
     pretrained.export_weights(run / "ckpt", tmp_path / "weights")
     net_cfg, params = pretrained.load_pretrained(tmp_path / "weights")
     assert net_cfg == cfg.net
-    exported, trained = train.flatten_tree(params), train.flatten_tree(loaded.params)
+    exported, trained = checkpoint.flatten_tree(params), checkpoint.flatten_tree(loaded.params)
     assert exported.keys() == trained.keys()
     for name, value in exported.items():
         np.testing.assert_array_equal(value, trained[name])
@@ -211,7 +211,7 @@ def test_heldout_evaluation(mesh_root, tmp_path):
     result = src.make_eval(cfg, None)(params)
     assert set(result) == {"widget/upright", "widget/arbitrary", "widget/upright/n",
                            "widget/arbitrary/n"}
-    for pose in train.EVAL_POSES:
+    for pose in train_eval.EVAL_POSES:
         assert result[f"widget/{pose}/n"] == len(split["heldout"]) == 1  # the cameras see it
         assert 0.0 <= result[f"widget/{pose}"] <= 1.0
 

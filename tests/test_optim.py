@@ -5,6 +5,9 @@ Adam-only format (format 1).
 
 Tolerances: equality tests are bit-exact (the same float32 operations in the same order on the
 same device); the SGD convergence test allows 1e-4 rad / 1e-5 m on a noise-free quadratic.
+(Whole training steps were also compared bitwise against the pre-change code by hand, 3 steps
+with a cosine schedule on CPU; a test cannot import the old code, so the tests pin the one thing
+that changed in train_step, how the Adam update is reached.)
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ndfjax import adam, checkpoint, optim, pose_opt, se3, train
+from ndfjax import adam, checkpoint, don, optim, pose_opt, se3, train
 
 _SGD_ROT_TOL_RAD = 1e-4
 _SGD_TRANS_TOL_M = 1e-5
@@ -104,54 +107,69 @@ def test_default_adam_in_pose_opt_equals_the_former_stacked_adam_bitwise():
     np.testing.assert_array_equal(np.asarray(new.T_all), np.asarray(old))
 
 
-def _tiny_step_inputs():
-    cfg = train.TrainConfig.tiny(lr_schedule="cosine", warmup_steps=2, steps=10)
-    state = train.init_state(cfg)
-    bank = train.make_bank(cfg)[0]
-    return cfg, state, bank
+def test_default_train_optimizer_equals_adam_with_the_step_schedule_bitwise():
+    # train_step's only change is how the optimiser is reached: the former code called
+    # adam.update(grads, state, learning_rate(cfg, step), b1, b2, eps) with step == count.
+    cfg = train.TrainConfig.tiny(lr=3e-3, lr_schedule="cosine", warmup_steps=2, steps=6,
+                                 adam_b1=0.8, adam_b2=0.99, adam_eps=1e-7)
+    params = {"w": jnp.zeros((5, 3)), "b": jnp.ones((2,))}
+    opt = train.default_optimizer(cfg)
+
+    @jax.jit
+    def both(g, s_new, s_old, step):
+        u_new, s_new = opt.update(g, s_new)
+        u_old, s_old = adam.update(g, s_old, train.learning_rate(cfg, step), cfg.adam_b1,
+                                   cfg.adam_b2, cfg.adam_eps)
+        return u_new, s_new, u_old, s_old
+
+    s_new, s_old = opt.init(params), adam.init(params)
+    for step in range(6):
+        key = jax.random.key(step)
+        g = {"w": jax.random.normal(key, (5, 3)), "b": jax.random.normal(key, (2,))}
+        u_new, s_new, u_old, s_old = both(g, s_new, s_old, jnp.int32(step))
+        for a, b in zip(jax.tree_util.tree_leaves((u_new, s_new)),
+                        jax.tree_util.tree_leaves((u_old, s_old)), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_default_optimizer_in_train_step_equals_adam_by_hand_bitwise():
-    cfg, state, bank = _tiny_step_inputs()
-    new_state, _ = jax.jit(lambda s, b: train.train_step(s, b, cfg))(state, bank)
+def _recording_sgd(lr: float) -> optim.Optimizer:
+    """SGD whose state keeps the last gradient it saw (so a test can check the update)."""
 
-    def by_hand(state, bank):  # the former body of train_step: Adam named, lr from the step
-        with train.precision_ctx(cfg):
-            key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
-            batch = train.make_batch_in_step(cfg, bank, key)
-            grads, _ = jax.grad(train.loss_and_metrics, has_aux=True)(state.params, cfg, batch)
-            u, _ = adam.update(grads, state.opt_state, train.learning_rate(cfg, state.step),
-                               cfg.adam_b1, cfg.adam_b2, cfg.adam_eps)
-            return adam.apply_updates(state.params, u)
+    def init(params):
+        return {"count": jnp.zeros((), jnp.int32),
+                "last_grads": jax.tree_util.tree_map(jnp.zeros_like, params)}
 
-    ref = jax.jit(by_hand)(state, bank)
-    for k, v in checkpoint.flatten_tree(ref).items():
-        np.testing.assert_array_equal(checkpoint.flatten_tree(new_state.params)[k], v, err_msg=k)
+    def update(grads, state):
+        updates = jax.tree_util.tree_map(lambda g: -lr * g, grads)
+        return updates, {"count": state["count"] + 1, "last_grads": grads}
+
+    return optim.Optimizer(init, update)
 
 
 def test_sgd_through_train_step_and_its_checkpoint(tmp_path):
-    cfg, _, bank = _tiny_step_inputs()
-    opt = _sgd(0.1)
+    cfg = train.TrainConfig.tiny()
+    opt = _recording_sgd(0.1)
     state = train.init_state(cfg, opt)
+    bank = train.make_bank(cfg)[0]
     new_state, m = jax.jit(lambda s, b: train.train_step(s, b, cfg, optimizer=opt))(state, bank)
     assert int(new_state.opt_state["count"]) == 1 and np.isfinite(float(m["loss"]))
-    # The update is exactly -0.1 * grad: check it on one leaf against the gradient itself.
-    key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
-    with train.precision_ctx(cfg):
-        batch = train.make_batch_in_step(cfg, bank, key)
-        grads, _ = jax.grad(train.loss_and_metrics, has_aux=True)(state.params, cfg, batch)
-    p0, p1, g = (checkpoint.flatten_tree(t) for t in (state.params, new_state.params, grads))
-    name = sorted(p0)[0]
-    np.testing.assert_allclose(p1[name], p0[name] - 0.1 * g[name], rtol=0, atol=1e-6)
-    # Its state is checkpointed by its key path, whatever its structure.
+    # The step applied exactly SGD: params moved by -0.1 * the gradient (float32 rounding of
+    # p + u, |p| < ~1: 1e-6).
+    p0, p1, g = (checkpoint.flatten_tree(t) for t in
+                 (state.params, new_state.params, new_state.opt_state["last_grads"]))
+    assert max(float(np.abs(v).max()) for v in g.values()) > 0
+    for k in p0:
+        np.testing.assert_allclose(p1[k], p0[k] - 0.1 * g[k], rtol=0, atol=1e-6, err_msg=k)
+    # Its state is checkpointed by its key paths, whatever its structure.
     train.save_checkpoint(tmp_path, new_state, cfg)
     loaded, _ = train.load_checkpoint(tmp_path, optimizer=opt)
-    assert int(loaded.opt_state["count"]) == 1
+    for k, v in checkpoint.flatten_tree(new_state.opt_state).items():
+        np.testing.assert_array_equal(checkpoint.flatten_tree(loaded.opt_state)[k], v, err_msg=k)
     with pytest.raises(ValueError, match="opt_state"):
         train.load_checkpoint(tmp_path)  # the default (Adam) does not fit SGD's state
 
 
-def _write_format1(ckpt_dir, state, cfg):
+def _write_format1(ckpt_dir, state, cfg, extra=None):
     """A checkpoint as the former code wrote it (format 1: Adam's moments in opt_mu/opt_nu files
     and its count in state.json)."""
     ckpt_dir.mkdir(parents=True)
@@ -165,16 +183,22 @@ def _write_format1(ckpt_dir, state, cfg):
     key = np.asarray(state.key)
     record = {"format": 1, "step": int(state.step), "key": [int(v) for v in key.reshape(-1)],
               "key_shape": list(key.shape), "opt_count": int(state.opt_state.count),
-              "files": files, "config": cfg.to_dict()}
+              "files": files, "config": cfg.to_dict(), **(extra or {})}
     (ckpt_dir / "state.json").write_text(json.dumps(record))
 
 
 def test_format1_adam_checkpoint_still_loads(tmp_path):
-    cfg, state, bank = _tiny_step_inputs()
-    state, _ = jax.jit(lambda s, b: train.train_step(s, b, cfg))(state, bank)
+    cfg = train.TrainConfig.tiny()
+    state = train.init_state(cfg)
+    # Non-trivial moments and count (no training needed to test the file format).
+    rng = np.random.default_rng(0)
+    noise = lambda x: rng.normal(size=x.shape).astype(x.dtype)  # noqa: E731
+    state = state._replace(opt_state=adam.AdamState(
+        count=jnp.int32(7), mu=jax.tree_util.tree_map(noise, state.params),
+        nu=jax.tree_util.tree_map(lambda x: np.abs(noise(x)), state.params)), step=jnp.int32(7))
     _write_format1(tmp_path / "ckpt", state, cfg)
     loaded, cfg2 = train.load_checkpoint(tmp_path / "ckpt")
-    assert cfg2 == cfg and int(loaded.opt_state.count) == 1
+    assert cfg2 == cfg and int(loaded.opt_state.count) == 7 and int(loaded.step) == 7
     for a, b in ((state.opt_state, loaded.opt_state), (state.params, loaded.params)):
         fa, fb = checkpoint.flatten_tree(a), checkpoint.flatten_tree(b)
         assert fa.keys() == fb.keys()
@@ -187,3 +211,22 @@ def test_format1_adam_checkpoint_still_loads(tmp_path):
     flat = checkpoint.load_npz_verified(tmp_path / "ckpt2" / rec["files"]["opt_state"]["file"],
                                         rec["files"]["opt_state"]["sha256"])
     assert set(flat) == set(checkpoint.flatten_tree(state.opt_state))
+    loaded2, _ = train.load_checkpoint(tmp_path / "ckpt2")
+    for k, v in checkpoint.flatten_tree(state.opt_state).items():
+        np.testing.assert_array_equal(checkpoint.flatten_tree(loaded2.opt_state)[k], v, err_msg=k)
+
+
+def test_format1_don_checkpoint_still_loads(tmp_path):
+    cfg = don.DonTrainConfig.tiny(net=don.DonConfig(descriptor_dim=3, width=2, n_stages=1))
+    state = don.init_state(cfg)
+    state = state._replace(opt_state=state.opt_state._replace(count=jnp.int32(3)))
+    _write_format1(tmp_path / "ckpt", state, cfg, extra={"kind": "don"})
+    loaded, cfg2 = don.load_checkpoint(tmp_path / "ckpt")
+    assert cfg2 == cfg and int(loaded.opt_state.count) == 3
+    for a, b in ((state.opt_state, loaded.opt_state), (state.params, loaded.params)):
+        fa, fb = checkpoint.flatten_tree(a), checkpoint.flatten_tree(b)
+        assert fa.keys() == fb.keys()
+        for k in fa:
+            np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+    params_only, _ = don.load_checkpoint(tmp_path / "ckpt", params_only=True)
+    assert params_only.opt_state is None

@@ -79,8 +79,8 @@ def test_centring_convention_matters(ref, loaded):
 def test_legacy_format_gives_the_same_parameters(loaded):
     _, params = loaded
     _, params_legacy = torch_ckpt.load_torch_checkpoint(PTH_LEGACY)
-    flat = ndfjax.train.flatten_tree(params)
-    flat_legacy = ndfjax.train.flatten_tree(params_legacy)
+    flat = ndfjax.checkpoint.flatten_tree(params)
+    flat_legacy = ndfjax.checkpoint.flatten_tree(params_legacy)
     assert flat.keys() == flat_legacy.keys()
     for k in flat:
         np.testing.assert_array_equal(flat[k], flat_legacy[k])

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 import pytest
 
-from ndfjax import pretrained, train
+from ndfjax import checkpoint, pretrained, sharding, train, train_eval, train_log
 
 # Loss-drop test: the mean loss of the last 8 of 40 steps must be below this fraction of the
 # mean of the first 8 (a clear drop; measured numbers are in the report).
@@ -34,9 +34,9 @@ def _tiny_cfg(**kw) -> train.TrainConfig:
 
 
 def _losses(cfg, n_steps):
-    mesh = train.make_mesh(cfg)
-    state = train.put_replicated(train.init_state(cfg), mesh)
-    bank = train.put_replicated(train.make_bank(cfg)[0], mesh)
+    mesh = sharding.make_mesh(cfg)
+    state = sharding.put_replicated(train.init_state(cfg), mesh)
+    bank = sharding.put_replicated(train.make_bank(cfg)[0], mesh)
     step = train.make_train_step(cfg, mesh)
     losses = []
     for _ in range(n_steps):
@@ -46,7 +46,7 @@ def _losses(cfg, n_steps):
 
 
 def _params_equal(a, b, atol=0.0):
-    fa, fb = train.flatten_tree(a), train.flatten_tree(b)
+    fa, fb = checkpoint.flatten_tree(a), checkpoint.flatten_tree(b)
     assert fa.keys() == fb.keys()
     for k in fa:
         np.testing.assert_allclose(fa[k], fb[k], rtol=0, atol=atol, err_msg=k)
@@ -125,7 +125,7 @@ def test_resume_is_bit_identical(tmp_path):
     assert int(resumed.step) == int(straight.step) == 6
     _params_equal(straight.params, resumed.params, atol=_RESUME_ATOL)
     _params_equal(straight.opt_state.nu, resumed.opt_state.nu, atol=_RESUME_ATOL)
-    log = train.read_log(tmp_path / "b/train_log.jsonl")
+    log = train_log.read_log(tmp_path / "b/train_log.jsonl")
     assert [r["step"] for r in log if "loss" in r] == [3, 4, 6]
     assert (tmp_path / "b/curves.png").stat().st_size > 0
 
@@ -133,8 +133,8 @@ def test_resume_is_bit_identical(tmp_path):
 def test_eval_iou_in_unit_interval():
     cfg = _tiny_cfg()
     params = train.init_state(cfg).params
-    ious = train.make_eval_fn(cfg)(params)
-    names = {f"{c}/{p}" for c in cfg.categories for p in train.EVAL_POSES}
+    ious = train_eval.make_eval_fn(cfg)(params)
+    names = {f"{c}/{p}" for c in cfg.categories for p in train_eval.EVAL_POSES}
     assert set(ious) == names | {f"{n}/n" for n in names}
     for n in names:
         assert ious[f"{n}/n"] == 1, "the test instance was not seen by the cameras"
@@ -146,10 +146,10 @@ def test_batch_must_divide_devices():
     n = len(jax.devices())
     if n == 1:
         with pytest.raises(ValueError, match="more than one device"):
-            train.make_mesh(_tiny_cfg(data_parallel="on"))
+            sharding.make_mesh(_tiny_cfg(data_parallel="on"))
     else:
         with pytest.raises(ValueError, match="does not divide"):
-            train.make_mesh(_tiny_cfg(batch_size=n + 1))
+            sharding.make_mesh(_tiny_cfg(batch_size=n + 1))
 
 
 def test_export_and_load_pretrained(tmp_path):
@@ -198,7 +198,7 @@ def test_program_flags_and_time_budget(tmp_path):
     assert rc == 0
     rec = json.loads((tmp_path / "run/ckpt/state.json").read_text())
     assert 0 < rec["step"] < 100000
-    events = [r.get("event") for r in train.read_log(tmp_path / "run/train_log.jsonl")]
+    events = [r.get("event") for r in train_log.read_log(tmp_path / "run/train_log.jsonl")]
     assert "time_budget_stop" in events and events[-1] == "stop"
 
 

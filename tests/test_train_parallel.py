@@ -41,16 +41,16 @@ _SCRIPT = textwrap.dedent(
     import json, sys
     import jax
     import numpy as np
-    from ndfjax import train
+    from ndfjax import checkpoint, sharding, train
 
     assert len(jax.devices()) == 4, jax.devices()
     out = {}
     params = {}
     for mode in ("on", "off"):
         cfg = train.TrainConfig.tiny(batch_size=4, data_parallel=mode, lr=float(sys.argv[3]))
-        mesh = train.make_mesh(cfg)
-        state = train.put_replicated(train.init_state(cfg), mesh)
-        bank = train.put_replicated(train.make_bank(cfg)[0], mesh)
+        mesh = sharding.make_mesh(cfg)
+        state = sharding.put_replicated(train.init_state(cfg), mesh)
+        bank = sharding.put_replicated(train.make_bank(cfg)[0], mesh)
         step = train.make_train_step(cfg, mesh)
         hlo = step.lower(state, bank).compile().as_text()
         out[mode + "_devices"] = int(mesh.devices.size)
@@ -64,7 +64,7 @@ _SCRIPT = textwrap.dedent(
             state, m = step(state, bank)
             losses.append(float(m["loss"]))
         out[mode + "_losses"] = losses
-        params[mode] = train.flatten_tree(state.params)
+        params[mode] = checkpoint.flatten_tree(state.params)
     rtol, atol = float(sys.argv[1]), float(sys.argv[2])
     on = np.concatenate([params["on"][k].ravel() for k in sorted(params["on"])])
     off = np.concatenate([params["off"][k].ravel() for k in sorted(params["off"])])
