@@ -120,7 +120,7 @@ def export_weights(ckpt_dir: str | os.PathLike, out_dir: str | os.PathLike) -> P
       out_dir as a Path.
     """
     ckpt_dir, out_dir = Path(ckpt_dir), Path(out_dir)
-    state, cfg = train.load_checkpoint(ckpt_dir)
+    state, cfg = train.load_checkpoint(ckpt_dir, params_only=True)  # any optimiser's run
     out_dir.mkdir(parents=True, exist_ok=True)
     checkpoint.atomic_write_bytes(out_dir / "params.npz",
                              checkpoint.npz_bytes(checkpoint.flatten_tree(state.params)))

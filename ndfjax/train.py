@@ -537,14 +537,16 @@ def read_checkpoint_record(ckpt_dir: str | os.PathLike) -> dict:
     return checkpoint.read_record(ckpt_dir, required=("key", "config"))
 
 
-def load_checkpoint(ckpt_dir: str | os.PathLike, optimizer: optim.Optimizer | None = None
-                    ) -> tuple[TrainState, TrainConfig]:
+def load_checkpoint(ckpt_dir: str | os.PathLike, optimizer: optim.Optimizer | None = None,
+                    params_only: bool = False) -> tuple[TrainState, TrainConfig]:
     """Reads a checkpoint written by `save_checkpoint`, verifying structure and checksums.
 
     Args:
       ckpt_dir: the folder holding state.json.
       optimizer: the optimiser whose state was saved (None: `default_optimizer` of the stored
         config); its `init` gives the structure the stored state must have.
+      params_only: skip the optimiser state (opt_state is None), e.g. to export weights of a
+        run whatever its optimiser.
 
     Returns:
       (state with host NumPy leaves, the run's config).
@@ -558,12 +560,15 @@ def load_checkpoint(ckpt_dir: str | os.PathLike, optimizer: optim.Optimizer | No
         cfg = TrainConfig.from_dict(record["config"])
     except (TypeError, ValueError) as e:
         raise ValueError(f"checkpoint file {ckpt_dir / _STATE_FILE}: bad config: {e}") from e
-    optimizer = optimizer or default_optimizer(cfg)
     template = jax.eval_shape(lambda: occnet.init(jax.random.key(0), cfg.net))
+    opt_state = None
+    if not params_only:
+        optimizer = optimizer or default_optimizer(cfg)
+        opt_state = checkpoint.read_opt_state(ckpt_dir, record,
+                                              jax.eval_shape(optimizer.init, template))
     state = TrainState(
         params=checkpoint.read_tree(ckpt_dir, record, "params", template),
-        opt_state=checkpoint.read_opt_state(ckpt_dir, record,
-                                            jax.eval_shape(optimizer.init, template)),
+        opt_state=opt_state,
         step=np.asarray(record["step"], np.int32),
         key=np.asarray(record["key"], np.uint32).reshape(record.get("key_shape", [-1])),
     )

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ndfjax import adam, checkpoint, don, optim, pose_opt, se3, train
+from ndfjax import adam, checkpoint, don, optim, pose_opt, pretrained, se3, train
 
 _SGD_ROT_TOL_RAD = 1e-4
 _SGD_TRANS_TOL_M = 1e-5
@@ -167,6 +167,11 @@ def test_sgd_through_train_step_and_its_checkpoint(tmp_path):
         np.testing.assert_array_equal(checkpoint.flatten_tree(loaded.opt_state)[k], v, err_msg=k)
     with pytest.raises(ValueError, match="opt_state"):
         train.load_checkpoint(tmp_path)  # the default (Adam) does not fit SGD's state
+    # Its weights export without knowing the optimiser.
+    pretrained.export_weights(tmp_path, tmp_path / "weights")
+    _, params = pretrained.load_pretrained(tmp_path / "weights")
+    for k, v in checkpoint.flatten_tree(new_state.params).items():
+        np.testing.assert_array_equal(checkpoint.flatten_tree(params)[k], v, err_msg=k)
 
 
 def _write_format1(ckpt_dir, state, cfg, extra=None):
