@@ -58,6 +58,7 @@ from envs.episode_writer import (
     partial_path,
     scene_primitives_from_mujoco,
 )
+from ndfjax import se3
 from ndfjax.cameras import CameraSpec
 
 __all__ = [
@@ -113,11 +114,6 @@ def _synthetic_depth(cam: CameraSpec, sphere_center: np.ndarray, radius: float) 
     s_sph = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2 * a)
     depth = np.where((disc > 0) & (s_sph > 0), np.minimum(depth, s_sph), depth)
     return depth.astype(np.float32)
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -189,7 +185,7 @@ def write_synthetic_episode(path: str | os.PathLike, *, seed: int = 0, n_cameras
             w.log_query_points(stage, target, final, traj[:, -1], starts_init=init,
                                energy_traj=traj, iter_best=iter_best, iter_index=iters, t=0.0)
             T = np.eye(4)
-            T[:3, :3] = _rot_z(0.3 + k)
+            T[:3, :3] = se3.rot_z(0.3 + k)
             T[:3, 3] = final[executed[stage]].mean(0)
             w.log_pose(stage, T, t=0.0)
         n_t = int(round(duration_s * rate_hz))

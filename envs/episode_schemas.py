@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from ndfjax import se3
+
 STAGES = ("grasp", "place")
 IMAGE_FORMATS = ("jpeg", "png")  # CompressedImage formats we write (Foxglove also reads webp, avif)
 WORLD_FRAME = "world"
@@ -265,36 +267,14 @@ def check_points(points: Any, what: str, ndim_shape: tuple) -> np.ndarray:
 
 
 def mat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) to a unit quaternion (x, y, z, w), Foxglove's order, w >= 0."""
-    R = np.asarray(R, np.float64)
-    tr = np.trace(R)
-    # Shepperd's method: divide by the largest of the four candidate terms for accuracy.
-    cands = np.array([tr, R[0, 0], R[1, 1], R[2, 2]])
-    k = int(np.argmax(cands))
-    if k == 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif k == 1:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif k == 2:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+    """Rotation matrix (3, 3) to a unit quaternion (x, y, z, w), Foxglove's order, w >= 0
+    (`ndfjax.se3.mat_to_quat`, reordered)."""
+    return np.roll(se3.mat_to_quat(np.asarray(R, np.float64), xp=np), -1)
 
 
 def quat_xyzw_to_mat(q: Sequence[float]) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) to a rotation matrix (3, 3)."""
-    x, y, z, w = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    """Unit quaternion (x, y, z, w) to a rotation matrix (3, 3) (`ndfjax.se3.quat_to_mat`)."""
+    return se3.quat_to_mat(np.roll(np.asarray(q, np.float64), 1), xp=np)
 
 
 def pose_json(T: np.ndarray) -> dict:

@@ -16,6 +16,8 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
+from ndfjax import se3
+
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 ARM_ACTUATORS = tuple(f"panda_act{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
@@ -137,15 +139,12 @@ def tcp_pose(model: mujoco.MjModel, q_arm: np.ndarray, finger_m: float = GRIPPER
 
 def site_pose(data: mujoco.MjData, site_id: int) -> np.ndarray:
     """(4, 4) world pose of a site in data (after kinematics)."""
-    T = np.eye(4)
-    T[:3, :3] = data.site_xmat[site_id].reshape(3, 3)
-    T[:3, 3] = data.site_xpos[site_id]
-    return T
+    return se3.make_T(data.site_xmat[site_id].reshape(3, 3), data.site_xpos[site_id], xp=np)
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """Angle (rad) of a (3, 3) rotation."""
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)))
+    """Angle (rad) of a (3, 3) rotation (`ndfjax.se3.rotation_angle`)."""
+    return float(se3.rotation_angle(np.asarray(R, np.float64), xp=np))
 
 
 def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 
 from ndfjax import cameras as cameras_lib
+from ndfjax import shapes
 
 PANDA_XML = pathlib.Path(__file__).resolve().parent.parent / "mjcf" / "panda.xml"
 
@@ -50,7 +51,7 @@ RACK_POS_WORLD = (0.05, 0.35, 0.0)
 RACK_POLE_RADIUS = 0.025
 RACK_POLE_HEIGHT = 0.38
 RACK_BASE_HALF = (0.08, 0.08, 0.01)
-RACK_PEG_RADIUS = 0.01
+RACK_PEG_RADIUS = shapes.PEG_RADIUS_M  # one definition, shared with the procedural shapes
 RACK_PEG_LENGTH = 0.15
 RACK_PEG_HEIGHT = 0.28  # where the peg axis meets the pole axis, above the table
 RACK_PEG_ELEVATION_DEG = 50.0
