@@ -76,6 +76,10 @@ class PolicyConfig:
         but not across chunk sizes (float rounding of batched vs unbatched kernels, amplified by
         the optimisation to centimetres).
       place_frame: origin of the place query frame, "object" or "query" (module docstring).
+      query_scale: scale of both query-point sets about the centre of their bounding box (the
+        paper's query-point-scale ablation: 0.1 to 10 times the box); 1 leaves them as given.
+      n_demos: use the first n of the K demonstrations (the paper's number-of-demos ablation);
+        0 uses all.
     """
 
     layers: str = "all"
@@ -89,6 +93,8 @@ class PolicyConfig:
     grasp_refine_min_points: int = 5
     solve_chunk: int = 16
     place_frame: str = "object"
+    query_scale: float = 1.0
+    n_demos: int = 0
 
     def __post_init__(self):
         if self.layers not in occnet.LAYER_CHOICES:
@@ -103,6 +109,9 @@ class PolicyConfig:
         if self.grasp_refine_min_points < 0:
             raise ValueError(f"grasp_refine_min_points must be >= 0, got "
                              f"{self.grasp_refine_min_points}.")
+        if not self.query_scale > 0 or self.n_demos < 0:
+            raise ValueError(f"query_scale must be > 0 and n_demos >= 0 (0: all), got "
+                             f"{self.query_scale} and {self.n_demos}.")
         if not self.grasp_refine_radius_m > 0:
             raise ValueError(
                 f"grasp_refine_radius_m must be > 0, got {self.grasp_refine_radius_m}.")
@@ -347,6 +356,15 @@ def _host_mean(descriptors) -> jax.Array:
     return jnp.asarray(stack.mean(axis=0).astype(np.float32))
 
 
+def scale_about_box_centre(points: np.ndarray, scale: float) -> np.ndarray:
+    """(Q, 3) points scaled by `scale` about the centre of their bounding box (unchanged, the
+    same array, for scale 1)."""
+    if scale == 1.0:
+        return points
+    c = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    return (c + scale * (points - c)).astype(points.dtype)
+
+
 def build_targets(
     params: dict,
     net_cfg: OccNetConfig,
@@ -380,6 +398,15 @@ def build_targets(
     k = len(clouds)
     if k == 0:
         raise ValueError("no demonstrations given (K = 0); record demos first.")
+    if cfg.n_demos:
+        if cfg.n_demos > k:
+            raise ValueError(f"PolicyConfig.n_demos={cfg.n_demos} but only {k} demonstrations "
+                             "were given; record more or lower n_demos.")
+        k = cfg.n_demos
+        clouds = clouds[:k]
+        T_world_tcp_grasp, T_place_rel, T_world_fixture = (
+            np.asarray(T_world_tcp_grasp)[:k], np.asarray(T_place_rel)[:k],
+            np.asarray(T_world_fixture)[:k])
     clouds = [validate.point_cloud(c, min_points=net_cfg.k, where=f"demo {i} cloud")
               for i, c in enumerate(clouds)]
     T_grasp = _check_stack("T_world_tcp_grasp", T_world_tcp_grasp, k)
@@ -387,8 +414,10 @@ def build_targets(
     T_fix = _check_stack("T_world_fixture", T_world_fixture, k)
     q_g = validate.query_points(query_pts_gripper, where="query_pts_gripper")
     q_f = validate.query_points(query_pts_fixture, where="query_pts_fixture")
-    q_g = q_g[_even_subset(q_g.shape[0], cfg.n_query_points)]
-    q_f = q_f[_even_subset(q_f.shape[0], cfg.n_query_points)]
+    q_g = scale_about_box_centre(q_g[_even_subset(q_g.shape[0], cfg.n_query_points)],
+                                 cfg.query_scale)
+    q_f = scale_about_box_centre(q_f[_even_subset(q_f.shape[0], cfg.n_query_points)],
+                                 cfg.query_scale)
 
     T_fixture_p = np.eye(4, dtype=np.float32)
     T_fixture_p[:3, 3] = place_frame_origin(cfg.place_frame, clouds, T_rel, T_fix, q_f)

@@ -71,6 +71,37 @@ def test_targets_equal_direct_computation():
     np.testing.assert_allclose(tq.place_target, tg.place_target, atol=_TOL)
 
 
+def test_ablation_settings_query_scale_and_n_demos():
+    """The paper's ablations as PolicyConfig fields: query_scale scales both point sets about
+    their box centre (the box's extent scales exactly, its centre stays; float32 rounding:
+    1e-6 m), n_demos=k equals building from the first k demos alone (same code path: exact),
+    and asking for more demos than given is an error naming both numbers."""
+    rng = np.random.default_rng(4)
+    clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng, k=3)
+    base = policy.build_targets(_PARAMS, _NET, _CFG, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    big = policy.build_targets(_PARAMS, _NET, dataclasses.replace(_CFG, query_scale=2.0),
+                               clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    for a, b in ((base.grasp_query_pts, big.grasp_query_pts),
+                 (base.place_query_pts + base.T_fixture_p[:3, 3],
+                  big.place_query_pts + big.T_fixture_p[:3, 3])):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(np.ptp(b, axis=0), 2.0 * np.ptp(a, axis=0), atol=1e-6)
+        np.testing.assert_allclose(b.min(0) + b.max(0), a.min(0) + a.max(0), atol=1e-6)
+    assert not np.allclose(big.grasp_target, base.grasp_target)
+    one = policy.build_targets(_PARAMS, _NET, dataclasses.replace(_CFG, n_demos=1),
+                               clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    alone = policy.build_targets(_PARAMS, _NET, _CFG, clouds[:1], T_grasp[:1], q_g, T_rel[:1],
+                                 T_fix[:1], q_f)
+    for f in ("grasp_target", "place_target", "T_fixture_p", "place_query_pts"):
+        np.testing.assert_array_equal(getattr(one, f), getattr(alone, f))
+    with pytest.raises(ValueError, match="n_demos=5 but only 3"):
+        policy.build_targets(_PARAMS, _NET, dataclasses.replace(_CFG, n_demos=5), clouds,
+                             T_grasp, q_g, T_rel, T_fix, q_f)
+    for bad in ({"query_scale": 0.0}, {"n_demos": -1}):
+        with pytest.raises(ValueError, match="query_scale must be > 0"):
+            dataclasses.replace(_CFG, **bad)
+
+
 def test_equivariance_shortcut_gives_the_same_place_target():
     """Encoding the cloud moved by T_place_rel and describing the fixture where it is equals
     describing the fixture at inv(T_place_rel) @ T_world_fixture with the start cloud."""
