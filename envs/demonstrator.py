@@ -8,11 +8,12 @@ fingers' closing line, origin between the pad centres), e.g. on a mug's or bowl'
 or across a bottle's neck from the side, and a place pose T_world_obj (a mug hung by its handle
 on the peg; an object upright on the shelf), with the rigid transform T_place_rel =
 T_world_obj_place @ inv(T_world_obj_start) that carries object and gripper from grasp to place.
-The expert checks each candidate's grasp, pre-grasp, lifted, place, pre-place and retreat poses
-for IK solutions, and executes the first feasible one with envs.robot's phases (grasp with a
-two-stage close, see `grasp_two_stage`; lift; place). A demonstration is kept only when the
-grasp check and the physical place check (envs.tasks) succeed; the teleport place check is run
-and recorded too.
+The expert runs the shared episode pipeline (envs/pipeline.py): observe, propose (the task's
+candidates, `candidate_plans`), select (`select_plan`: the first candidate whose grasp,
+pre-grasp, lifted, place, pre-place and retreat poses all have IK solutions), then the teleport
+check and `pipeline.execute` with EXPERT_RULES (grasp with a two-stage close, lift, place). A
+demonstration is kept only when the grasp check and the physical place check (envs.tasks)
+succeed; the teleport place check is run and recorded too. Failure names: envs/failures.py.
 
 Demonstration file (`save_demo`, `load_demo`; docs/DEMOS.md documents every field): a compressed
 .npz with the object cloud the cameras saw at the start, the grasp and place poses, the fixture
@@ -26,15 +27,22 @@ import dataclasses
 import os
 import pathlib
 import tempfile
-import time
 import zipfile
 
 import mujoco
 import numpy as np
 
+from envs import failures, pipeline, query_points, robot, tasks
 from envs import render as render_lib
-from envs import robot, tasks
 from envs import scene as scene_lib
+from envs.pipeline import EMPTY_CLOSE_M  # noqa: F401  (the expert's and the policy's)
+from envs.query_points import (  # noqa: F401  (one definition, envs/query_points.py)
+    N_QUERY_POINTS,
+    QUERY_SEED,
+    fixture_query_points,
+    gripper_query_points,
+    hand_bounding_box_tcp,
+)
 from envs.tasks.grasps import (  # noqa: F401  (the expert's grasp geometry, used to live here)
     BOTTLE_MAX_BODY_DIAMETER_M,
     BOTTLE_MIN_NECK_M,
@@ -49,14 +57,11 @@ from envs.tasks.grasps import (  # noqa: F401  (the expert's grasp geometry, use
     side_grasp,
     wall_radii,
 )
+from envs.timing import Stopwatch
 from ndfjax import shapes, validate
 
 FORMAT_VERSION = 1
-N_QUERY_POINTS = 500  # query points per frame, as in the reference implementation
-QUERY_SEED = 0  # one fixed set of query points shared by every demo (targets average over demos)
 START_XY_HALF_RANGE_M = 0.05  # object start: uniform in a 10 x 10 cm square at the table centre
-EMPTY_CLOSE_M = 0.0005
-_HAND_GEOMS = ("hand_flange", "hand_body", "left_finger", "right_finger", "left_pad", "right_pad")
 
 
 class DemoFormatError(ValueError):
@@ -221,86 +226,50 @@ def plan_is_feasible(scene: scene_lib.Scene, plan: Plan, T_world_obj_start: np.n
 
 
 # ----------------------------------------------------------------------------------------------
-# Query points
+# The episode: observe -> propose (the task's expert_plans) -> select (first feasible plan) ->
+# check_teleport, execute (envs/pipeline.py, EXPERT_RULES) -> the demo
 
 
-def _geom_box_corners(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> np.ndarray:
-    """(8, 3) world corners of a box bounding geom g (box, capsule, cylinder, sphere)."""
-    size = model.geom_size[g]
-    t = int(model.geom_type[g])
-    if t == int(mujoco.mjtGeom.mjGEOM_BOX):
-        h = size.copy()
-    elif t == int(mujoco.mjtGeom.mjGEOM_CAPSULE):
-        h = np.array([size[0], size[0], size[1] + size[0]])
-    elif t == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
-        h = np.array([size[0], size[0], size[1]])
-    elif t == int(mujoco.mjtGeom.mjGEOM_SPHERE):
-        h = np.full(3, size[0])
-    else:
-        raise ValueError(f"geom {g} has type {t}; only primitive geoms are bounded here")
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-    R = data.geom_xmat[g].reshape(3, 3)
-    return (signs * h) @ R.T + data.geom_xpos[g]
+def select_plan(scene: scene_lib.Scene, plans: list[Plan], T_world_obj_start: np.ndarray,
+                motion: robot.MotionConfig, check_ik: bool = True) -> Plan | None:
+    """The expert's select: the first plan whose key poses all have IK solutions
+    (`plan_is_feasible`; with check_ik False, the first plan), or None."""
+    for plan in plans:
+        if not check_ik or plan_is_feasible(scene, plan, T_world_obj_start, motion):
+            return plan
+    return None
 
 
-def _uniform_in_box(lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return (lo + (hi - lo) * rng.uniform(size=(n, 3))).astype(np.float32)
+def plan_choice(plan: Plan, T_world_obj_start: np.ndarray) -> pipeline.Choice:
+    """The pipeline's Choice of an expert plan."""
+    return pipeline.Choice(plan.T_world_tcp_grasp, plan.T_world_tcp_place(T_world_obj_start),
+                           plan.T_world_obj_place, plan.preclose_m, plan.preplace_offset_world)
 
 
-def hand_bounding_box_tcp(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    """(lo (3,), hi (3,)) of the Panda hand with open fingers, tcp frame, metres."""
-    idx = robot.robot_index(model)
-    data = mujoco.MjData(model)
-    data.qpos[:] = model.qpos0
-    data.qpos[idx.arm_qpos] = idx.q_home
-    data.qpos[idx.finger_qpos] = robot.GRIPPER_OPEN_M
-    mujoco.mj_kinematics(model, data)
-    T_world_tcp = np.eye(4)
-    T_world_tcp[:3, :3] = data.site_xmat[idx.tcp_site].reshape(3, 3)
-    T_world_tcp[:3, 3] = data.site_xpos[idx.tcp_site]
-    pts = np.concatenate([_geom_box_corners(model, data, mujoco.mj_name2id(
-        model, mujoco.mjtObj.mjOBJ_GEOM, n)) for n in _HAND_GEOMS])
-    pts_tcp = (pts - T_world_tcp[:3, 3]) @ T_world_tcp[:3, :3]
-    return pts_tcp.min(0), pts_tcp.max(0)
+def expert_reason(run: pipeline.Execution) -> str:
+    """The expert's name of an execution's outcome ("" on success; envs/failures.py): the first
+    failed motion phase's own reason, or the failed check's, prefixed by its check."""
+    if not run.grasp_motion.success:
+        return run.grasp_motion.reason
+    if not run.grasp_check.success:
+        return failures.grasp_reason(run.grasp_check.reason)
+    if not run.place_motion.success:
+        return run.place_motion.reason
+    if not run.place_check.success:
+        return failures.place_reason(run.place_check.reason)
+    return ""
 
 
-def gripper_query_points(model: mujoco.MjModel, n: int = N_QUERY_POINTS,
-                         seed: int = QUERY_SEED) -> np.ndarray:
-    """(n, 3) float32 points uniform in the hand's bounding box (open fingers), tcp frame."""
-    lo, hi = hand_bounding_box_tcp(model)
-    return _uniform_in_box(lo, hi, n, seed)
+def _observe(scene: scene_lib.Scene, cfg: DemoConfig, seed: int) -> np.ndarray:
+    """(N, 3) float32 start cloud (`pipeline.observe`, render draw [seed, 2]).
 
-
-def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POINTS,
-                         seed: int = QUERY_SEED) -> np.ndarray:
-    """(n, 3) float32 points uniform in the bounding box of the rack or shelf, fixture frame."""
-    T = tasks.T_world_fixture(scene, task)
-    pts = np.concatenate([_geom_box_corners(scene.model, scene.data, g)
-                          for g in sorted(tasks.fixture_geoms(scene, task))])
-    pts_f = (pts - T[:3, 3]) @ T[:3, :3]
-    return _uniform_in_box(pts_f.min(0), pts_f.max(0), n, seed + 1)
-
-
-# ----------------------------------------------------------------------------------------------
-# The episode
-
-
-def grasp_two_stage(ex: robot.Executor, T_world_tcp_grasp: np.ndarray,
-                    preclose_m: float) -> robot.PhaseResult:
-    """`envs.robot.grasp` with a two-stage close: first to `preclose_m` per finger, then fully
-    (the gripper's squeeze, up to 70 N per finger), then the hold is released.
-
-    Failure reasons as envs.robot.grasp.
+    Raises:
+      envs.render.ObjectNotVisible: the cameras do not see the object.
     """
-    return robot.grasp(ex, T_world_tcp_grasp, preclose_m)
-
-
-def motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:
-    """envs.robot's motion settings for the expert: collision-aware IK; a finger opening above
-    0.5 mm after closing counts as something grasped (a mug or bowl rim is 3-6 mm thick, so each
-    finger stops 1.5-3 mm from closed, below the routine's default 2 mm)."""
-    return robot.MotionConfig(ik=robot.ik_config_for_scene(scene), empty_close_m=EMPTY_CLOSE_M)
+    obs, why = pipeline.observe(scene, cfg.render, np.random.default_rng([int(seed), 2]))
+    if obs is None:
+        raise render_lib.ObjectNotVisible(why)
+    return obs.points_world.astype(np.float32)
 
 
 def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
@@ -311,7 +280,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
     the physical place check; the teleport check runs on the chosen place pose before the motion.
     All randomness comes from `seed`.
     """
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     task = cfg.task
     spec = tasks.get(task)
     if shapes.split_of(seed) != "train":
@@ -325,51 +294,29 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
 
     def result(reason, grasp_ok=False, tele_ok=False, phys_ok=False, timing=None, demo=None):
         return EpisodeResult(task, int(seed), reason == "", grasp_ok, tele_ok, phys_ok, reason,
-                             time.perf_counter() - t0, timing or {}, demo)
+                             watch.elapsed(), timing or {}, demo)
 
-    with render_lib.DepthCameras(scene, cfg.render) as cams:
-        cloud = render_lib.object_cloud(cams, np.random.default_rng([int(seed), 2]))
+    cloud = _observe(scene, cfg, seed)
     query_gripper = gripper_query_points(scene.model, cfg.n_query_points, cfg.query_seed)
-    query_fixture = fixture_query_points(scene, task, cfg.n_query_points, cfg.query_seed)
-    motion = motion_config(scene)
+    query_fixture = fixture_query_points(scene, task, cfg.n_query_points, cfg.query_seed,
+                                         box=query_points.FIXTURE_BOX_WHOLE)
+    motion = pipeline.motion_config(scene, pipeline.EXPERT_MOTION)
     plans = candidate_plans(task, params, T_start, scene_cfg,
                             com_obj=scene.model.body_ipos[scene.object_body])
     if not plans:
-        return result("no_grasp_candidate")
-    chosen = None
-    for plan in plans:
-        if not cfg.check_ik or plan_is_feasible(scene, plan, T_start, motion):
-            chosen = plan
-            break
+        return result(failures.NO_GRASP_CANDIDATE)
+    chosen = select_plan(scene, plans, T_start, motion, cfg.check_ik)
     if chosen is None:
-        return result("ik_infeasible")
-    tele = tasks.check_place_teleport(scene, task, chosen.T_world_obj_place, cfg.teleport_s)
-
-    ex = robot.Executor(scene, motion)
-    ex.log.next_t = float(scene.data.time)
-    grasp_chk = None
-    phys = None
-    r = grasp_two_stage(ex, chosen.T_world_tcp_grasp, chosen.preclose_m)
-    if r.success:
-        r = robot.lift(ex)
-    if r.success:
-        grasp_chk = tasks.check_grasp(scene, T_start)
-        if not grasp_chk.success:
-            r = robot.PhaseResult(False, f"grasp_{grasp_chk.reason}")
-    if r.success:
-        r = robot.place(ex, chosen.T_world_tcp_place(T_start), chosen.preplace_offset_world)
-    if r.success:
-        phys = tasks.check_place_physical(scene, task, cfg.settle_s)
-        if not phys.success:
-            r = robot.PhaseResult(False, f"place_{phys.reason}")
-    timing = {"ik_s": ex.ik_s, "physics_s": ex.physics_s, "sim_s": float(scene.data.time),
-              "physics_steps": float(ex.physics_steps), "plan": chosen.label}
-    grasp_ok = grasp_chk is not None and grasp_chk.success
-    phys_ok = phys is not None and phys.success
+        return result(failures.IK_INFEASIBLE)
+    tele = pipeline.check_teleport(scene, task, chosen.T_world_obj_place, cfg.teleport_s)
+    run = pipeline.execute(scene, task, plan_choice(chosen, T_start), T_start, motion,
+                           pipeline.EXPERT_RULES, settle_s=cfg.settle_s)
+    timing = {**pipeline.motion_timings(run.executor, scene), "plan": chosen.label}
+    grasp_ok = run.grasp_check is not None and run.grasp_check.success
+    phys_ok = run.place_check is not None and run.place_check.success
     demo = Demo(
         format_version=FORMAT_VERSION, task=task, category=spec.category,
-        fixture=spec.fixture.name,
-        seed=int(seed), cloud_world=cloud.points_world.astype(np.float32),
+        fixture=spec.fixture.name, seed=int(seed), cloud_world=cloud,
         T_world_obj_start=T_start, T_world_tcp_grasp=chosen.T_world_tcp_grasp,
         T_world_obj_place=chosen.T_world_obj_place, T_place_rel=chosen.T_place_rel(T_start),
         T_world_fixture=tasks.T_world_fixture(scene, task),
@@ -379,7 +326,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
         place_success_physical=phys_ok)
     rgb = render_rgb(scene, task) if cfg.render_final_rgb else None
     return dataclasses.replace(
-        result("" if r.success else r.reason, grasp_ok, tele.success, phys_ok, timing, demo),
+        result(expert_reason(run), grasp_ok, tele.success, phys_ok, timing, demo),
         final_rgb=rgb)
 
 

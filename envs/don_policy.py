@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import functools
 import pathlib
-import time
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from envs import don_data
 from envs import scene as scene_lib
+from envs.timing import Stopwatch
 from ndfjax import cameras as cameras_lib
 from ndfjax import shapes
 
@@ -226,9 +226,9 @@ def solve_phase(observations: list[dict], targets: DonTargets) -> list[dict | No
         if o["cloud"] is None or views is None:
             out.append(None)
             continue
-        t0 = time.perf_counter()
+        watch = Stopwatch()
         sol = solve_trial(targets, views)
         if sol is not None:
-            sol["solve_s"] = time.perf_counter() - t0
+            sol["solve_s"] = watch.elapsed()
         out.append(sol)
     return out

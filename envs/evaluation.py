@@ -44,11 +44,12 @@ import math
 import multiprocessing
 import os
 import pathlib
-import time
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from envs.timing import StageTimer, Stopwatch
 
 POSE_MODES = ("upright", "arbitrary", "any")
 METHODS = ("ndf", "don")  # NDF, and the paper's Dense Object Nets baseline (envs/don_policy.py)
@@ -389,7 +390,7 @@ def observe_trial(args) -> dict:
     spec, wcfg = args
     from envs import policy_env
 
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     try:
         scene, T, name = build_trial_scene(spec)
         obs, why = policy_env.observe(scene, _render_cfg(wcfg), _render_seed(spec))
@@ -397,10 +398,10 @@ def observe_trial(args) -> dict:
         return {"index": spec.index, "T_world_obj_start": np.full((4, 4), np.nan),
                 "object_name": spec.mesh_path or f"test-{spec.instance_seed}", "cloud": None,
                 "reason": f"error: {type(err).__name__}: {err}", "images": None,
-                "render_s": time.perf_counter() - t0}
+                "render_s": watch.elapsed()}
     out = {"index": spec.index, "T_world_obj_start": T, "object_name": name,
            "cloud": None if obs is None else np.asarray(obs.points_world, np.float32),
-           "reason": why, "images": None, "render_s": time.perf_counter() - t0}
+           "reason": why, "images": None, "render_s": watch.elapsed()}
     if obs is not None and wcfg.keep_images:
         out["images"] = list(obs.images)
     if obs is not None and wcfg.views_downscale:
@@ -592,11 +593,11 @@ def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, 
     clouds = np.stack([o["cloud"] for o in have])
     keys = policy.trial_keys(seed, [o["index"] for o in have])
     bar = tqdm(total=len(have), desc="solve")
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     sol = policy.solve_trials(params, net_cfg, policy_cfg, targets, clouds, T_world_fixture,
                               keys, progress=lambda n: bar.update(n - bar.n))
     bar.close()
-    per_trial = (time.perf_counter() - t0) / len(have)
+    per_trial = watch.elapsed() / len(have)
     pos = {o["index"]: j for j, o in enumerate(have)}
     for i, o in enumerate(observations):
         if o["index"] in pos:
@@ -667,12 +668,12 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
       (records, summary, phase wall times in seconds).
     """
     times = {}
-    t0 = time.perf_counter()
-    if params is None:
-        params, net_cfg, policy_cfg = load_policy(cfg)
-    if targets is None:
-        targets, T_world_fixture = method_targets(cfg, params, net_cfg, policy_cfg)
-    times["setup"] = time.perf_counter() - t0
+    timer = StageTimer(times)
+    with timer("setup"):
+        if params is None:
+            params, net_cfg, policy_cfg = load_policy(cfg)
+        if targets is None:
+            targets, T_world_fixture = method_targets(cfg, params, net_cfg, policy_cfg)
     trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes, cfg.up_axis)
     wcfg = WorkerConfig(n_cloud_points=policy_cfg.n_cloud_points,
                         render_backend=cfg.render_backend,
@@ -681,27 +682,22 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                         physical=cfg.physical,
                         mcap_dir=cfg.log_mcap,
                         views_downscale=targets.downscale if cfg.method == "don" else 0)
+    with timer("observe"):
+        obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
+    with timer("solve"):
+        if cfg.method == "don":
+            from envs import don_policy
 
-    t0 = time.perf_counter()
-    obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
-    times["observe"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if cfg.method == "don":
-        from envs import don_policy
-
-        sols = don_policy.solve_phase(obs, targets)
-    else:
-        sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture, cfg.seed)
-    times["solve"] = time.perf_counter() - t0
-
+            sols = don_policy.solve_phase(obs, targets)
+        else:
+            sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture,
+                               cfg.seed)
     tgt = ({k: np.asarray(v) for k, v in targets._asdict().items()}
            if cfg.log_mcap and cfg.method == "ndf" else None)
-    t0 = time.perf_counter()
-    records = _map(execute_trial, [(s, wcfg, o, p, tgt) for s, o, p in zip(trials, obs, sols,
-                                                                           strict=True)],
-                   cfg.workers, "execute", pool)
-    times["execute"] = time.perf_counter() - t0
+    with timer("execute"):
+        records = _map(execute_trial, [(s, wcfg, o, p, tgt)
+                                       for s, o, p in zip(trials, obs, sols, strict=True)],
+                       cfg.workers, "execute", pool)
     return records, summarise(records), times
 
 

@@ -4,6 +4,7 @@ single-trial solve, selection rejects a hand in the table and an unreachable gra
 load from .npy/.ply, and one tiny episode runs the whole pipeline to a well-formed record."""
 
 import dataclasses
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -394,7 +395,19 @@ def test_small_episode_runs_to_a_well_formed_record(tmp_path, monkeypatch):
                                   scene_lib.object_asset_from_shape(params))
     T0 = scene_lib.object_on_table_pose(-0.4, (0.03, -0.02))
     scene_lib.reset_to_home(scene, T0)
-    targets = policy_env.targets_from_demos(_PARAMS, _NET, _CFG, demos, scene, "mug")
+    # The records carry no query points: the fallback is used, and said (not silent).
+    with pytest.warns(policy_env.FallbackQueryPointsWarning) as got:
+        targets = policy_env.targets_from_demos(_PARAMS, _NET, _CFG, demos, scene, "mug")
+    assert [("gripper" in str(w.message), "functional" in str(w.message)) for w in got] == [
+        (True, False), (False, True)]
+    own = policy_env.demo_set_from_records([{
+        **demo, "query_pts_gripper_tcp": np.asarray(targets.grasp_query_pts),
+        "query_pts_fixture": policy_env.fixture_query_points(scene, "mug", _CFG.n_query_points)}])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", policy_env.FallbackQueryPointsWarning)
+        again = policy_env.targets_from_demos(_PARAMS, _NET, _CFG, own, scene, "mug")
+    np.testing.assert_array_equal(np.asarray(again.place_demo_pts),
+                                  np.asarray(targets.place_demo_pts))  # the same points, given
     rec = policy_env.EpisodeRecord(trial=0, seed=0, task="mug", pose_mode="upright",
                                    object_name="test")
     path = tmp_path / "ep.mcap"
