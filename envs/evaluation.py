@@ -31,6 +31,9 @@ Randomisation (the reference's, in metric units):
     `envs.scene.settle_object`, at most ANY_SETTLE_MAX_S of physics. Only then is it observed
     and grasped. Demonstrations stay upright, as in the paper.
 
+Statistics (`summarise`, Wilson intervals) are envs/eval_stats.py and the result files
+(`write_results`, `read_results`, ...) envs/eval_results.py; both are re-exported here.
+
 Seeds (docs/EVALUATION.md): seed 0 is the development seed (replays, tuning, ablations); test
 seeds 1, 2 and 3 are for reporting only. Each (cell, seed) run writes its own JSON; the report
 (`experiments.eval_report`) pools seeds.
@@ -39,124 +42,40 @@ seeds 1, 2 and 3 are for reporting only. Each (cell, seed) run writes its own JS
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import multiprocessing
 import os
 import pathlib
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
+from envs.eval_results import (  # noqa: F401  (re-exported: the result files)
+    check_writable,
+    gz_path,
+    read_results,
+    result_path,
+    row_label,
+    write_atomic,
+    write_results,
+)
+from envs.eval_stats import (  # noqa: F401  (re-exported: the statistics)
+    METRICS,
+    object_key,
+    summarise,
+    wilson_interval,
+)
 from envs.timing import StageTimer, Stopwatch
 
 POSE_MODES = ("upright", "arbitrary", "any")
 METHODS = ("ndf", "don")  # NDF, and the paper's Dense Object Nets baseline (envs/don_policy.py)
-METRICS = ("grasp", "place_teleport", "place_physical", "overall_teleport", "overall_physical",
-           "place_teleport_lax", "overall_teleport_lax")
 DEV_SEED = 0
 TEST_SEEDS = (1, 2, 3)
 TABLE_XY_HALF_M = 0.10
 ARBITRARY_LIFT_M = (0.02, 0.06)
 ANY_DROP_M = 0.02  # lowest point above the table when the object is let go ("any" poses)
 ANY_SETTLE_MAX_S = 4.0  # at most this much physics for it to come to rest
-
-
-# ----------------------------------------------------------------------------------------------
-# Statistics
-# ----------------------------------------------------------------------------------------------
-
-
-def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (95% for the default z).
-
-    Args:
-      k: successes.
-      n: trials (0 gives (0, 1)).
-      z: standard normal quantile.
-
-    Returns:
-      (low, high) in [0, 1].
-    """
-    if n < 0 or k < 0 or k > n:
-        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    den = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-_FLAG_OF_METRIC = {
-    "grasp": "grasp_success", "place_teleport": "place_success_teleport",
-    "place_physical": "place_success_physical", "overall_teleport": "success_teleport",
-    "overall_physical": "success_physical", "place_teleport_lax": "place_success_teleport_lax",
-    "overall_teleport_lax": "success_teleport_lax",
-}
-
-
-def _rates(records: Sequence[dict]) -> dict:
-    n = len(records)
-    out: dict[str, Any] = {"n": n}
-    for m in METRICS:
-        field = _FLAG_OF_METRIC[m]
-        if records and not all(field in r for r in records):
-            # Records written before this field existed: not measured (None), not a failure.
-            out[m] = {"k": None, "rate": None, "ci95": [0.0, 1.0]}
-            continue
-        k = int(sum(bool(r[field]) for r in records))
-        out[m] = {"k": k, "rate": (k / n) if n else None, "ci95": list(wilson_interval(k, n))}
-    return out
-
-
-def _count(values) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for v in values:
-        if v:
-            out[v] = out.get(v, 0) + 1
-    return dict(sorted(out.items()))
-
-
-def object_key(record: dict) -> str:
-    """The object a record is about: the mesh file, else `test-<procedural seed>`."""
-    if record.get("mesh_path"):
-        return str(record["mesh_path"])
-    return str(record.get("object_name", "?")).split("@")[0]
-
-
-def summarise(records: Sequence[dict]) -> dict:
-    """Success rates with 95% Wilson intervals, failure counts and breakdowns of records.
-
-    Every rate is over all trials (a stage not reached counts as a failure). Records of several
-    seeds are pooled (the intervals count every trial); `per_seed` gives each seed's rates, so
-    the spread between seeds shows.
-
-    Returns:
-      {"n": n, metric: {"k", "rate", "ci95"}, "failures": {stage: count},
-       "teleport_failures": {reason: count}, "seeds": [...],
-       "per_seed": {seed: {"n", metric: {...}}}, "per_object": {object: {"n", metric: {...},
-       "failures": {...}}}, "errors": n, "first_error": str}.
-    """
-    out = _rates(records)
-    out["failures"] = _count(r["failure_stage"] for r in records)
-    out["teleport_failures"] = _count(r["teleport_reason"] for r in records
-                                      if r["place_success_teleport"] is False)
-    seeds = sorted({int(r["seed"]) for r in records})
-    out["seeds"] = seeds
-    out["per_seed"] = {str(sd): _rates([r for r in records if int(r["seed"]) == sd])
-                       for sd in seeds}
-    groups: dict[str, list] = {}
-    for r in records:
-        groups.setdefault(object_key(r), []).append(r)
-    out["per_object"] = {k: {**_rates(v), "failures": _count(r["failure_stage"] for r in v)}
-                         for k, v in sorted(groups.items())}
-    errors = [r for r in records if r["failure_stage"] == "error"]
-    out["errors"] = len(errors)
-    out["first_error"] = errors[0]["detail"] if errors else ""
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -452,13 +371,9 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
         rec.timings["solve"] = float(sol["solve_s"])
     writer = None
     if wcfg.mcap_dir:
-        from envs import episode_log
-
-        path = policy_env.ensure_parent(
-            pathlib.Path(wcfg.mcap_dir) / f"{spec.task}_{spec.pose_mode}_{spec.index:04d}.mcap")
-        meta = {"trial": spec.index, "object": name, "object_category": _task(spec).category,
-                "pose_mode": spec.pose_mode}
-        writer = episode_log.EpisodeWriter(path, task=spec.task, seed=spec.seed, metadata=meta)
+        writer = policy_env.open_writer(
+            pathlib.Path(wcfg.mcap_dir) / f"{spec.task}_{spec.pose_mode}_{spec.index:04d}.mcap",
+            rec)
     try:
         if writer is not None:
             policy_env.log_observation(writer, scene, obs.get("images"), obs["cloud"])
@@ -699,122 +614,3 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                                        for s, o, p in zip(trials, obs, sols, strict=True)],
                        cfg.workers, "execute", pool)
     return records, summarise(records), times
-
-
-# ----------------------------------------------------------------------------------------------
-# Writing
-# ----------------------------------------------------------------------------------------------
-
-
-def row_label(cfg: dict) -> str:
-    """The table label of a run (its config as a dict): the method (when not NDF), task, pose,
-    preset, selection, options and tag, without the seed (runs that differ only in their seed
-    are pooled)."""
-    method = cfg.get("method", "ndf")
-    parts = ([] if method == "ndf" else [method]) + [
-        cfg["task"], cfg["pose"], cfg["preset"], "select" if cfg["select"] else "noselect"]
-    if cfg.get("grasp_refine"):
-        parts.append("refine")
-    if cfg.get("place_frame"):
-        parts.append(f"{cfg['place_frame']}-frame")
-    if cfg.get("meshes"):
-        parts.append("meshes")
-    tag = cfg.get("tag", "")
-    if tag and tag not in parts and f"{tag}-frame" not in parts:
-        parts.append(tag)
-    return " ".join(parts)
-
-
-def result_path(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None) -> pathlib.Path:
-    """results/eval_<task>_<pose>[_<method>][_<tag>]_s<seed>.json of a run (no method part for
-    NDF)."""
-    out = pathlib.Path(out_dir if out_dir is not None else cfg.out_dir)
-    name = (f"eval_{cfg.task}_{cfg.pose}" + ("" if cfg.method == "ndf" else f"_{cfg.method}")
-            + (f"_{cfg.tag}" if cfg.tag else "") + f"_s{cfg.seed}")
-    return out / f"{name}.json"
-
-
-def check_writable(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None,
-                   overwrite: bool = False) -> pathlib.Path:
-    """The run's result path, after checking that writing it destroys nothing: an existing file
-    of the same run is replaced only with `overwrite` (`--force`), one of another run never.
-    Call it before the run, so that a refusal costs no computation.
-
-    Raises:
-      ValueError: the file exists (and overwrite is off) or holds another run.
-    """
-    js = result_path(cfg, out_dir)
-    for f in (js, gz_path(js)):
-        if not f.is_file():
-            continue
-        try:
-            old = row_label(read_results(f)["config"])
-        except (ValueError, KeyError, OSError):
-            old = None
-        if old is not None and old != row_label(dataclasses.asdict(cfg)):
-            raise ValueError(f"{f} holds another run ({old}); give this one a --tag so that it "
-                             "does not overwrite it")
-        if f != js:  # a compressed copy would be pooled with the new file: never both
-            raise ValueError(f"{f} exists (results of this run, seed {cfg.seed}, compressed); "
-                             "move it away first, or --out-dir another folder")
-        if not overwrite:
-            raise ValueError(f"{js} exists (results of this run, seed {cfg.seed}); pass --force "
-                             "to replace it, or --out-dir another folder")
-    return js
-
-
-def gz_path(js: str | pathlib.Path) -> pathlib.Path:
-    """The gzip-compressed name of a results file (`x.json` -> `x.json.gz`): the committed
-    results are kept compressed (`gzip results/eval_*.json`); every reader takes both."""
-    return pathlib.Path(f"{js}.gz")
-
-
-def read_results(path: str | pathlib.Path) -> dict:
-    """One results file as written by `write_results`, plain (`.json`) or gzip-compressed
-    (`.json.gz`).
-
-    Raises:
-      ValueError: the file is not valid JSON (or not valid gzip), naming it.
-    """
-    import gzip
-
-    path = pathlib.Path(path)
-    try:
-        raw = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
-        return json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError, gzip.BadGzipFile, EOFError) as err:
-        raise ValueError(f"{path} is not a valid results file ({err}); rerun that evaluation "
-                         "or move the file away") from None
-
-
-def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: dict,
-                  out_dir: str | pathlib.Path | None = None,
-                  overwrite: bool = True) -> pathlib.Path:
-    """Writes one run's results/eval_<task>_<pose>[_<tag>]_s<seed>.json (config, summary, phase
-    wall times, every record), atomically. `experiments.eval_report` pools runs into tables
-    and figures. `overwrite=False` refuses to replace an existing file (`check_writable`).
-
-    Returns:
-      The JSON path.
-    """
-    js = check_writable(cfg, out_dir, overwrite)  # another run's file is never replaced
-    js.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"config": dataclasses.asdict(cfg), "summary": summary, "phase_wall_s": times,
-               "records": records}
-    write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
-    return js
-
-
-def write_atomic(path: pathlib.Path, text: str) -> None:
-    """Writes a temporary file beside `path` and renames it (no half-written results)."""
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

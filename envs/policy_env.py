@@ -60,6 +60,7 @@ from envs.policy_log import (  # noqa: F401
     log_observation,
     log_solution,
     log_stages,
+    open_writer,
 )
 from envs.query_points import gripper_query_points  # noqa: F401
 from envs.selection import SelectConfig, Selection, pregrasp_pose, select_candidates  # noqa: F401
@@ -289,18 +290,12 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
     Returns:
       The filled record.
     """
-    from envs import episode_log, render
+    from envs import render
 
     episode_cfg = EpisodeConfig() if episode_cfg is None else episode_cfg
     if render_cfg is None:
         render_cfg = render.RenderConfig(n_points=policy_cfg.n_cloud_points)
-    writer = None
-    if mcap_path is not None:
-        writer = episode_log.EpisodeWriter(
-            ensure_parent(mcap_path), task=task, seed=int(record.seed),
-            metadata={"trial": record.trial, "object": record.object_name,
-                      "object_category": tasks.get(task).category,
-                      "pose_mode": record.pose_mode})
+    writer = None if mcap_path is None else open_writer(mcap_path, record)
     try:
         _observe_solve_execute(scene, task, params, net_cfg, policy_cfg, targets,
                                T_world_obj_start, key, record, episode_cfg, render_cfg, writer)

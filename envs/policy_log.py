@@ -24,6 +24,18 @@ def ensure_parent(path: str | pathlib.Path) -> pathlib.Path:
     return path
 
 
+def open_writer(path: str | pathlib.Path, record: EpisodeRecord):
+    """An envs.episode_log.EpisodeWriter for a record's episode at `path` (its folder made), with
+    the record's trial, object, object category and pose mode as metadata."""
+    from envs import episode_log, tasks
+
+    return episode_log.EpisodeWriter(
+        ensure_parent(path), task=record.task, seed=int(record.seed),
+        metadata={"trial": record.trial, "object": record.object_name,
+                  "object_category": tasks.get(record.task).category,
+                  "pose_mode": record.pose_mode})
+
+
 def log_observation(writer, scene: scene_lib.Scene, images, cloud_world) -> None:
     """Scene primitives, depth images (CameraImages) and the cloud at sim time 0."""
     from envs import episode_log

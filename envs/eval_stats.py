@@ -1,0 +1,105 @@
+"""Statistics of evaluation records: success rates with 95% Wilson intervals, failure counts and
+per-seed / per-object breakdowns (`summarise`). Used by envs/evaluation.py (each run's summary)
+and experiments.eval_report (pooled tables).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+METRICS = ("grasp", "place_teleport", "place_physical", "overall_teleport", "overall_physical",
+           "place_teleport_lax", "overall_teleport_lax")
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for the default z).
+
+    Args:
+      k: successes.
+      n: trials (0 gives (0, 1)).
+      z: standard normal quantile.
+
+    Returns:
+      (low, high) in [0, 1].
+    """
+    if n < 0 or k < 0 or k > n:
+        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+_FLAG_OF_METRIC = {
+    "grasp": "grasp_success", "place_teleport": "place_success_teleport",
+    "place_physical": "place_success_physical", "overall_teleport": "success_teleport",
+    "overall_physical": "success_physical", "place_teleport_lax": "place_success_teleport_lax",
+    "overall_teleport_lax": "success_teleport_lax",
+}
+
+
+def _rates(records: Sequence[dict]) -> dict:
+    n = len(records)
+    out: dict[str, Any] = {"n": n}
+    for m in METRICS:
+        field = _FLAG_OF_METRIC[m]
+        if records and not all(field in r for r in records):
+            # Records written before this field existed: not measured (None), not a failure.
+            out[m] = {"k": None, "rate": None, "ci95": [0.0, 1.0]}
+            continue
+        k = int(sum(bool(r[field]) for r in records))
+        out[m] = {"k": k, "rate": (k / n) if n else None, "ci95": list(wilson_interval(k, n))}
+    return out
+
+
+def _count(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        if v:
+            out[v] = out.get(v, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def object_key(record: dict) -> str:
+    """The object a record is about: the mesh file, else `test-<procedural seed>`."""
+    if record.get("mesh_path"):
+        return str(record["mesh_path"])
+    return str(record.get("object_name", "?")).split("@")[0]
+
+
+def summarise(records: Sequence[dict]) -> dict:
+    """Success rates with 95% Wilson intervals, failure counts and breakdowns of records.
+
+    Every rate is over all trials (a stage not reached counts as a failure). Records of several
+    seeds are pooled (the intervals count every trial); `per_seed` gives each seed's rates, so
+    the spread between seeds shows.
+
+    Returns:
+      {"n": n, metric: {"k", "rate", "ci95"}, "failures": {stage: count},
+       "teleport_failures": {reason: count}, "seeds": [...],
+       "per_seed": {seed: {"n", metric: {...}}}, "per_object": {object: {"n", metric: {...},
+       "failures": {...}}}, "errors": n, "first_error": str}.
+    """
+    out = _rates(records)
+    out["failures"] = _count(r["failure_stage"] for r in records)
+    out["teleport_failures"] = _count(r["teleport_reason"] for r in records
+                                      if r["place_success_teleport"] is False)
+    seeds = sorted({int(r["seed"]) for r in records})
+    out["seeds"] = seeds
+    out["per_seed"] = {str(sd): _rates([r for r in records if int(r["seed"]) == sd])
+                       for sd in seeds}
+    groups: dict[str, list] = {}
+    for r in records:
+        groups.setdefault(object_key(r), []).append(r)
+    out["per_object"] = {k: {**_rates(v), "failures": _count(r["failure_stage"] for r in v)}
+                         for k, v in sorted(groups.items())}
+    errors = [r for r in records if r["failure_stage"] == "error"]
+    out["errors"] = len(errors)
+    out["first_error"] = errors[0]["detail"] if errors else ""
+    return out
+
