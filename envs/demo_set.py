@@ -1,7 +1,7 @@
 """Demonstrations as the policy needs them: a DemoSet, read from demo files or records, and the
 NDF targets built from it.
 
-`load_demo_set(folder, task)` reads envs.demonstrator's demo files; `demo_set_from_records`
+`load_demo_set(folder, task)` reads the demo files (envs/demo_file.py); `demo_set_from_records`
 takes in-memory records (objects or dicts with the demo fields) and checks them (docs/DEMOS.md
 "Validation"). `targets_from_demos` builds `ndfjax.policy.Targets` with the demos' own query
 points; a demo set without them (in-memory records that lack the fields) gets the policy's
@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from envs import query_points, tasks
+from envs import demo_file, query_points, tasks
 from envs import scene as scene_lib
 from ndfjax import validate
 
@@ -137,13 +137,11 @@ def demo_set_from_records(demos: Sequence[Any], task: str | None = None,
 
 
 def load_demo_set(folder: str | pathlib.Path, task: str | None = None) -> DemoSet:
-    """The demonstrations in `folder` (envs.demonstrator.load_demos) as a DemoSet.
+    """The demonstrations in `folder` (envs.demo_file.load_demos) as a DemoSet.
 
     Every file records its task: with `task`, each must be of it; without, all must be of one
     task. Files marked failed are refused.
     """
-    from envs import demonstrator  # written by another engineer; imported when demos are used
-
     if task is not None and task not in tasks.TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {tasks.names()}")
     folder = pathlib.Path(folder)
@@ -151,7 +149,7 @@ def load_demo_set(folder: str | pathlib.Path, task: str | None = None) -> DemoSe
         raise ValueError(f"demo folder {folder} does not exist; record demos with "
                          "python -m experiments.collect_demos (shipped ones live in "
                          "demos/<task>/)")
-    return demo_set_from_records(demonstrator.load_demos(folder, task), task, str(folder))
+    return demo_set_from_records(demo_file.load_demos(folder, task), task, str(folder))
 
 
 def targets_from_demos(params, net_cfg, policy_cfg, demos: DemoSet, scene: scene_lib.Scene,

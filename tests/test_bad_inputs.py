@@ -16,8 +16,8 @@ import jax
 import numpy as np
 import pytest
 
+from envs import demo_file, policy_env
 from envs import demonstrator as demo_lib
-from envs import policy_env
 from ndfjax import occnet, policy, pretrained, train, validate
 from ndfjax.pose_opt import PoseOptConfig
 from tests.test_demonstrator import _synthetic_demo
@@ -141,7 +141,7 @@ def test_point_cloud_files_fail_naming_the_file(tmp_path):
 def _save(folder, name, demo):
     """Writes a demo bypassing save_demo's checks (a file as a careless tool might write it)."""
     folder.mkdir(parents=True, exist_ok=True)
-    np.savez(folder / name, **demo_lib._demo_arrays(demo))
+    np.savez(folder / name, **demo_file._demo_arrays(demo))
     return folder / name
 
 

@@ -11,9 +11,9 @@ import pathlib
 import numpy as np
 import pytest
 
+from envs import demo_file, tasks
 from envs import demonstrator as demo_lib
 from envs import scene as scene_lib
-from envs import tasks
 from ndfjax import shapes
 
 _DEMOS = pathlib.Path(__file__).resolve().parents[1] / "demos"
@@ -44,7 +44,7 @@ def _assert_demos_equal(a: demo_lib.Demo, b: demo_lib.Demo):
         assert getattr(a, f) == getattr(b, f), f
     for f in ("cloud_world", "query_pts_gripper_tcp", "query_pts_fixture"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-    for f in demo_lib._POSE_FIELDS:
+    for f in demo_file._POSE_FIELDS:
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=_POSE_TOL)
     for x, y in zip(a.params, b.params, strict=True):
         np.testing.assert_array_equal(x, y)
@@ -76,7 +76,7 @@ def test_corrupt_and_truncated_files_raise_a_clear_error(tmp_path):
 
 
 def test_wrong_version_and_missing_field_raise(tmp_path):
-    arrays = demo_lib._demo_arrays(_synthetic_demo())
+    arrays = demo_file._demo_arrays(_synthetic_demo())
     np.savez(tmp_path / "v.npz", **{**arrays, "format_version": np.int32(99)})
     with pytest.raises(demo_lib.DemoFormatError, match="format version 99"):
         demo_lib.load_demo(tmp_path / "v.npz")
