@@ -8,33 +8,43 @@ fingers' closing line, origin between the pad centres), e.g. on a mug's or bowl'
 or across a bottle's neck from the side, and a place pose T_world_obj (a mug hung by its handle
 on the peg; an object upright on the shelf), with the rigid transform T_place_rel =
 T_world_obj_place @ inv(T_world_obj_start) that carries object and gripper from grasp to place.
-The expert checks each candidate's grasp, pre-grasp, lifted, place, pre-place and retreat poses
-for IK solutions, and executes the first feasible one with envs.robot's phases (grasp with a
-two-stage close, see `grasp_two_stage`; lift; place). A demonstration is kept only when the
-grasp check and the physical place check (envs.tasks) succeed; the teleport place check is run
-and recorded too.
+The expert runs the shared episode pipeline (envs/pipeline.py): observe, propose (the task's
+candidates, `candidate_plans`), select (`select_plan`: the first candidate whose grasp,
+pre-grasp, lifted, place, pre-place and retreat poses all have IK solutions), then the teleport
+check and `pipeline.execute` with EXPERT_RULES (grasp with a two-stage close, lift, place). A
+demonstration is kept only when the grasp check and the physical place check (envs.tasks)
+succeed; the teleport place check is run and recorded too. Failure names: envs/failures.py.
 
-Demonstration file (`save_demo`, `load_demo`; docs/DEMOS.md documents every field): a compressed
-.npz with the object cloud the cameras saw at the start, the grasp and place poses, the fixture
-pose, the gripper and fixture query points, the instance's ShapeParams, seed, task, success flags
-and FORMAT_VERSION.
+Demonstration file (`Demo`, `save_demo`, `load_demo`, `load_demos`: envs/demo_file.py,
+re-exported here; docs/DEMOS.md documents every field).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import pathlib
-import tempfile
-import time
-import zipfile
 
 import mujoco
 import numpy as np
 
+from envs import failures, pipeline, query_points, robot, tasks
 from envs import render as render_lib
-from envs import robot, tasks
 from envs import scene as scene_lib
+from envs.demo_file import (  # noqa: F401  (re-exported: the file format, envs/demo_file.py)
+    FORMAT_VERSION,
+    Demo,
+    DemoFormatError,
+    load_demo,
+    load_demos,
+    save_demo,
+)
+from envs.pipeline import EMPTY_CLOSE_M  # noqa: F401  (the expert's and the policy's)
+from envs.query_points import (  # noqa: F401  (one definition, envs/query_points.py)
+    N_QUERY_POINTS,
+    QUERY_SEED,
+    fixture_query_points,
+    gripper_query_points,
+    hand_bounding_box_tcp,
+)
 from envs.tasks.grasps import (  # noqa: F401  (the expert's grasp geometry, used to live here)
     BOTTLE_MAX_BODY_DIAMETER_M,
     BOTTLE_MIN_NECK_M,
@@ -49,18 +59,10 @@ from envs.tasks.grasps import (  # noqa: F401  (the expert's grasp geometry, use
     side_grasp,
     wall_radii,
 )
-from ndfjax import shapes, validate
+from envs.timing import Stopwatch
+from ndfjax import shapes
 
-FORMAT_VERSION = 1
-N_QUERY_POINTS = 500  # query points per frame, as in the reference implementation
-QUERY_SEED = 0  # one fixed set of query points shared by every demo (targets average over demos)
 START_XY_HALF_RANGE_M = 0.05  # object start: uniform in a 10 x 10 cm square at the table centre
-EMPTY_CLOSE_M = 0.0005
-_HAND_GEOMS = ("hand_flange", "hand_body", "left_finger", "right_finger", "left_pad", "right_pad")
-
-
-class DemoFormatError(ValueError):
-    """A demonstration file is missing, corrupt, of another version, or lacks a field."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,54 +93,6 @@ class DemoConfig:
 
     def __post_init__(self):
         tasks.get(self.task)
-
-
-@dataclasses.dataclass(frozen=True)
-class Demo:
-    """One demonstration. Frames: world (origin at the table-top centre, z up), tcp (z approach,
-    y closing line), fixture (the rack or shelf body frame); metres.
-
-    Attributes:
-      format_version: FORMAT_VERSION of the file.
-      task, category, fixture: task name, shapes category, the task's fixture name.
-      seed: the episode seed (shape instance = shapes.sample_params(category, seed)).
-      cloud_world: (N, 3) float32, the fused object cloud the cameras saw at the start.
-      T_world_obj_start: (4, 4) object pose at the start.
-      T_world_tcp_grasp: (4, 4) gripper (tcp) pose at the grasp.
-      T_world_obj_place: (4, 4) the place pose the expert aimed for.
-      T_place_rel: (4, 4) T_world_obj_place @ inv(T_world_obj_start) (world frame, moves the
-        object and the grasping gripper rigidly: T_world_tcp_place = T_place_rel @ grasp).
-      T_world_fixture: (4, 4) rack or shelf pose.
-      T_world_obj_final: (4, 4) the object's pose after the physical place and settling.
-      query_pts_gripper_tcp: (Q, 3) float32, uniform in the hand's bounding box, tcp frame.
-      query_pts_fixture: (Q, 3) float32, uniform in the fixture's bounding box, fixture frame.
-      params: the instance's ShapeParams.
-      grasp_success, place_success_teleport, place_success_physical: check outcomes.
-    """
-
-    format_version: int
-    task: str
-    category: str
-    fixture: str
-    seed: int
-    cloud_world: np.ndarray
-    T_world_obj_start: np.ndarray
-    T_world_tcp_grasp: np.ndarray
-    T_world_obj_place: np.ndarray
-    T_place_rel: np.ndarray
-    T_world_fixture: np.ndarray
-    T_world_obj_final: np.ndarray
-    query_pts_gripper_tcp: np.ndarray
-    query_pts_fixture: np.ndarray
-    params: shapes.ShapeParams
-    grasp_success: bool
-    place_success_teleport: bool
-    place_success_physical: bool
-
-    @property
-    def T_world_tcp_place(self) -> np.ndarray:
-        """(4, 4) gripper pose at the place: T_place_rel @ T_world_tcp_grasp."""
-        return self.T_place_rel @ self.T_world_tcp_grasp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,86 +175,50 @@ def plan_is_feasible(scene: scene_lib.Scene, plan: Plan, T_world_obj_start: np.n
 
 
 # ----------------------------------------------------------------------------------------------
-# Query points
+# The episode: observe -> propose (the task's expert_plans) -> select (first feasible plan) ->
+# check_teleport, execute (envs/pipeline.py, EXPERT_RULES) -> the demo
 
 
-def _geom_box_corners(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> np.ndarray:
-    """(8, 3) world corners of a box bounding geom g (box, capsule, cylinder, sphere)."""
-    size = model.geom_size[g]
-    t = int(model.geom_type[g])
-    if t == int(mujoco.mjtGeom.mjGEOM_BOX):
-        h = size.copy()
-    elif t == int(mujoco.mjtGeom.mjGEOM_CAPSULE):
-        h = np.array([size[0], size[0], size[1] + size[0]])
-    elif t == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
-        h = np.array([size[0], size[0], size[1]])
-    elif t == int(mujoco.mjtGeom.mjGEOM_SPHERE):
-        h = np.full(3, size[0])
-    else:
-        raise ValueError(f"geom {g} has type {t}; only primitive geoms are bounded here")
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-    R = data.geom_xmat[g].reshape(3, 3)
-    return (signs * h) @ R.T + data.geom_xpos[g]
+def select_plan(scene: scene_lib.Scene, plans: list[Plan], T_world_obj_start: np.ndarray,
+                motion: robot.MotionConfig, check_ik: bool = True) -> Plan | None:
+    """The expert's select: the first plan whose key poses all have IK solutions
+    (`plan_is_feasible`; with check_ik False, the first plan), or None."""
+    for plan in plans:
+        if not check_ik or plan_is_feasible(scene, plan, T_world_obj_start, motion):
+            return plan
+    return None
 
 
-def _uniform_in_box(lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return (lo + (hi - lo) * rng.uniform(size=(n, 3))).astype(np.float32)
+def plan_choice(plan: Plan, T_world_obj_start: np.ndarray) -> pipeline.Choice:
+    """The pipeline's Choice of an expert plan."""
+    return pipeline.Choice(plan.T_world_tcp_grasp, plan.T_world_tcp_place(T_world_obj_start),
+                           plan.T_world_obj_place, plan.preclose_m, plan.preplace_offset_world)
 
 
-def hand_bounding_box_tcp(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    """(lo (3,), hi (3,)) of the Panda hand with open fingers, tcp frame, metres."""
-    idx = robot.robot_index(model)
-    data = mujoco.MjData(model)
-    data.qpos[:] = model.qpos0
-    data.qpos[idx.arm_qpos] = idx.q_home
-    data.qpos[idx.finger_qpos] = robot.GRIPPER_OPEN_M
-    mujoco.mj_kinematics(model, data)
-    T_world_tcp = np.eye(4)
-    T_world_tcp[:3, :3] = data.site_xmat[idx.tcp_site].reshape(3, 3)
-    T_world_tcp[:3, 3] = data.site_xpos[idx.tcp_site]
-    pts = np.concatenate([_geom_box_corners(model, data, mujoco.mj_name2id(
-        model, mujoco.mjtObj.mjOBJ_GEOM, n)) for n in _HAND_GEOMS])
-    pts_tcp = (pts - T_world_tcp[:3, 3]) @ T_world_tcp[:3, :3]
-    return pts_tcp.min(0), pts_tcp.max(0)
+def expert_reason(run: pipeline.Execution) -> str:
+    """The expert's name of an execution's outcome ("" on success; envs/failures.py): the first
+    failed motion phase's own reason, or the failed check's, prefixed by its check."""
+    if not run.grasp_motion.success:
+        return run.grasp_motion.reason
+    if not run.grasp_check.success:
+        return failures.grasp_reason(run.grasp_check.reason)
+    if not run.place_motion.success:
+        return run.place_motion.reason
+    if not run.place_check.success:
+        return failures.place_reason(run.place_check.reason)
+    return ""
 
 
-def gripper_query_points(model: mujoco.MjModel, n: int = N_QUERY_POINTS,
-                         seed: int = QUERY_SEED) -> np.ndarray:
-    """(n, 3) float32 points uniform in the hand's bounding box (open fingers), tcp frame."""
-    lo, hi = hand_bounding_box_tcp(model)
-    return _uniform_in_box(lo, hi, n, seed)
+def _observe(scene: scene_lib.Scene, cfg: DemoConfig, seed: int) -> np.ndarray:
+    """(N, 3) float32 start cloud (`pipeline.observe`, render draw [seed, 2]).
 
-
-def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = N_QUERY_POINTS,
-                         seed: int = QUERY_SEED) -> np.ndarray:
-    """(n, 3) float32 points uniform in the bounding box of the rack or shelf, fixture frame."""
-    T = tasks.T_world_fixture(scene, task)
-    pts = np.concatenate([_geom_box_corners(scene.model, scene.data, g)
-                          for g in sorted(tasks.fixture_geoms(scene, task))])
-    pts_f = (pts - T[:3, 3]) @ T[:3, :3]
-    return _uniform_in_box(pts_f.min(0), pts_f.max(0), n, seed + 1)
-
-
-# ----------------------------------------------------------------------------------------------
-# The episode
-
-
-def grasp_two_stage(ex: robot.Executor, T_world_tcp_grasp: np.ndarray,
-                    preclose_m: float) -> robot.PhaseResult:
-    """`envs.robot.grasp` with a two-stage close: first to `preclose_m` per finger, then fully
-    (the gripper's squeeze, up to 70 N per finger), then the hold is released.
-
-    Failure reasons as envs.robot.grasp.
+    Raises:
+      envs.render.ObjectNotVisible: the cameras do not see the object.
     """
-    return robot.grasp(ex, T_world_tcp_grasp, preclose_m)
-
-
-def motion_config(scene: scene_lib.Scene) -> robot.MotionConfig:
-    """envs.robot's motion settings for the expert: collision-aware IK; a finger opening above
-    0.5 mm after closing counts as something grasped (a mug or bowl rim is 3-6 mm thick, so each
-    finger stops 1.5-3 mm from closed, below the routine's default 2 mm)."""
-    return robot.MotionConfig(ik=robot.ik_config_for_scene(scene), empty_close_m=EMPTY_CLOSE_M)
+    obs, why = pipeline.observe(scene, cfg.render, np.random.default_rng([int(seed), 2]))
+    if obs is None:
+        raise render_lib.ObjectNotVisible(why)
+    return obs.points_world.astype(np.float32)
 
 
 def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
@@ -311,7 +229,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
     the physical place check; the teleport check runs on the chosen place pose before the motion.
     All randomness comes from `seed`.
     """
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     task = cfg.task
     spec = tasks.get(task)
     if shapes.split_of(seed) != "train":
@@ -325,51 +243,29 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
 
     def result(reason, grasp_ok=False, tele_ok=False, phys_ok=False, timing=None, demo=None):
         return EpisodeResult(task, int(seed), reason == "", grasp_ok, tele_ok, phys_ok, reason,
-                             time.perf_counter() - t0, timing or {}, demo)
+                             watch.elapsed(), timing or {}, demo)
 
-    with render_lib.DepthCameras(scene, cfg.render) as cams:
-        cloud = render_lib.object_cloud(cams, np.random.default_rng([int(seed), 2]))
+    cloud = _observe(scene, cfg, seed)
     query_gripper = gripper_query_points(scene.model, cfg.n_query_points, cfg.query_seed)
-    query_fixture = fixture_query_points(scene, task, cfg.n_query_points, cfg.query_seed)
-    motion = motion_config(scene)
+    query_fixture = fixture_query_points(scene, task, cfg.n_query_points, cfg.query_seed,
+                                         box=query_points.FIXTURE_BOX_WHOLE)
+    motion = pipeline.motion_config(scene, pipeline.EXPERT_MOTION)
     plans = candidate_plans(task, params, T_start, scene_cfg,
                             com_obj=scene.model.body_ipos[scene.object_body])
     if not plans:
-        return result("no_grasp_candidate")
-    chosen = None
-    for plan in plans:
-        if not cfg.check_ik or plan_is_feasible(scene, plan, T_start, motion):
-            chosen = plan
-            break
+        return result(failures.NO_GRASP_CANDIDATE)
+    chosen = select_plan(scene, plans, T_start, motion, cfg.check_ik)
     if chosen is None:
-        return result("ik_infeasible")
-    tele = tasks.check_place_teleport(scene, task, chosen.T_world_obj_place, cfg.teleport_s)
-
-    ex = robot.Executor(scene, motion)
-    ex.log.next_t = float(scene.data.time)
-    grasp_chk = None
-    phys = None
-    r = grasp_two_stage(ex, chosen.T_world_tcp_grasp, chosen.preclose_m)
-    if r.success:
-        r = robot.lift(ex)
-    if r.success:
-        grasp_chk = tasks.check_grasp(scene, T_start)
-        if not grasp_chk.success:
-            r = robot.PhaseResult(False, f"grasp_{grasp_chk.reason}")
-    if r.success:
-        r = robot.place(ex, chosen.T_world_tcp_place(T_start), chosen.preplace_offset_world)
-    if r.success:
-        phys = tasks.check_place_physical(scene, task, cfg.settle_s)
-        if not phys.success:
-            r = robot.PhaseResult(False, f"place_{phys.reason}")
-    timing = {"ik_s": ex.ik_s, "physics_s": ex.physics_s, "sim_s": float(scene.data.time),
-              "physics_steps": float(ex.physics_steps), "plan": chosen.label}
-    grasp_ok = grasp_chk is not None and grasp_chk.success
-    phys_ok = phys is not None and phys.success
+        return result(failures.IK_INFEASIBLE)
+    tele = pipeline.check_teleport(scene, task, chosen.T_world_obj_place, cfg.teleport_s)
+    run = pipeline.execute(scene, task, plan_choice(chosen, T_start), T_start, motion,
+                           pipeline.EXPERT_RULES, settle_s=cfg.settle_s)
+    timing = {**pipeline.motion_timings(run.executor, scene), "plan": chosen.label}
+    grasp_ok = run.grasp_check is not None and run.grasp_check.success
+    phys_ok = run.place_check is not None and run.place_check.success
     demo = Demo(
         format_version=FORMAT_VERSION, task=task, category=spec.category,
-        fixture=spec.fixture.name,
-        seed=int(seed), cloud_world=cloud.points_world.astype(np.float32),
+        fixture=spec.fixture.name, seed=int(seed), cloud_world=cloud,
         T_world_obj_start=T_start, T_world_tcp_grasp=chosen.T_world_tcp_grasp,
         T_world_obj_place=chosen.T_world_obj_place, T_place_rel=chosen.T_place_rel(T_start),
         T_world_fixture=tasks.T_world_fixture(scene, task),
@@ -379,7 +275,7 @@ def run_episode(seed: int, cfg: DemoConfig) -> EpisodeResult:
         place_success_physical=phys_ok)
     rgb = render_rgb(scene, task) if cfg.render_final_rgb else None
     return dataclasses.replace(
-        result("" if r.success else r.reason, grasp_ok, tele.success, phys_ok, timing, demo),
+        result(expert_reason(run), grasp_ok, tele.success, phys_ok, timing, demo),
         final_rgb=rgb)
 
 
@@ -397,170 +293,3 @@ def render_rgb(scene: scene_lib.Scene, task: str | tasks.Task, width: int = 640,
     with mujoco.Renderer(scene.model, height=height, width=width) as renderer:
         renderer.update_scene(scene.data, camera=cam)
         return renderer.render().copy()
-
-
-# ----------------------------------------------------------------------------------------------
-# File format
-
-
-_POSE_FIELDS = ("T_world_obj_start", "T_world_tcp_grasp", "T_world_obj_place", "T_place_rel",
-                "T_world_fixture", "T_world_obj_final")
-_FLAG_FIELDS = ("grasp_success", "place_success_teleport", "place_success_physical")
-_STR_FIELDS = ("task", "category", "fixture")
-_PARAM_PREFIX = "params_"
-
-
-def _demo_arrays(demo: Demo) -> dict[str, np.ndarray]:
-    out: dict[str, np.ndarray] = {
-        "format_version": np.asarray(demo.format_version, np.int32),
-        "seed": np.asarray(demo.seed, np.int64),
-        "cloud_world": np.asarray(demo.cloud_world, np.float32),
-        "query_pts_gripper_tcp": np.asarray(demo.query_pts_gripper_tcp, np.float32),
-        "query_pts_fixture": np.asarray(demo.query_pts_fixture, np.float32),
-    }
-    for k in _STR_FIELDS:
-        out[k] = np.asarray(getattr(demo, k))
-    for k in _POSE_FIELDS:
-        out[k] = np.asarray(getattr(demo, k), np.float64)
-    for k in _FLAG_FIELDS:
-        out[k] = np.asarray(bool(getattr(demo, k)))
-    for k, v in demo.params._asdict().items():
-        out[_PARAM_PREFIX + k] = np.asarray(v)
-    return out
-
-
-def save_demo(path: str | os.PathLike, demo: Demo) -> pathlib.Path:
-    """Write a demo to `path` (.npz, compressed), atomically: a temp file renamed into place."""
-    path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        raise ValueError(f"demo files end in .npz, got {path}")
-    _validate(demo, str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **_demo_arrays(demo))
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; demos are shared files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
-
-
-def _expected_keys() -> set[str]:
-    return ({"format_version", "seed", "cloud_world", "query_pts_gripper_tcp",
-             "query_pts_fixture"} | set(_STR_FIELDS) | set(_POSE_FIELDS) | set(_FLAG_FIELDS)
-            | {_PARAM_PREFIX + k for k in shapes.ShapeParams._fields})
-
-
-# T_place_rel is stored next to the start and place poses it is computed from (float64).
-_PLACE_REL_TOL = 1e-6
-
-
-def _validate(demo: Demo, where: str) -> None:
-    """The file-level rules (docs/DEMOS.md "Validation"): a known task with its category and
-    fixture, a metric (N, 3) cloud, finite query points, rigid metric poses, and T_place_rel =
-    T_world_obj_place @ inv(T_world_obj_start)."""
-    def bad(msg):
-        raise DemoFormatError(f"{where}: {msg}")
-
-    if demo.task not in tasks.TASKS:
-        bad(f"task {demo.task!r} is not one of {tasks.names()}")
-    spec = tasks.get(demo.task)
-    if (demo.category, demo.fixture) != (spec.category, spec.fixture.name):
-        bad(f"category {demo.category!r} and fixture {demo.fixture!r} do not match task "
-            f"{demo.task!r} ({spec.category!r}, {spec.fixture.name!r})")
-    try:
-        validate.point_cloud(demo.cloud_world, where="cloud_world")
-        for k in ("query_pts_gripper_tcp", "query_pts_fixture"):
-            validate.query_points(getattr(demo, k), where=k)
-        for k in _POSE_FIELDS:
-            validate.rigid_transform(getattr(demo, k), where=k,
-                                     max_translation_m=validate.MAX_TRANSLATION_M)
-    except ValueError as err:
-        bad(f"{err} Re-record it with python -m experiments.collect_demos.")
-    T_rel = np.asarray(demo.T_world_obj_place) @ np.linalg.inv(demo.T_world_obj_start)
-    err = float(np.max(np.abs(T_rel - demo.T_place_rel)))
-    if err > _PLACE_REL_TOL:
-        bad(f"T_place_rel differs from T_world_obj_place @ inv(T_world_obj_start) by {err:.3g} "
-            f"(> {_PLACE_REL_TOL}); the file is inconsistent, re-record it")
-
-
-def load_demo(path: str | os.PathLike) -> Demo:
-    """Read a demo written by `save_demo`.
-
-    Raises:
-      DemoFormatError: the file is missing or not a readable .npz, was written by another
-        FORMAT_VERSION, lacks a field, or holds fields of the wrong shape.
-    """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DemoFormatError(f"{path}: no such demo file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
-        raise DemoFormatError(f"{path}: not a readable demo .npz (corrupt or truncated?): "
-                              f"{e!r}; re-run experiments.collect_demos") from e
-    if "format_version" not in arrays:
-        raise DemoFormatError(f"{path}: no format_version field; not a demo file")
-    version = int(arrays["format_version"])
-    if version != FORMAT_VERSION:
-        raise DemoFormatError(f"{path}: format version {version}, this code reads "
-                              f"{FORMAT_VERSION}; re-run experiments.collect_demos")
-    missing = sorted(_expected_keys() - set(arrays))
-    if missing:
-        raise DemoFormatError(f"{path}: missing fields {missing}")
-    params = shapes.ShapeParams(**{k: arrays[_PARAM_PREFIX + k]
-                                   for k in shapes.ShapeParams._fields})
-    demo = Demo(
-        format_version=version, task=str(arrays["task"]), category=str(arrays["category"]),
-        fixture=str(arrays["fixture"]), seed=int(arrays["seed"]),
-        cloud_world=arrays["cloud_world"],
-        **{k: arrays[k] for k in _POSE_FIELDS},
-        query_pts_gripper_tcp=arrays["query_pts_gripper_tcp"],
-        query_pts_fixture=arrays["query_pts_fixture"], params=params,
-        **{k: bool(arrays[k]) for k in _FLAG_FIELDS})
-    _validate(demo, str(path))
-    return demo
-
-
-def load_demos(folder: str | os.PathLike, task: str | None = None,
-               require_success: bool = True) -> list[Demo]:
-    """All demo_*.npz files of a folder, sorted by name, as one task's demonstration set.
-
-    Every file records its task: with `task`, each must be of it; without, they must all be of
-    the same task (a bowl demo does not load into a mug set). With `require_success`, each must
-    be a kept demonstration (grasp and physical place checks True): the policy learns only from
-    successes.
-
-    Raises:
-      DemoFormatError: the folder holds no demo files, or one is unreadable, invalid, of another
-        task or marked failed; the message names the files.
-    """
-    folder = pathlib.Path(folder)
-    if task is not None and task not in tasks.TASKS:
-        raise DemoFormatError(f"unknown task {task!r}; choose one of {tasks.names()}")
-    files = sorted(folder.glob("demo_*.npz"))
-    if not files:
-        raise DemoFormatError(f"{folder}: no demo_*.npz files; run "
-                              f"python -m experiments.collect_demos --task TASK --out {folder}")
-    demos = [load_demo(f) for f in files]
-    expected = task if task is not None else demos[0].task
-    wrong = [f"{f.name} ({d.task})" for f, d in zip(files, demos, strict=True)
-             if d.task != expected]
-    if wrong:
-        what = (f"are not {task!r} demos" if task is not None else
-                f"are of another task than {files[0].name} ({expected!r}); one folder holds one "
-                "task's demos")
-        raise DemoFormatError(f"{folder}: files {wrong} {what}")
-    if require_success:
-        failed = [f.name for f, d in zip(files, demos, strict=True)
-                  if not (d.grasp_success and d.place_success_physical)]
-        if failed:
-            raise DemoFormatError(f"{folder}: files {failed} are marked failed (grasp_success or "
-                                  "place_success_physical False); the policy learns from "
-                                  "successful demonstrations only: remove them")
-    return demos

@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import functools
 import pathlib
-import time
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from envs import don_data
 from envs import scene as scene_lib
+from envs.timing import Stopwatch
 from ndfjax import cameras as cameras_lib
 from ndfjax import shapes
 
@@ -168,11 +168,11 @@ def demo_keypoints(demo, params, net_cfg, downscale: int, task: str):
 def task_targets(task: str, demos_dir: str, weights: str):
     """(DonTargets, T_world_fixture) of a task's demo folder (default demos/<task>) with the
     category's DON weights; the second mirrors envs.evaluation.task_targets."""
-    from envs import demonstrator, tasks
+    from envs import demo_file, tasks
 
     params, cfg = load_weights(weights, tasks.get(task).category)
     folder = demos_dir or str(pathlib.Path(__file__).resolve().parent.parent / "demos" / task)
-    demos = demonstrator.load_demos(folder, task)
+    demos = demo_file.load_demos(folder, task)
     per = [demo_keypoints(d, params, cfg.net, cfg.downscale, task) for d in demos]
     targets = DonTargets(
         params=params, net_cfg=cfg.net, downscale=cfg.downscale, names=per[0][0],
@@ -226,9 +226,9 @@ def solve_phase(observations: list[dict], targets: DonTargets) -> list[dict | No
         if o["cloud"] is None or views is None:
             out.append(None)
             continue
-        t0 = time.perf_counter()
+        watch = Stopwatch()
         sol = solve_trial(targets, views)
         if sol is not None:
-            sol["solve_s"] = time.perf_counter() - t0
+            sol["solve_s"] = watch.elapsed()
         out.append(sol)
     return out
