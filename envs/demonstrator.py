@@ -168,8 +168,9 @@ def plan_is_feasible(scene: scene_lib.Scene, plan: Plan, T_world_obj_start: np.n
     T_pp[:3, 3] += plan.preplace_offset_world
     T_ret = T_p.copy()
     T_ret[:3, 3] -= motion.retreat_offset_m * T_p[:3, 2]
+    ik = robot.IKSolver(scene.model, motion.ik)
     for T in (T_g, T_pre, T_lift, T_p, T_pp, T_ret):
-        if not robot.solve_ik(scene.model, T, q0, motion.ik).success:
+        if not ik.solve(T, q0).success:
             return False
     return True
 

@@ -9,7 +9,6 @@ built from them (grasp, lift, place) are in `envs/motions.py`.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -25,6 +24,7 @@ from envs.robot_model import (
     tcp_pose,
     velocity_limits,
 )
+from envs.timing import StageTotals
 from envs.trajectory import (
     CartesianPath,
     JointTrajectory,
@@ -60,10 +60,7 @@ class Executor:
         self.vmax = velocity_limits(scene.model, cfg.ik.velocity_limits)
         self.log = log if log is not None else TrajectoryLog(cfg.log_hz)
         self.gripper_ctrl = float(scene.data.ctrl[self.idx.gripper_ctrl])
-        self.ik_s = 0.0
-        self.ik_cpu_s = 0.0
-        self.physics_s = 0.0
-        self.physics_cpu_s = 0.0
+        self.clock = StageTotals()  # "ik" and "physics"
         self.physics_steps = 0
         self.ik_iters = 0
 
@@ -75,19 +72,35 @@ class Executor:
         """Current opening of each finger (m), the mean of the two slides."""
         return float(np.mean(self.scene.data.qpos[self.idx.finger_qpos]))
 
+    @property
+    def ik_s(self) -> float:
+        """Wall seconds spent in IK and line planning so far."""
+        return self.clock.wall.get("ik", 0.0)
+
+    @property
+    def ik_cpu_s(self) -> float:
+        return self.clock.cpu.get("ik", 0.0)
+
+    @property
+    def physics_s(self) -> float:
+        """Wall seconds spent in mj_step so far."""
+        return self.clock.wall.get("physics", 0.0)
+
+    @property
+    def physics_cpu_s(self) -> float:
+        return self.clock.cpu.get("physics", 0.0)
+
     def T_world_tcp(self) -> np.ndarray:
         return site_pose(self.scene.data, self.idx.tcp_site)
 
     # -- primitives -----------------------------------------------------------------------------
     def line(self, T_goal: np.ndarray) -> CartesianPath:
-        t0, c0 = time.perf_counter(), time.process_time()
-        # Start the line from the commanded pose of the current joint state.
-        q0 = self.q_arm()
-        f = self.finger_opening()
-        path = cartesian_line(self.ik, q0, tcp_pose(self.scene.model, q0, f), T_goal,
-                              finger_opening_m=f)
-        self.ik_s += time.perf_counter() - t0
-        self.ik_cpu_s += time.process_time() - c0
+        with self.clock("ik"):
+            # Start the line from the commanded pose of the current joint state.
+            q0 = self.q_arm()
+            f = self.finger_opening()
+            path = cartesian_line(self.ik, q0, tcp_pose(self.scene.model, q0, f), T_goal,
+                                  finger_opening_m=f)
         self.ik_iters += path.iters
         return path
 
@@ -99,22 +112,19 @@ class Executor:
         Returns:
             (q_start, paths, n_ok) as `plan_entry`.
         """
-        t0, c0 = time.perf_counter(), time.process_time()
-        q_start, paths, n_ok, iters = entry_plan(
-            self.ik, T_start, T_line_goals, self.q_arm(), finger_m, self.cfg.n_entry_candidates)
+        with self.clock("ik"):
+            q_start, paths, n_ok, iters = entry_plan(
+                self.ik, T_start, T_line_goals, self.q_arm(), finger_m,
+                self.cfg.n_entry_candidates)
         self.ik_iters += iters
-        self.ik_s += time.perf_counter() - t0
-        self.ik_cpu_s += time.process_time() - c0
         return q_start, paths, n_ok
 
     def _step(self, q_cmd: np.ndarray) -> None:
         d = self.scene.data
         d.ctrl[self.idx.arm_ctrl] = q_cmd
         d.ctrl[self.idx.gripper_ctrl] = self.gripper_ctrl
-        t0, c0 = time.perf_counter(), time.process_time()
-        mujoco.mj_step(self.scene.model, d)
-        self.physics_s += time.perf_counter() - t0
-        self.physics_cpu_s += time.process_time() - c0
+        with self.clock("physics"):
+            mujoco.mj_step(self.scene.model, d)
         self.physics_steps += 1
         self.log.maybe_record(self.scene, self.idx)
 

@@ -22,9 +22,9 @@ CollisionAvoidanceLimit in the list (the limit itself is linearised).
     res = solver.solve(T_world_tcp, q_init)
 
 `solve_ik(model, T, q_init, cfg)` (and `plan_cartesian_line`, `plan_entry` in envs/trajectory.py)
-are the model-keyed forms kept for callers that hold no solver: they look an `IKSolver` (default
-lists) up in a small bounded cache keyed by (model, cfg), `cached_solver`, the one module-level
-cache of the robot modules. New code holds a solver.
+are the model-keyed conveniences for a one-off call: each builds an `IKSolver` (default lists)
+for that call (about 1.7 ms) and keeps nothing; there is no module-level state. The selection,
+the expert and the executor hold their solvers.
 """
 
 from __future__ import annotations
@@ -486,29 +486,6 @@ def _min_collision_distance(model: mujoco.MjModel, data: mujoco.MjData, pairs) -
 # The model-keyed forms, for callers that hold no solver
 # ----------------------------------------------------------------------------------------------
 
-# (id(model), cfg) -> (model, solver); the model is kept to tell a reused id from the same model.
-_SOLVER_CACHE: dict[tuple[int, IKConfig], tuple[mujoco.MjModel, IKSolver]] = {}
-_SOLVER_CACHE_SIZE = 16
-
-
-def cached_solver(model: mujoco.MjModel, cfg: IKConfig) -> IKSolver:
-    """The `IKSolver(model, cfg)` (default lists) of the model-keyed functions, built once.
-
-    A bounded cache (cleared when it holds more than 16 solvers), so that the callers that pass
-    a model and a config, not a solver, do not rebuild the mink problem on every solve (about
-    1.7 ms against 0.5 ms for a short solve). Code that can hold a solver should.
-    """
-    key = (id(model), cfg)
-    hit = _SOLVER_CACHE.get(key)
-    if hit is not None and hit[0] is model:
-        return hit[1]
-    if len(_SOLVER_CACHE) > _SOLVER_CACHE_SIZE:
-        _SOLVER_CACHE.clear()
-    solver = IKSolver(model, cfg)
-    _SOLVER_CACHE[key] = (model, solver)
-    return solver
-
-
 def solve_ik(
     model: mujoco.MjModel,
     T_world_tcp_target: np.ndarray,
@@ -516,11 +493,13 @@ def solve_ik(
     cfg: IKConfig,
     finger_opening_m: float | None = None,
 ) -> IKResult:
-    """`IKSolver.solve` with the default task and limit lists of (model, cfg) (`cached_solver`).
+    """`IKSolver(model, cfg).solve`: the default task and limit lists, built for this one call
+    (about 1.7 ms; code that solves repeatedly holds an `IKSolver`, as the selection, the
+    expert and the executor do). No state is kept between calls.
 
     Restarts follow `cfg` (`cfg.without_restarts()` for one attempt).
     """
-    return cached_solver(model, cfg).solve(T_world_tcp_target, q_init, finger_opening_m)
+    return IKSolver(model, cfg).solve(T_world_tcp_target, q_init, finger_opening_m)
 
 
 # The scene fields whose geoms `ik_config_for_scene` keeps the hand away from when the caller

@@ -10,7 +10,6 @@ will do.
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -19,6 +18,7 @@ from envs import scene as scene_lib
 from envs.executor import Executor
 from envs.ik import IKConfig
 from envs.robot_model import GRIPPER_OPEN_M, check_pose
+from envs.timing import Stopwatch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,7 +261,7 @@ def execute_pick_place(
     Returns:
         `MotionResult`. Never hangs: every phase has a bounded number of physics steps.
     """
-    t_wall = time.perf_counter()
+    watch = Stopwatch()
     ex = Executor(scene, cfg)
     sim_t0 = float(scene.data.time)
     ex.log.next_t = sim_t0
@@ -283,6 +283,6 @@ def execute_pick_place(
         "physics_steps": float(ex.physics_steps),
         "ik_iters": float(ex.ik_iters),
         "sim_s": float(scene.data.time) - sim_t0,
-        "wall_s": time.perf_counter() - t_wall,
+        "wall_s": watch.elapsed(),
     }
     return MotionResult(r.success, r.reason, phase, ex.log.arrays(), timing)

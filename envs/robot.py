@@ -11,7 +11,7 @@ and mink; nothing is jitted):
   envs/ik.py           IK of the TCP as lists of mink tasks and limits: IKSolver (held by the
                        caller), default_tasks, default_limits, arm_only_constraints, IKConfig,
                        IKResult, ik_config_for_scene, SCENE_ENV_GEOM_FIELDS; the model-keyed
-                       form solve_ik and its cached_solver
+                       form solve_ik (a solver per call)
   envs/trajectory.py   joint paths and their timing, straight TCP lines, entry plans, the log:
                        JointTrajectory, time_parametrize, sample_trajectory, interpolate_poses,
                        CartesianPath, cartesian_line, entry_plan (given an IKSolver),
@@ -32,7 +32,6 @@ from envs.ik import (
     IKResult,
     IKSolver,
     arm_only_constraints,
-    cached_solver,
     default_limits,
     default_tasks,
     ik_config_for_scene,
@@ -111,7 +110,6 @@ __all__ = [
     "RobotIndex",
     "TrajectoryLog",
     "arm_only_constraints",
-    "cached_solver",
     "cartesian_line",
     "default_limits",
     "default_tasks",

@@ -177,10 +177,12 @@ class _Planner:
                  motion: robot.MotionConfig | None, preplace_offset_world: np.ndarray | None):
         self.model = scene.model
         self.q_home = robot.robot_index(scene.model).q_home
-        self.ik_cfg = dataclasses.replace(ik_cfg, n_random_restarts=cfg.ik_restarts)
+        self.ik = robot.IKSolver(scene.model, dataclasses.replace(
+            ik_cfg, n_random_restarts=cfg.ik_restarts))  # held by this selection
         self.motion = motion if cfg.check_motion else None
         if self.motion is not None:
-            self.plan_cfg = dataclasses.replace(motion.ik, n_random_restarts=cfg.ik_restarts)
+            self.plan_ik = robot.IKSolver(scene.model, dataclasses.replace(
+                motion.ik, n_random_restarts=cfg.ik_restarts))
         self.preplace_offset_world = preplace_offset_world
         self.max_checks = cfg.max_ik_checks
         self.n = 0  # checks run
@@ -196,7 +198,7 @@ class _Planner:
 
     def _reachable(self, T: np.ndarray) -> bool:
         self.n += 1
-        return robot.solve_ik(self.model, T, self.q_home, self.ik_cfg).success
+        return self.ik.solve(T, self.q_home).success
 
     def grasp(self, T_grasp: np.ndarray, T_pre: np.ndarray, cloud_world: np.ndarray,
               boxes: Sequence[HandBox]):
@@ -206,8 +208,8 @@ class _Planner:
             return self._reachable(T_pre) and self._reachable(T_grasp), None, None
         self.n += 1
         T_start, lines = robot.grasp_waypoints(T_grasp, self.motion)
-        q, paths, n_ok, _ = robot.plan_entry(self.model, T_start, lines, self.q_home,
-                                             self.plan_cfg, robot.GRIPPER_OPEN_M,
+        q, paths, n_ok, _ = robot.entry_plan(self.plan_ik, T_start, lines, self.q_home,
+                                             robot.GRIPPER_OPEN_M,
                                              self.motion.n_entry_candidates)
         ok = q is not None and n_ok == 2
         finger_m = min(robot.GRIPPER_OPEN_M, hand_geometry.preclose_opening(
@@ -220,8 +222,8 @@ class _Planner:
             return self._reachable(T_place)
         self.n += 1
         T_start, lines = robot.place_waypoints(T_place, self.motion, self.preplace_offset_world)
-        q, _, n_ok, _ = robot.plan_entry(self.model, T_start, lines, q_lifted, self.plan_cfg,
-                                         finger_m, self.motion.n_entry_candidates)
+        q, _, n_ok, _ = robot.entry_plan(self.plan_ik, T_start, lines, q_lifted, finger_m,
+                                         self.motion.n_entry_candidates)
         return q is not None and n_ok == 2
 
 

@@ -9,7 +9,8 @@ plain dict (`EpisodeRecord.timings`, the evaluation's phase times, a trial's "re
 
 A stage that raises records nothing (as the hand-placed pairs it replaces did). `Stopwatch` is the
 same clock for a duration that is read rather than stored under a key (a per-trial share, an
-episode's total).
+episode's total). `StageTotals` sums the wall and CPU time of a stage that runs many times (the
+executor's IK and physics steps).
 """
 
 from __future__ import annotations
@@ -46,3 +47,23 @@ class StageTimer:
         watch = Stopwatch()
         yield
         self.timings[name] = watch.elapsed()
+
+
+class StageTotals:
+    """Wall and CPU (`time.process_time`) seconds summed over the repeats of named stages.
+
+    Attributes:
+      wall: {stage name: seconds}; cpu: {stage name: CPU seconds of this process}.
+    """
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        """Adds the `with` block's wall and CPU time to stage `name`."""
+        t0, c0 = time.perf_counter(), time.process_time()
+        yield
+        self.wall[name] = self.wall.get(name, 0.0) + time.perf_counter() - t0
+        self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c0

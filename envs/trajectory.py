@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from envs import scene as scene_lib
-from envs.ik import IKConfig, IKSolver, cached_solver
+from envs.ik import IKConfig, IKSolver
 from envs.robot_model import PANDA_VMAX, RobotIndex, pose_error, site_pose, tcp_pose
 
 
@@ -215,8 +215,8 @@ def plan_cartesian_line(
     max_joint_jump_rad: float = 0.25,
     finger_opening_m: float | None = None,
 ) -> CartesianPath:
-    """`cartesian_line` with the default IK lists of (model, cfg) (`envs.ik.cached_solver`)."""
-    return cartesian_line(cached_solver(model, cfg), q_start, T_world_tcp_start, T_world_tcp_goal,
+    """`cartesian_line` with a solver of the default IK lists of (model, cfg), built per call."""
+    return cartesian_line(IKSolver(model, cfg), q_start, T_world_tcp_start, T_world_tcp_goal,
                           step_m, step_rad, max_joint_jump_rad, finger_opening_m)
 
 
@@ -229,8 +229,8 @@ def plan_entry(
     finger_m: float,
     n_candidates: int,
 ) -> tuple[np.ndarray | None, list[CartesianPath], int, int]:
-    """`entry_plan` with the default IK lists of (model, ik_cfg) (`envs.ik.cached_solver`)."""
-    return entry_plan(cached_solver(model, ik_cfg), T_start, T_line_goals, q_from, finger_m,
+    """`entry_plan` with a solver of the default IK lists of (model, ik_cfg), built per call."""
+    return entry_plan(IKSolver(model, ik_cfg), T_start, T_line_goals, q_from, finger_m,
                       n_candidates)
 
 

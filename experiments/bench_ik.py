@@ -78,11 +78,12 @@ def reachable_targets(scene, cfg: BenchConfig, ik_cfg: robot.IKConfig) -> list[n
 
 
 def bench_ik(model, targets, q_init, ik_cfg: robot.IKConfig) -> dict:
-    robot.solve_ik(model, targets[0], q_init, ik_cfg)  # build the cached mink problem first
+    solver = robot.IKSolver(model, ik_cfg)  # built once, as the selection and executor do
+    solver.solve(targets[0], q_init)
     times, cpu, iters, ok, attempts = [], [], [], [], []
     for T in targets:
         t0, c0 = time.perf_counter(), time.process_time()
-        res = robot.solve_ik(model, T, q_init, ik_cfg)
+        res = solver.solve(T, q_init)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         iters.append(res.iters)
