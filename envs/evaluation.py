@@ -42,7 +42,6 @@ seeds 1, 2 and 3 are for reporting only. Each (cell, seed) run writes its own JS
 from __future__ import annotations
 
 import dataclasses
-import math
 import multiprocessing
 import os
 import pathlib
@@ -67,6 +66,7 @@ from envs.eval_stats import (  # noqa: F401  (re-exported: the statistics)
     wilson_interval,
 )
 from envs.timing import StageTimer, Stopwatch
+from ndfjax import se3
 
 POSE_MODES = ("upright", "arbitrary", "any")
 METHODS = ("ndf", "don")  # NDF, and the paper's Dense Object Nets baseline (envs/don_policy.py)
@@ -200,23 +200,10 @@ def trial_asset(spec: TrialSpec):
     return scene_lib.object_asset_from_shape(params), f"test-{spec.instance_seed}"
 
 
-def _rot(axis: int, a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    i, j = [(1, 2), (0, 2), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    if axis == 1:
-        R[0, 2], R[2, 0] = s, -s
-    return R
-
-
 def uniform_rotation(rng: np.random.Generator) -> np.ndarray:
     """(3, 3) rotation uniform on SO(3) (a normalised 4-d Gaussian is a uniform unit
-    quaternion)."""
-    w, x, y, z = (q := rng.normal(size=4)) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    quaternion; `ndfjax.se3.quat_to_mat`)."""
+    return se3.quat_to_mat(rng.normal(size=4), xp=np)
 
 
 def sample_start_pose(spec: TrialSpec, vertices_obj: np.ndarray) -> np.ndarray:
@@ -226,7 +213,7 @@ def sample_start_pose(spec: TrialSpec, vertices_obj: np.ndarray) -> np.ndarray:
     xy = rng.uniform(-TABLE_XY_HALF_M, TABLE_XY_HALF_M, 2)
     T = np.eye(4)
     if spec.pose_mode == "upright":
-        T[:3, :3] = _rot(2, rng.uniform(-np.pi, np.pi))
+        T[:3, :3] = se3.rot_z(rng.uniform(-np.pi, np.pi), xp=np)
         T[:2, 3] = xy
         return T
     if spec.pose_mode == "any":
@@ -238,7 +225,8 @@ def sample_start_pose(spec: TrialSpec, vertices_obj: np.ndarray) -> np.ndarray:
     lim = np.pi / 3
     roll, pitch = rng.uniform(-lim, lim, 2)
     yaw0 = rng.uniform(-lim, lim) if _task(spec).start_spin_in_arbitrary else 0.0
-    R = _rot(2, rng.uniform(-np.pi, np.pi)) @ _rot(2, yaw0) @ _rot(1, pitch) @ _rot(0, roll)
+    R = (se3.rot_z(rng.uniform(-np.pi, np.pi), xp=np) @ se3.rot_z(yaw0, xp=np)
+         @ se3.rot_y(pitch, xp=np) @ se3.rot_x(roll, xp=np))
     z_low = float(np.min(vertices_obj @ R[2]))
     T[:3, :3] = R
     T[:2, 3] = xy
