@@ -29,6 +29,14 @@ def row_label(cfg: dict) -> str:
         parts.append(f"{cfg['place_frame']}-frame")
     if cfg.get("meshes"):
         parts.append("meshes")
+    if cfg.get("layers"):
+        parts.append(f"layers-{cfg['layers']}")
+    if cfg.get("query_scale") is not None:
+        parts.append(f"qscale-{cfg['query_scale']:g}")
+    if cfg.get("n_demos"):
+        parts.append(f"demos-{cfg['n_demos']}")
+    if cfg.get("random_weights"):
+        parts.append("random-weights")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

@@ -444,6 +444,11 @@ class EvalConfig:
         Dense Object Nets baseline, envs/don_policy.py; same trials, selection and checks).
       don_weights: the DON networks (a run of experiments.train_don, or a folder of one run
         per category), for method "don".
+      layers, query_scale, n_demos: PolicyConfig overrides of the paper's ablations (None: the
+        preset's): descriptor layers ("all", "first", "last"), query-point box scale, number of
+        demos used (the first n).
+      random_weights: the network with freshly initialised weights (key 0) in place of the
+        trained ones (the paper's "random weights" row).
     """
 
     task: str = "mug"
@@ -469,6 +474,10 @@ class EvalConfig:
     up_axis: str = "z"
     method: str = "ndf"
     don_weights: str = ""
+    layers: str | None = None
+    query_scale: float | None = None
+    n_demos: int | None = None
+    random_weights: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -520,7 +529,14 @@ def load_policy(cfg: EvalConfig):
     if cfg.method == "don":
         return None, None, policy.PolicyConfig.preset(cfg.preset)
     net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
-    over = {}
+    if cfg.random_weights:
+        import jax
+
+        from ndfjax import occnet
+
+        params = occnet.init(jax.random.key(0), net_cfg)
+    over = {k: getattr(cfg, k) for k in ("layers", "query_scale", "n_demos")
+            if getattr(cfg, k) is not None}
     if cfg.grasp_refine is not None:
         over["grasp_refine"] = cfg.grasp_refine
     if cfg.solve_chunk is not None:

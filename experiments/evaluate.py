@@ -3,7 +3,8 @@
     python -m experiments.evaluate --task mug --pose upright --trials 100 --seeds 1 2 3 \
         [--workers W] [--preset gpu|cpu|reference] [--no-select] [--grasp-refine] \
         [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
-        [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR]
+        [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
+        [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
 Seeds: 0 is the development seed (replays, tuning, ablations); the test seeds 1, 2, 3 (the
@@ -149,7 +150,18 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
                    help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
     p.add_argument("--don-weights", default="",
                    help="DON networks: a train_don run, or a folder of one run per category")
+    ab = p.add_argument_group("ablations (the paper's; give each run its own --tag)")
+    ab.add_argument("--layers", default=None, choices=("all", "first", "last"),
+                    help="descriptor layers (default: the preset's, all)")
+    ab.add_argument("--query-scale", type=float, default=None,
+                    help="scale of the query-point boxes (default 1)")
+    ab.add_argument("--n-demos", type=_int_at_least(1), default=None,
+                    help="use the first N demos (default: all)")
+    ab.add_argument("--random-weights", action="store_true",
+                    help="an untrained network of the same size (key 0)")
     a = p.parse_args(argv)
+    if a.query_scale is not None and not a.query_scale > 0:
+        p.error(f"--query-scale must be > 0, got {a.query_scale}")
     if a.method == "don" and not a.don_weights:
         p.error("--method don needs --don-weights DIR (python -m experiments.train_don)")
     if a.mesh and a.task == "all":
@@ -166,7 +178,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         physical=not a.teleport_only, meshes=meshes, demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
-        up_axis=a.up_axis, method=a.method, don_weights=a.don_weights)
+        up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
+        query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights)
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

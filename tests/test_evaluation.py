@@ -242,6 +242,39 @@ def test_compressed_results_are_read_and_guarded(tmp_path):
         eval_report.load_runs(tmp_path)
 
 
+def test_ablation_runs_are_configured_and_labelled(tmp_path, capsys):
+    """The paper's ablations (issue 17) reach the policy: --layers/--query-scale/--n-demos as
+    PolicyConfig overrides, --random-weights an untrained network of the shipped size; each run
+    gets its own row label (never pooled with the default run), and a bad scale is refused."""
+    import jax
+
+    import ndfjax
+    from experiments import evaluate
+
+    argv = ["--task", "mug", "--pose", "upright", "--seeds", "1", "--out-dir", str(tmp_path),
+            "--layers", "first", "--query-scale", "2", "--n-demos", "5", "--random-weights",
+            "--tag", "abl"]
+    (cfg,) = evaluate.parse_args(argv)
+    assert (cfg.layers, cfg.query_scale, cfg.n_demos, cfg.random_weights) == ("first", 2.0, 5,
+                                                                               True)
+    label = evaluation.row_label(dataclasses.asdict(cfg))
+    assert all(w in label.split() for w in ("layers-first", "qscale-2", "demos-5",
+                                            "random-weights"))
+    assert label != evaluation.row_label(dataclasses.asdict(evaluation.EvalConfig(
+        task="mug", pose="upright", seed=1)))
+    params, net_cfg, pcfg = evaluation.load_policy(cfg)
+    assert (pcfg.layers, pcfg.query_scale, pcfg.n_demos) == ("first", 2.0, 5)
+    _, shipped = ndfjax.load_pretrained()
+    leaves = zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(shipped),
+                 strict=True)
+    assert any(not np.array_equal(a, b) for a, b in leaves)  # not the trained weights
+    _, _, default = evaluation.load_policy(evaluation.EvalConfig(task="mug", preset="cpu"))
+    assert (default.layers, default.query_scale, default.n_demos) == ("all", 1.0, 0)
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(argv[:-2] + ["--query-scale", "0"])
+    assert "--query-scale must be > 0" in capsys.readouterr().err
+
+
 def test_evaluate_cli_seeds_and_flag_validation(capsys, tmp_path):
     from experiments import evaluate
 
