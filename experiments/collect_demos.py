@@ -30,8 +30,9 @@ import pathlib
 import shutil
 import sys
 import tempfile
-import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+from envs.timing import Stopwatch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,7 +198,7 @@ def _collect(cfg: CollectConfig, folder: pathlib.Path) -> dict:
     seeds = shapes.split_seeds("train", cfg.max_attempts, start=cfg.seed)
     episodes, kept = [], []
     bar = tqdm(total=cfg.n, desc=f"{cfg.task} demos", unit="demo", file=sys.stdout)
-    t0 = time.perf_counter()
+    watch = Stopwatch()
 
     def on_result(res) -> bool:
         episodes.append(_summary(res))
@@ -221,7 +222,7 @@ def _collect(cfg: CollectConfig, folder: pathlib.Path) -> dict:
         "successes": sum(e["success"] for e in episodes),
         "success_rate": sum(e["success"] for e in episodes) / max(n_att, 1),
         "mean_episode_wall_s": sum(e["wall_s"] for e in episodes) / max(n_att, 1),
-        "total_wall_s": time.perf_counter() - t0, "workers": cfg.workers,
+        "total_wall_s": watch.elapsed(), "workers": cfg.workers,
         "failure_reasons": sorted({e["reason"] for e in episodes if not e["success"]}),
         "episodes": episodes, "files": [p.name for p in kept],
     }

@@ -23,10 +23,10 @@ import argparse
 import dataclasses
 import json
 import sys
-import time
 
 from envs import evaluation
 from envs import tasks as tasks_lib
+from envs.timing import Stopwatch
 
 
 def main(cfg: evaluation.EvalConfig) -> dict:
@@ -47,20 +47,20 @@ def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = Tru
     """
     for cfg in cfgs:
         evaluation.check_writable(cfg, overwrite=force)
-    t_all = time.perf_counter()
+    t_all = Stopwatch()
     params, net_cfg, policy_cfg = policy or evaluation.load_policy(cfgs[0])
     pool = evaluation.worker_pool(max(c.workers for c in cfgs))
     targets: dict = {}
     summaries = []
     try:
         for cfg in cfgs:
-            t0 = time.perf_counter()
+            watch = Stopwatch()
             key = (cfg.task, cfg.demos, cfg.method, cfg.don_weights)
             if key not in targets:
                 targets[key] = evaluation.method_targets(cfg, params, net_cfg, policy_cfg)
             records, summary, times = evaluation.evaluate(cfg, params, net_cfg, policy_cfg,
                                                           *targets[key], pool=pool)
-            times["total"] = time.perf_counter() - t0
+            times["total"] = watch.elapsed()
             js = evaluation.write_results(cfg, records, summary, times)
             brief = {k: v for k, v in summary.items() if k not in ("per_object", "per_seed")}
             print(f"== {cfg.task} {cfg.pose} seed {cfg.seed}")
@@ -79,7 +79,7 @@ def run_cells(cfgs: list[evaluation.EvalConfig], policy=None, report: bool = Tru
             for path in eval_report.write_report(out_dir):
                 print(f"wrote {path}")
     if len(cfgs) > 1:
-        print(f"all {len(cfgs)} cells: {time.perf_counter() - t_all:.1f} s wall")
+        print(f"all {len(cfgs)} cells: {t_all.elapsed():.1f} s wall")
     for cfg, s in zip(cfgs, summaries, strict=True):
         print(f"{cfg.task:6s} {cfg.pose:9s} seed {cfg.seed}: grasp {s['grasp']['rate']:.2f}  "
               f"overall teleport {s['overall_teleport']['rate']:.2f} (lax "

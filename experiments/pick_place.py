@@ -16,9 +16,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pathlib
-import time
 
 import numpy as np
+
+from envs.timing import Stopwatch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +70,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
     from experiments import render_episode
     from ndfjax import policy, pretrained
 
-    t_start = time.perf_counter()
+    total = Stopwatch()
     net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
     policy_cfg = policy.PolicyConfig.preset(cfg.preset).with_trajectory()  # energy curves
     root = pathlib.Path(cfg.demos_root) if cfg.demos_root else (
@@ -78,9 +79,9 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     records = []
     for task in cfg.tasks:
-        t0 = time.perf_counter()
+        watch = Stopwatch()
         targets, _ = evaluation.task_targets(task, str(root / task), params, net_cfg, policy_cfg)
-        t_targets = time.perf_counter() - t0
+        t_targets = watch.elapsed()
         spec = evaluation.make_trials(task, cfg.pose, 1, cfg.seed)[0]
         scene, T0, name = evaluation.build_trial_scene(spec)
         rec = policy_env.EpisodeRecord(trial=0, seed=cfg.seed, task=task, pose_mode=cfg.pose,
@@ -93,7 +94,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
                                policy.trial_key(cfg.seed, 0), record=rec, episode_cfg=ecfg,
                                mcap_path=mcap)
         png = render_episode.render(episode_log.read_episode(mcap), out / f"pick_place_{task}.png")
-        wall = time.perf_counter() - t0
+        wall = watch.elapsed()
         print(f"[{task}] object {name}, start xyz {np.round(T0[:3, 3], 3).tolist()}: "
               f"grasp {'OK' if rec.grasp_success else 'FAILED'}, place teleport "
               f"{rec.place_success_teleport}, place physical {rec.place_success_physical}, "
@@ -104,7 +105,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
         print(f"[{task}]   times: " + ", ".join(f"{k} {v:.1f} s" for k, v in rec.timings.items())
               + f"; episode wall {wall:.1f} s; wrote {mcap} and {png}")
         records.append(rec.to_dict())
-    print(f"total wall time {time.perf_counter() - t_start:.1f} s for {len(cfg.tasks)} tasks")
+    print(f"total wall time {total.elapsed():.1f} s for {len(cfg.tasks)} tasks")
     return records
 
 

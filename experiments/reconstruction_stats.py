@@ -24,13 +24,13 @@ import argparse
 import dataclasses
 import json
 import pathlib
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import ndfjax
+from envs.timing import Stopwatch
 from ndfjax import data, occnet, reconstruct, shapes
 
 POSES = ("upright", "arbitrary")
@@ -65,11 +65,11 @@ def one_instance(params_net, net_cfg, category: str, inst_seed: int, pose: str, 
     if int(n_valid) < net_cfg.k:
         return [{**base, "level": lv, "error": f"only {int(n_valid)} points visible"}
                 for lv in levels]
-    t0 = time.perf_counter()
+    watch = Stopwatch()
     latent = occnet.encode(params_net, net_cfg, jnp.asarray(cloud, jnp.float32))
     lo, spacing, shape = reconstruct.grid_box(cloud, cfg)
     grid = reconstruct.occupancy_grid(params_net, net_cfg, latent, lo, spacing, shape, cfg.chunk)
-    base["seconds"] = time.perf_counter() - t0
+    base["seconds"] = watch.elapsed()
     if handle.any():
         base["cloud_handle_within_5mm"] = float(np.mean(
             reconstruct.nearest_distances(true_pts[handle], cloud) < 5e-3))
@@ -196,13 +196,13 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     seeds = shapes.split_seeds("test", a.n, start=a.seed * 10007)
     rows = []
-    t0 = time.perf_counter()
+    total = Stopwatch()
     for ci, cat in enumerate(shapes.CATEGORIES):
         for pi, pose in enumerate(POSES):
             for i, s in enumerate(seeds):
                 key = jax.random.key(np.uint32(a.seed * 1_000_003 + ci * 10_007 + pi * 1009 + i))
                 rows += one_instance(params, net_cfg, cat, s, pose, key, cfg, a.levels)
-            print(f"{cat} {pose}: {len(seeds)} done, {time.perf_counter() - t0:.0f} s")
+            print(f"{cat} {pose}: {len(seeds)} done, {total.elapsed():.0f} s")
     summary = summarise(rows, a.levels)
     plot_examples(rows, out / "reconstruction_examples.png")
     public = [{k: v for k, v in r.items() if k != "_plot"} for r in rows]
