@@ -115,8 +115,9 @@ def table_markdown(groups: Sequence[Group]) -> str:
     lines = ["# Evaluation results\n",
              "Pooled over seeds; rates with 95% Wilson intervals over all pooled trials. "
              "Test seeds (1, 2, 3 by default) are for reporting; seed 0 is the development "
-             "seed (docs/EVALUATION.md). Teleport = our teleport check (upright required for "
-             "bowl and bottle); lax = the reference's (no upright condition). Written by "
+             "seed (docs/EVALUATION.md). Teleport = our teleport check (upright required where "
+             "the task requires it: bowl, bottle; `Task.upright_required`); lax = the "
+             "reference's (no upright condition). Written by "
              "`python -m experiments.eval_report`.\n", TABLE_HEADER]
     for g in groups:
         s = g.summary
