@@ -43,8 +43,13 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
     return cfg, rec
 
 
-def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = ""):
-    """Re-executes a recorded trial; returns (new record, [(phase, RGB image)])."""
+def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=None,
+           render_frames: bool = True):
+    """Re-executes a recorded trial; returns (new record, [(phase, RGB image)]).
+
+    `on_phase(name, scene)`, if given, is called after each phase as in the evaluation
+    ("grasp", "lift", "place", "settled"); `render_frames=False` skips the RGB frames.
+    """
     from envs import demonstrator, episode_log, robot
 
     spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
@@ -67,12 +72,18 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = ""):
     new = policy_env.EpisodeRecord(trial=rec["trial"], seed=cfg.seed, task=cfg.task,
                                    pose_mode=cfg.pose, object_name=name,
                                    instance_seed=spec.instance_seed, mesh_path=spec.mesh_path)
-    frames = [("start", demonstrator.render_rgb(scene, cfg.task))]
+    frames = [("start", demonstrator.render_rgb(scene, cfg.task))] if render_frames else []
+
+    def phase(name, sc):
+        if on_phase is not None:
+            on_phase(name, sc)
+        if render_frames:
+            frames.append((name, demonstrator.render_rgb(sc, cfg.task)))
+
     ecfg = policy_env.EpisodeConfig(physical=cfg.physical)
     log = robot.TrajectoryLog() if mcap_path else None
     policy_env.execute_and_check(scene, cfg.task, new, sel, ecfg, T0, cloud, log,
-                                 on_phase=lambda n, s: frames.append(
-                                     (n, demonstrator.render_rgb(s, cfg.task))),
+                                 on_phase=phase,
                                  preclose_m=rec["selection"].get("preclose_m"))
     if mcap_path:
         with episode_log.EpisodeWriter(policy_env.ensure_parent(mcap_path), task=cfg.task,
