@@ -318,13 +318,14 @@ def test_selection_plans_the_grasp_lift_and_place_motions(mug_scene, monkeypatch
     calls = []
     q_end = np.full(7, 0.123)
 
-    def fake_plan_entry(model, T_start, goals, q_from, ik_cfg, finger_m, n_cand):
+    def fake_entry_plan(solver, T_start, goals, q_from, finger_m, n_cand):
+        assert isinstance(solver, robot.IKSolver)  # the selection holds its solvers
         calls.append((np.array(T_start), [np.array(g) for g in goals], np.array(q_from)))
         first_grasp = len(calls) == 1
         path = robot.CartesianPath(np.stack([q_from, q_end]), True, "ok", 3)
         return np.zeros(7), [path, path], (1 if first_grasp else 2), 0
 
-    monkeypatch.setattr(robot, "plan_entry", fake_plan_entry)
+    monkeypatch.setattr(robot, "entry_plan", fake_entry_plan)
     cloud = np.random.default_rng(5).normal(size=(50, 3)) * 0.01 + [0.0, 0.0, 0.05]
     T_a, T_b = _down_grasp([0.0, -0.15, 0.15]), _down_grasp([0.02, -0.15, 0.15])
     T_rel = np.eye(4)[None]
