@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import fields, occnet
+from ndfjax import fields, occnet, se3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,17 +33,13 @@ class ParamCountConfig:
 
 
 def _rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    """Rotation by `angle` about `axis` (`ndfjax.se3.exp_so3`, float64)."""
+    return se3.exp_so3(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle, xp=np)
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    return q
+    """Uniform on SO(3) (`ndfjax.se3.quat_to_mat` of a Gaussian 4-vector, float64)."""
+    return se3.quat_to_mat(rng.normal(size=4), xp=np)
 
 
 def _synthetic_cloud(rng: np.random.Generator, n: int) -> np.ndarray:
