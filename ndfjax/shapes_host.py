@@ -338,6 +338,18 @@ def points_in_pieces(pieces, points_obj: np.ndarray, tol: float = 0.0) -> np.nda
 # Semantic frames
 
 
+def handle_hole_frames(hole: dict) -> dict:
+    """The handle-hole entries of `semantic_frames` from a hole description (centre, outward
+    direction e_out, depth, height, clearance; both families): T_obj_handle (x out of the
+    hole, z along the hole's axis = object y), handle_hole_size, handle_hole_clearance."""
+    z_ax = np.array([0.0, 1.0, 0.0])
+    x_ax = hole["e_out"]
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x_ax, np.cross(z_ax, x_ax), z_ax, hole["centre"]
+    return {"T_obj_handle": T, "handle_hole_size": np.array([hole["depth"], hole["height"]]),
+            "handle_hole_clearance": np.float64(hole["clearance"])}
+
+
 def semantic_frames(params: ShapeParams) -> dict:
     """Named points, sizes and frames (object frame, metres) for a scripted demonstrator.
 
@@ -382,14 +394,7 @@ def semantic_frames(params: ShapeParams) -> dict:
             out["rim_grasp_point"] = np.array([-r_mid, 0.0, rim_z])
             out["rim_grasp_point_side"] = np.array([0.0, r_mid, rim_z])
             hole = _handle_hole(params)
-            z_ax = np.array([0.0, 1.0, 0.0])
-            x_ax = hole["e_out"]
-            y_ax = np.cross(z_ax, x_ax)
-            T = np.eye(4)
-            T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x_ax, y_ax, z_ax, hole["centre"]
-            out["T_obj_handle"] = T
-            out["handle_hole_size"] = np.array([hole["depth"], hole["height"]])
-            out["handle_hole_clearance"] = np.float64(hole["clearance"])
+            out.update(handle_hole_frames(hole))
             out["handle_grasp_point"] = _handle_centreline(params, ang=np.array([0.0]))[0][0]
         else:
             z_floor = float(inner[0, 1])

@@ -361,16 +361,9 @@ def semantic_frames(params) -> dict:
             out["rim_grasp_point"] = np.array([-(r_mid + cx) * sx, 0.0, rim_z])
             out["rim_grasp_point_side"] = np.array([0.0, (r_mid + cy) * sy, rim_z])
             hole = handle_hole(params)
-            z_ax = np.array([0.0, 1.0, 0.0])
-            x_ax = hole["e_out"]
-            T = np.eye(4)
-            T[:3, 0], T[:3, 1], T[:3, 2] = x_ax, np.cross(z_ax, x_ax), z_ax
-            T[:3, 3] = hole["centre"]
-            out["T_obj_handle"] = T
-            out["handle_hole_size"] = np.array([hole["depth"], hole["height"]])
-            out["handle_hole_clearance"] = np.float64(hole["clearance"])
+            out.update(_v1_host.handle_hole_frames(hole))
             path = handle_path_obj(params)
-            out["handle_grasp_point"] = path[int(np.argmax(path @ x_ax))]
+            out["handle_grasp_point"] = path[int(np.argmax(path @ hole["e_out"]))]
         else:
             z_floor = float(inner[0, 1])
             out.update(
