@@ -25,7 +25,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from envs import render
+from envs import render, tasks
 from envs import scene as scene_lib
 
 POSE_SEED = 1000  # pose draws of the bank (evaluation seeds are 0-3, their own streams)
@@ -96,7 +96,8 @@ def training_pose(category: str, instance_index: int, pose_index: int, n_poses: 
     _POSE_CYCLE[pose_index % 3], on the bank's own seed stream (POSE_SEED)."""
     from envs import evaluation
 
-    spec = evaluation.TrialSpec(index=instance_index * n_poses + pose_index, task=category,
+    spec = evaluation.TrialSpec(index=instance_index * n_poses + pose_index,
+                                task=tasks.for_category(category).name,
                                 pose_mode=_POSE_CYCLE[pose_index % len(_POSE_CYCLE)],
                                 seed=POSE_SEED, instance_seed=-1, mesh_path="")
     return evaluation.sample_start_pose(spec, vertices_obj)
@@ -109,7 +110,8 @@ def instance_views(args) -> Views:
     from ndfjax import shapes
 
     asset = scene_lib.object_asset_from_shape(shapes.sample_params(category, seed))
-    scene = scene_lib.build_scene(scene_lib.SceneConfig(task=category), asset)
+    scene = scene_lib.build_scene(
+        scene_lib.SceneConfig(task=tasks.for_category(category).name), asset)
     out = []
     with render.DepthCameras(scene, render.RenderConfig(downscale=downscale)) as cams:
         for p in range(n_poses):

@@ -103,7 +103,7 @@ def _geom_primitive(model, gid: int, T: np.ndarray, meshes: bool) -> Primitive |
 
 
 def scene_primitives_from_mujoco(model, data, geom_ids: Iterable[int]) -> list[Box | Cylinder]:
-    """Box/Cylinder primitives for MuJoCo geoms (e.g. Scene.table_geoms | Scene.rack_geoms).
+    """Box/Cylinder primitives for MuJoCo geoms (e.g. Scene.env_geoms).
 
     Boxes, cylinders, capsules and spheres (a capsule of zero length) are converted at their
     current world pose (`data.geom_xpos/xmat`: run mujoco.mj_forward first); planes, meshes and

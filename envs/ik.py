@@ -502,26 +502,19 @@ def solve_ik(
     return IKSolver(model, cfg).solve(T_world_tcp_target, q_init, finger_opening_m)
 
 
-# The scene fields whose geoms `ik_config_for_scene` keeps the hand away from when the caller
-# passes none: the table and every fixture the scene may hold (today's behaviour, kept for the
-# callers that pass nothing; a caller that knows its task passes the geoms instead).
-SCENE_ENV_GEOM_FIELDS = ("table_geoms", "rack_geoms", "shelf_geoms")
-
-
 def ik_config_for_scene(
     scene: Any, env_geoms: Iterable[int] | None = None, **overrides: Any
 ) -> IKConfig:
     """IKConfig with collision avoidance between the hand/fingers and the scene's static geoms.
 
     Args:
-        scene: an `envs.scene.Scene` (uses `model`, and the fields of `SCENE_ENV_GEOM_FIELDS`
-            when `env_geoms` is None).
-        env_geoms: geom ids the hand and fingers keep away from (table and fixtures); None takes
-            the union of the scene's `SCENE_ENV_GEOM_FIELDS` (table, rack and shelf).
+        scene: an `envs.scene.Scene` (uses `model`, and `env_geoms` when `env_geoms` is None).
+        env_geoms: geom ids the hand and fingers keep away from; None takes the scene's
+            `env_geoms` (the table and every fixture placed, whatever the fixtures are).
         **overrides: other IKConfig fields.
     """
     if env_geoms is None:
-        env_geoms = [g for name in SCENE_ENV_GEOM_FIELDS for g in getattr(scene, name, ()) or ()]
+        env_geoms = scene.env_geoms
     return IKConfig(
         robot_collision_geoms=hand_geom_ids(scene.model),
         env_collision_geoms=tuple(sorted({int(g) for g in env_geoms})),

@@ -41,7 +41,7 @@ def log_observation(writer, scene: scene_lib.Scene, images, cloud_world) -> None
     from envs import episode_log
 
     mujoco.mj_forward(scene.model, scene.data)
-    geoms = scene.table_geoms | scene.rack_geoms | scene.shelf_geoms
+    geoms = scene.env_geoms
     writer.log_scene(episode_log.scene_primitives_from_mujoco(scene.model, scene.data, geoms))
     for img in images or ():
         writer.log_depth(img.camera, img.depth_m)

@@ -10,7 +10,7 @@ and mink; nothing is jitted):
                        check_pose, velocity_limits
   envs/ik.py           IK of the TCP as lists of mink tasks and limits: IKSolver (held by the
                        caller), default_tasks, default_limits, arm_only_constraints, IKConfig,
-                       IKResult, ik_config_for_scene, SCENE_ENV_GEOM_FIELDS; the model-keyed
+                       IKResult, ik_config_for_scene; the model-keyed
                        form solve_ik (a solver per call)
   envs/trajectory.py   joint paths and their timing, straight TCP lines, entry plans, the log:
                        JointTrajectory, time_parametrize, sample_trajectory, interpolate_poses,
@@ -27,7 +27,6 @@ docs/ROBOT.md describes the stages and what a new robot would need.
 
 from envs.executor import Executor
 from envs.ik import (
-    SCENE_ENV_GEOM_FIELDS,
     IKConfig,
     IKResult,
     IKSolver,
@@ -96,7 +95,6 @@ __all__ = [
     "HOME_KEY",
     "HOME_Q",
     "PANDA_VMAX",
-    "SCENE_ENV_GEOM_FIELDS",
     "TCP_SITE",
     "CartesianPath",
     "Executor",

@@ -83,7 +83,8 @@ class SceneConfig:
 
     Attributes:
       task: a registered task name (envs.tasks.TASKS); the scene holds its fixture.
-      include_rack_and_shelf: place every fixture (envs.tasks.FIXTURES) whatever the task.
+      include_rack_and_shelf: place every fixture of the registered tasks
+        (envs.tasks.registered_fixtures()) whatever the task.
       rack_pos_world: (x, y, z) of the rack's base centre on the table, metres.
       shelf_pos_world: (x, y) of the shelf plate centre and z of its top surface, metres.
       object_density_kg_m3: density of the object; None takes the task's density_kg_m3.
@@ -200,8 +201,11 @@ class Scene:
       object_qpos_adr, object_qvel_adr: address of the object's free joint in qpos (7) / qvel (6).
       object_hold_eq: id of the weld equality that holds the object.
       object_mass_kg: mass of the object.
-      robot_geoms, finger_pad_geoms, finger_geoms, table_geoms, rack_geoms, shelf_geoms,
-        object_geoms: frozensets of geom ids (object_geoms = the collision pieces).
+      robot_geoms, finger_pad_geoms, finger_geoms, table_geoms, object_geoms: frozensets of geom
+        ids (object_geoms = the collision pieces).
+      fixture_geoms: geom ids of every fixture placed (whatever the fixtures are); with
+        `table_geoms`, what the hand keeps away from (`env_geoms`). `rack_geoms` and
+        `shelf_geoms` are the reference fixtures' share of it (`envs.tasks.RACK/SHELF.geoms`).
       floor_geom, object_visual_geom: geom ids.
       default_contype, default_conaffinity: (ngeom,) contact bits as built, for set_contacts.
     """
@@ -221,12 +225,28 @@ class Scene:
     finger_geoms: frozenset[int]
     table_geoms: frozenset[int]
     floor_geom: int
-    rack_geoms: frozenset[int]
-    shelf_geoms: frozenset[int]
+    fixture_geoms: frozenset[int]
     object_geoms: frozenset[int]
     object_visual_geom: int
     default_contype: np.ndarray
     default_conaffinity: np.ndarray
+
+    @property
+    def env_geoms(self) -> frozenset[int]:
+        """The static environment the hand avoids: the table and every placed fixture."""
+        return self.table_geoms | self.fixture_geoms
+
+    @property
+    def rack_geoms(self) -> frozenset[int]:
+        from envs import tasks
+
+        return tasks.RACK.geoms(self)
+
+    @property
+    def shelf_geoms(self) -> frozenset[int]:
+        from envs import tasks
+
+        return tasks.SHELF.geoms(self)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -354,7 +374,8 @@ def build_spec(cfg: SceneConfig, obj: ObjectAsset | None = None) -> tuple[mujoco
 
     task = tasks.get(cfg.task)
     _add_world_geoms(spec)
-    for fixture in tasks.FIXTURES if cfg.include_rack_and_shelf else (task.fixture,):
+    placed = tasks.registered_fixtures() if cfg.include_rack_and_shelf else (task.fixture,)
+    for fixture in placed:
         fixture.build(spec, cfg)
     mass = 0.0
     if obj is not None:
@@ -393,6 +414,8 @@ def build_scene(cfg: SceneConfig | None = None, obj: ObjectAsset | None = None) 
     Returns:
       The Scene handle, forward kinematics computed.
     """
+    from envs import tasks  # imported here: envs.tasks imports this module
+
     cfg = SceneConfig() if cfg is None else cfg
     spec, mass = build_spec(cfg, obj)
     model = spec.compile()
@@ -424,8 +447,8 @@ def build_scene(cfg: SceneConfig | None = None, obj: ObjectAsset | None = None) 
         finger_geoms=_geoms_of_bodies(model, lambda n: n in finger_bodies),
         table_geoms=_geoms_named(model, lambda n: n.startswith("table_")),
         floor_geom=gid("floor"),
-        rack_geoms=geoms_with_prefix(model, "rack_"),
-        shelf_geoms=geoms_with_prefix(model, "shelf_"),
+        fixture_geoms=frozenset().union(*(geoms_with_prefix(model, f"{f.name}_")
+                                          for f in tasks.registered_fixtures())),
         object_geoms=object_geoms, object_visual_geom=visual,
         default_contype=model.geom_contype.copy(),
         default_conaffinity=model.geom_conaffinity.copy())
@@ -592,7 +615,7 @@ def set_contacts(scene: Scene, geom_ids: Iterable[int], enabled: bool) -> None:
 
 def contacts_only(scene: Scene, geom_ids: Iterable[int]) -> None:
     """Switch off the contacts of every geom except `geom_ids` (which get their built values),
-    e.g. contacts_only(scene, scene.object_geoms | scene.rack_geoms) for the teleport check."""
+    e.g. contacts_only(scene, scene.object_geoms | scene.fixture_geoms) for the teleport check."""
     keep = set(int(g) for g in geom_ids)
     set_contacts(scene, [g for g in range(scene.model.ngeom) if g not in keep], False)
     set_contacts(scene, keep, True)

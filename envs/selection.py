@@ -313,8 +313,7 @@ def select_candidates(
     if not cfg.enabled:
         return result(g_order[0], p_order[0], False, 0)
     boxes = hand_geometry.hand_boxes(scene.model)
-    env = hand_geometry.env_primitives(scene, scene.table_geoms | scene.rack_geoms
-                                       | scene.shelf_geoms)
+    env = hand_geometry.env_primitives(scene, scene.env_geoms)
     fixture = hand_geometry.env_primitives(scene, tasks.fixture_geoms(scene, task))
     planner = _Planner(scene, cfg, ik_cfg, motion, preplace_offset_world)
     # Place starts that pass the cheap geometric test (d), in energy order: grasp-independent.

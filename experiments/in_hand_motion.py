@@ -26,11 +26,12 @@ import numpy as np
 
 from envs import evaluation, robot
 from envs import scene as scene_lib
+from envs import tasks as tasks_lib
 from envs.timing import Stopwatch
 from experiments import replay_trial
 from ndfjax import se3
 
-TASKS = ("mug", "bowl", "bottle")
+TASKS = tasks_lib.PAPER_TASKS
 POSES = ("upright", "arbitrary")
 
 

@@ -82,13 +82,12 @@ def problems() -> list[dict]:
     T = robot.tcp_pose(model, idx.q_home)
     T[:3, 3] = (2.0, 0.0, 0.5)
     rows.append(_ik_row("bare_unreachable", robot.solve_ik(model, T, idx.q_home, cfg)))
-    for task in ("mug", "bottle"):
+    for task, fix in (("mug", scene_lib.RACK_POS_WORLD), ("bottle", scene_lib.SHELF_POS_WORLD)):
         sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task),
                                    scene_lib.box_asset((0.02, 0.02, 0.06)))
         m = sc.model
         idx = robot.robot_index(m)
         ik = robot.ik_config_for_scene(sc)
-        fix = scene_lib.RACK_POS_WORLD if task == "mug" else scene_lib.SHELF_POS_WORLD
         fix = np.asarray(fix)
         goals = [_down((0.1, 0.2, 0.0)), _down((0.1, 0.2, 0.03)), _down((0.45, 0.0, 0.12)),
                  _down(fix + (0.0, 0.0, 0.05)), _down(fix + (0.0, 0.0, 0.2))]

@@ -25,10 +25,10 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from envs import evaluation  # noqa: E402
+from envs import evaluation, tasks  # noqa: E402
 from experiments import replay_trial  # noqa: E402
 
-CELLS = [(t, p) for t in ("mug", "bowl", "bottle") for p in evaluation.POSE_MODES]
+CELLS = [(t, p) for t in tasks.PAPER_TASKS for p in evaluation.POSE_MODES]
 
 
 def _digest(record: dict) -> str:

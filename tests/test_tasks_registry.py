@@ -54,6 +54,48 @@ def test_register_adds_a_task_and_refuses_a_clash():
     assert "test_bowl_copy" not in tasks.TASKS
 
 
+def _add_ledge(spec, scene_cfg):
+    """A fixture of a kind the package does not have: a bare plate ("ledge_plate")."""
+    import mujoco
+
+    body = spec.worldbody.add_body(name="ledge", pos=[0.3, 0.3, 0.0])
+    body.add_geom(name="ledge_plate", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.05, 0.01],
+                  pos=[0.0, 0.0, 0.1])
+
+
+def test_a_task_with_a_new_fixture_needs_nothing_else():
+    """A task bringing a fixture of its own: the scene builds it (alone, and among all the
+    registered fixtures), the hand's avoidance sets take its geoms (IK, selection, logs read
+    `Scene.env_geoms`), and the checks and query points find it through the task."""
+    from envs import robot
+
+    ledge = dataclasses.replace(tasks.SHELF, name="ledge", build=_add_ledge,
+                                query_geoms=("ledge_plate",),
+                                query_box=lambda lo, hi, cfg: (lo, hi))
+    new = dataclasses.replace(tasks.get("bowl"), name="test_bowl_on_ledge", fixture=ledge)
+    try:
+        tasks.register(new)
+        assert ledge in tasks.registered_fixtures()
+        assert tasks.for_category("bowl").name == "bowl"  # the first registered stays first
+        sc = scene_lib.build_scene(scene_lib.SceneConfig(task=new.name))
+        plate = scene_lib.geoms_with_prefix(sc.model, "ledge_")
+        assert plate and tasks.fixture_geoms(sc, new) == plate
+        assert sc.fixture_geoms == plate and sc.env_geoms == sc.table_geoms | plate
+        ik = robot.ik_config_for_scene(sc)
+        assert set(plate) <= set(ik.env_collision_geoms)
+        every = scene_lib.build_scene(scene_lib.SceneConfig(task="mug",
+                                                            include_rack_and_shelf=True))
+        assert every.fixture_geoms == (every.rack_geoms | every.shelf_geoms
+                                       | scene_lib.geoms_with_prefix(every.model, "ledge_"))
+        assert scene_lib.geoms_with_prefix(every.model, "ledge_")
+        q = policy_env.fixture_query_points(sc, new, n=50)
+        assert q.shape == (50, 3) and np.all(np.isfinite(q))
+    finally:
+        registry._REGISTRY.pop(new.name, None)
+    with pytest.raises(ValueError, match="no registered task has category 'cup'"):
+        tasks.for_category("cup")
+
+
 def _first_instance_with_plans(task, cfg):
     for seed in shapes.split_seeds("train", 10):
         params = shapes.sample_params(task.category, seed)
@@ -87,12 +129,14 @@ def test_every_task_has_expert_plans_that_its_teleport_check_accepts(name):
 # the command lines' word for the paper's three tasks).
 _BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["'](?!all["'])"""
                      r"""|\bin\s*\(\s*["'](mug|bowl|bottle)["']"""
-                     r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*(==|!=)""")
+                     r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*(==|!=)"""
+                     # naming one fixture's geoms: use Scene.env_geoms or the task's fixture
+                     r"""|\.(rack|shelf)_geoms\b""")
 
 
 def test_no_code_outside_the_task_modules_branches_on_a_task_name():
     hits = []
-    for folder in ("envs", "experiments"):
+    for folder in ("envs", "experiments", "scripts"):
         for path in sorted((_ROOT / folder).glob("*.py")):
             for i, line in enumerate(path.read_text().splitlines(), 1):
                 if _BRANCH.search(line):

@@ -51,7 +51,14 @@ from envs.tasks.mug_on_rack import (  # noqa: F401
     mug_place_pose,
 )
 from envs.tasks.protocol import CameraView, Fixture, Task  # noqa: F401
-from envs.tasks.registry import TASKS, get, names, register  # noqa: F401
+from envs.tasks.registry import (  # noqa: F401
+    TASKS,
+    for_category,
+    get,
+    names,
+    register,
+    registered_fixtures,
+)
 
 PAPER_TASKS = ("mug", "bowl", "bottle")  # the reference's tasks, in its order
 # Modules of this package that are not tasks.

@@ -4,8 +4,9 @@ Each is a `protocol.Fixture`: how it is built into the scene's MjSpec, its geoms
 that the place checks measure from and the box of the policy's fixture query points. Their
 dimensions and positions are the scene's layout constants (envs/scene.py: RACK_*, SHELF_*).
 Shared place geometry lives here too: `peg_axis_world` (the rack's peg) and `shelf_place_pose`
-(an object standing upright on the shelf plate). `FIXTURES` lists them in the order a scene with
-every fixture (SceneConfig.include_rack_and_shelf) builds them.
+(an object standing upright on the shelf plate). `FIXTURES` lists these two; a scene with every
+fixture (SceneConfig.include_rack_and_shelf) builds those of the registered tasks
+(`registry.registered_fixtures()`: these two, then any a task module brings).
 """
 
 from __future__ import annotations

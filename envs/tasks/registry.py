@@ -52,3 +52,27 @@ def get(task: str | Task) -> Task:
         raise ValueError(f"unknown task {task!r}; choose one of {names()} (a new task is a "
                          f"module of envs/tasks/ defining TASK, or envs.tasks.register(...))"
                          ) from None
+
+
+def registered_fixtures() -> tuple:
+    """The fixtures of the registered tasks, each once, in registration order (a task with a
+    fixture of its own brings it; `SceneConfig.include_rack_and_shelf` builds them all)."""
+    out = []
+    for task in _REGISTRY.values():
+        if all(f is not task.fixture for f in out):
+            out.append(task.fixture)
+    return tuple(out)
+
+
+def for_category(category: str) -> Task:
+    """The first registered task whose objects are of `category` (e.g. a scene for a category's
+    objects, as the DON baseline's training views need).
+
+    Raises:
+      ValueError: no registered task has that category.
+    """
+    for task in _REGISTRY.values():
+        if task.category == category:
+            return task
+    raise ValueError(f"no registered task has category {category!r}; categories: "
+                     f"{sorted({t.category for t in _REGISTRY.values()})}")
