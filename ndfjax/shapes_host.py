@@ -108,9 +108,7 @@ def volume(params: ShapeParams) -> float:
 # ----------------------------------------------------------------------------------------------
 # Collision pieces
 
-_MUG_SECTORS = 16
-_BOWL_SECTORS = 16
-_BOTTLE_SECTORS = 24
+_SECTORS = {"mug": 16, "bowl": 16, "bottle": 24}  # angular sectors of the pieces, per category
 # A ring of wedges spans wall levels whose inner surface stays this close to the ring's chord: the
 # most a piece cuts into the cavity (mug, bowl).
 RING_TOL_M = {"mug": 1.0e-3, "bowl": 1.5e-3}
@@ -298,11 +296,10 @@ def collision_pieces(params: ShapeParams) -> list[CollisionPiece]:
 
         return shapes_rich_host.collision_pieces(params)
     cat = category_name(params)
-    if cat == "mug":
-        return _hollow_pieces(params, _MUG_SECTORS, RING_TOL_M["mug"]) + _handle_pieces(params)
-    if cat == "bowl":
-        return _hollow_pieces(params, _BOWL_SECTORS, RING_TOL_M["bowl"])
-    return _solid_pieces(params, _BOTTLE_SECTORS)
+    if not is_hollow(params):
+        return _solid_pieces(params, _SECTORS[cat])
+    pieces = _hollow_pieces(params, _SECTORS[cat], RING_TOL_M[cat])
+    return pieces + (_handle_pieces(params) if has_handle(params) else [])
 
 
 def point_in_piece(piece: CollisionPiece, points_obj: np.ndarray, tol: float = 0.0) -> np.ndarray:
@@ -336,6 +333,15 @@ def points_in_pieces(pieces, points_obj: np.ndarray, tol: float = 0.0) -> np.nda
 
 # ----------------------------------------------------------------------------------------------
 # Semantic frames
+
+
+def is_hollow(params) -> bool:
+    """A walled shape (mug, bowl: paired outer/inner wall levels), not a solid (bottle)."""
+    return int(params.n_wall) > 0
+
+
+def has_handle(params) -> bool:
+    return float(params.has_handle) > 0.5
 
 
 def handle_hole_frames(hole: dict) -> dict:
@@ -376,11 +382,10 @@ def semantic_frames(params: ShapeParams) -> dict:
         from ndfjax import shapes_rich_host
 
         return shapes_rich_host.semantic_frames(params)
-    cat = category_name(params)
     prof = np.asarray(params.profile[: int(params.n_vertices)], np.float64)
     height = float(prof[:, 1].max())
     out = {"height": np.float64(height)}
-    if cat in ("mug", "bowl"):
+    if is_hollow(params):
         outer, inner = _outer_wall(params), _inner_wall(params)
         rim_z = float(max(outer[-1, 1], inner[-1, 1]))
         r_o, r_i = float(outer[-1, 0]), float(inner[-1, 0])
@@ -390,7 +395,7 @@ def semantic_frames(params: ShapeParams) -> dict:
             rim_inner_radius=np.float64(r_i),
         )
         r_mid = 0.5 * (r_o + r_i)
-        if cat == "mug":
+        if has_handle(params):
             out["rim_grasp_point"] = np.array([-r_mid, 0.0, rim_z])
             out["rim_grasp_point_side"] = np.array([0.0, r_mid, rim_z])
             hole = _handle_hole(params)

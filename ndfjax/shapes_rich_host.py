@@ -275,8 +275,7 @@ def _handle_collision(params) -> list:
 
 def collision_pieces(params) -> list:
     """Convex pieces (object frame) whose union covers the object and keeps its concavities."""
-    cat = _v1.category_name(params)
-    if cat == "bottle":
+    if not _v1_host.is_hollow(params):
         return _solid_pieces(params)
     pieces = _hollow_pieces(params)
     if float(params.has_handle) > 0.5:
@@ -340,13 +339,12 @@ def semantic_frames(params) -> dict:
     `shapes.semantic_frames` for each category. Radii are along x (rim_radius,
     rim_inner_radius: the -x grasp side) or, for bottles, the largest horizontal half-extent
     (neck, lip, body: what a gripper must span)."""
-    cat = _v1.category_name(params)
     p = _p64(params)
     prof = _profile(params)
     height = float(prof[:, 1].max())
     sx, sy = float(p.scale_xy[0]), float(p.scale_xy[1])
     out = {"height": np.float64(height)}
-    if cat in ("mug", "bowl"):
+    if _v1_host.is_hollow(params):
         outer, inner = rich.outer_wall(params), rich.inner_wall(params)
         cx, cy = _core_np(params, height)[0]
         rim_z = height
@@ -357,7 +355,7 @@ def semantic_frames(params) -> dict:
             rim_inner_radius=np.float64((r_i + cx) * sx),
         )
         r_mid = 0.5 * (r_o + r_i)
-        if cat == "mug":
+        if _v1_host.has_handle(params):
             out["rim_grasp_point"] = np.array([-(r_mid + cx) * sx, 0.0, rim_z])
             out["rim_grasp_point_side"] = np.array([0.0, (r_mid + cy) * sy, rim_z])
             hole = handle_hole(params)

@@ -61,50 +61,54 @@ from ndfjax.shapes import (
 )
 
 
-def draw(category: str, rng: np.random.Generator) -> ShapeParams:
-    """One draw of `category` from the distributions above (ValueError if it violates a
-    constraint; `shapes.sample_params` then redraws from the same generator)."""
+def _draw_mug(rng: np.random.Generator) -> ShapeParams:
     U = rng.uniform
-    if category == "mug":
-        h = U(0.07, 0.13)
-        rb = U(0.035, 0.048)
-        rt = rb + U(-0.004, 0.010)
-        chord = U(0.040, max(0.0401, min(0.085, h - 0.026)))
-        zc = U(0.013 + chord / 2, max(0.0131 + chord / 2, h - 0.013 - chord / 2))
-        return mug_params(
-            height=h,
-            radius_bottom=rb,
-            radius_top=rt,
-            bulge=U(0.0, 0.005),
-            wall=U(0.003, 0.006),
-            bottom=U(0.004, 0.008),
-            chamfer=U(0.001, 0.003),
-            handle_chord=chord,
-            handle_center_z=zc,
-            handle_protrusion=U(0.034, 0.046),
-            handle_half_angle_deg=U(85, 105),
-            handle_thickness=U(0.0035, 0.0055),
-            handle_width=U(0.004, 0.008),
+    h = U(0.07, 0.13)
+    rb = U(0.035, 0.048)
+    rt = rb + U(-0.004, 0.010)
+    chord = U(0.040, max(0.0401, min(0.085, h - 0.026)))
+    zc = U(0.013 + chord / 2, max(0.0131 + chord / 2, h - 0.013 - chord / 2))
+    return mug_params(
+        height=h,
+        radius_bottom=rb,
+        radius_top=rt,
+        bulge=U(0.0, 0.005),
+        wall=U(0.003, 0.006),
+        bottom=U(0.004, 0.008),
+        chamfer=U(0.001, 0.003),
+        handle_chord=chord,
+        handle_center_z=zc,
+        handle_protrusion=U(0.034, 0.046),
+        handle_half_angle_deg=U(85, 105),
+        handle_thickness=U(0.0035, 0.0055),
+        handle_width=U(0.004, 0.008),
+    )
+
+
+def _draw_bowl(rng: np.random.Generator) -> ShapeParams:
+    U = rng.uniform
+    r = U(0.05, 0.10)
+    foot = rng.uniform() < 0.5
+    rb = r * U(0.30, 0.55)
+    kw = {}
+    if foot:
+        kw = dict(
+            foot_height=U(0.004, 0.008),
+            foot_radius=rb * U(0.85, 1.0),
+            foot_width=U(0.003, 0.006),
         )
-    if category == "bowl":
-        r = U(0.05, 0.10)
-        foot = rng.uniform() < 0.5
-        rb = r * U(0.30, 0.55)
-        kw = {}
-        if foot:
-            kw = dict(
-                foot_height=U(0.004, 0.008),
-                foot_radius=rb * U(0.85, 1.0),
-                foot_width=U(0.003, 0.006),
-            )
-        return bowl_params(
-            radius=r,
-            height=r * U(0.35, 0.70),
-            bottom_radius=rb,
-            rim_angle_deg=U(60, 90),
-            wall=U(0.003, 0.006),
-            **kw,
-        )
+    return bowl_params(
+        radius=r,
+        height=r * U(0.35, 0.70),
+        bottom_radius=rb,
+        rim_angle_deg=U(60, 90),
+        wall=U(0.003, 0.006),
+        **kw,
+    )
+
+
+def _draw_bottle(rng: np.random.Generator) -> ShapeParams:
+    U = rng.uniform
     h = U(0.15, 0.30)
     rbody = U(0.030, 0.045)
     rn = U(0.011, 0.018)
@@ -121,3 +125,18 @@ def draw(category: str, rng: np.random.Generator) -> ShapeParams:
         shoulder_exponent=U(1.0, 2.5),
         chamfer=U(0.002, 0.006),
     )
+
+
+DRAWS = {"mug": _draw_mug, "bowl": _draw_bowl, "bottle": _draw_bottle}  # category -> draw
+
+
+def draw(category: str, rng: np.random.Generator) -> ShapeParams:
+    """One draw of `category` from the distributions above (ValueError if it violates a
+    constraint; `shapes.sample_params` then redraws from the same generator).
+
+    Raises:
+      ValueError: a category without a distribution here (also when a draw is invalid).
+    """
+    if category not in DRAWS:
+        raise ValueError(f"no v1 distribution for category {category!r}; known: {tuple(DRAWS)}")
+    return DRAWS[category](rng)
