@@ -37,6 +37,7 @@ def row_label(cfg: dict) -> str:
         parts.append(f"demos-{cfg['n_demos']}")
     if cfg.get("random_weights"):
         parts.append("random-weights")
+    parts.extend(f"set-{item}" for item in cfg.get("policy_set") or ())
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

@@ -449,6 +449,9 @@ class EvalConfig:
         demos used (the first n).
       random_weights: the network with freshly initialised weights (key 0) in place of the
         trained ones (the paper's "random weights" row).
+      policy_set: further PolicyConfig overrides as "field=value" or "grasp_opt.field=value" /
+        "place_opt.field=value" strings (`policy_overrides`), e.g. for tuning a preset's starts
+        and iterations on the development seed.
     """
 
     task: str = "mug"
@@ -478,10 +481,60 @@ class EvalConfig:
     query_scale: float | None = None
     n_demos: int | None = None
     random_weights: bool = False
+    policy_set: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"EvalConfig.method={self.method!r}; choose one of {METHODS}")
+        object.__setattr__(self, "policy_set", tuple(self.policy_set))
+
+
+def _parse_value(text: str, like, where: str):
+    """`text` as the type of the current value `like` (bool, int, float or str)."""
+    try:
+        if isinstance(like, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1")
+        if isinstance(like, (int, float, str)):
+            return type(like)(text)
+    except ValueError:
+        raise ValueError(f"{where}: {text!r} is not of type {type(like).__name__}") from None
+    raise ValueError(f"{where}: a {type(like).__name__} field cannot be set from text")
+
+
+def policy_overrides(policy_cfg, items) -> object:
+    """`policy_cfg` (a PolicyConfig) with "field=value" / "grasp_opt.field=value" entries
+    applied, each value parsed as the type of the field's current value.
+
+    Raises:
+      ValueError: an entry without "=", an unknown field (listing the known ones) or a value
+        of the wrong type.
+    """
+    for item in items:
+        name, eq, text = item.partition("=")
+        if not eq:
+            raise ValueError(f"policy override {item!r}: expected FIELD=VALUE, e.g. "
+                             "grasp_opt.n_starts=16")
+        path = name.strip().split(".")
+        if len(path) > 2:
+            raise ValueError(f"policy override {item!r}: at most one dot (grasp_opt.FIELD)")
+        outer = policy_cfg
+        inner = getattr(outer, path[0], None) if len(path) == 2 else outer
+        if inner is None or not dataclasses.is_dataclass(inner):
+            raise ValueError(f"policy override {item!r}: {path[0]!r} is not a settings group; "
+                             "use grasp_opt.FIELD or place_opt.FIELD")
+        known = [f.name for f in dataclasses.fields(inner)]
+        if path[-1] not in known:
+            raise ValueError(f"policy override {item!r}: unknown field {path[-1]!r}; known: "
+                             f"{', '.join(known)}")
+        value = _parse_value(text.strip(), getattr(inner, path[-1]), f"policy override {item!r}")
+        if len(path) == 2:
+            policy_cfg = dataclasses.replace(
+                outer, **{path[0]: dataclasses.replace(inner, **{path[1]: value})})
+        else:
+            policy_cfg = dataclasses.replace(outer, **{path[0]: value})
+    return policy_cfg
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
@@ -543,7 +596,7 @@ def load_policy(cfg: EvalConfig):
         over["solve_chunk"] = cfg.solve_chunk
     if cfg.place_frame is not None:
         over["place_frame"] = cfg.place_frame
-    policy_cfg = policy.PolicyConfig.preset(cfg.preset, **over)
+    policy_cfg = policy_overrides(policy.PolicyConfig.preset(cfg.preset, **over), cfg.policy_set)
     # With MCAP logs, record the energy of every start at every iteration (for the plots).
     return params, net_cfg, policy_cfg.with_trajectory(bool(cfg.log_mcap))
 

@@ -4,7 +4,8 @@
         [--workers W] [--preset gpu|cpu|reference] [--no-select] [--grasp-refine] \
         [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
         [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
-        [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights]
+        [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights] \
+        [--policy-set grasp_opt.n_starts=16 ...]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
 Seeds: 0 is the development seed (replays, tuning, ablations); the test seeds 1, 2, 3 (the
@@ -159,6 +160,9 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
                     help="use the first N demos (default: all)")
     ab.add_argument("--random-weights", action="store_true",
                     help="an untrained network of the same size (key 0)")
+    p.add_argument("--policy-set", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="PolicyConfig overrides, e.g. grasp_opt.n_starts=16 n_query_points=100 "
+                        "(tuning a preset on the development seed; give the run a --tag)")
     a = p.parse_args(argv)
     if a.query_scale is not None and not a.query_scale > 0:
         p.error(f"--query-scale must be > 0, got {a.query_scale}")
@@ -179,7 +183,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
-        query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights)
+        query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
+        policy_set=tuple(a.policy_set))
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

@@ -399,3 +399,31 @@ def test_run_cells_evaluates_every_cell_with_one_pool(tmp_path):
         assert new[k] == rec[k], k
     np.testing.assert_allclose(new["poses"]["T_world_obj_final"], rec["poses"]["T_world_obj_final"],
                                atol=1e-6)
+
+
+def test_policy_set_overrides_reach_the_policy_and_the_label(tmp_path):
+    """--policy-set FIELD=VALUE (preset tuning on the dev seed, issue 19): nested and top-level
+    PolicyConfig fields are set with their own types, the run gets its own row label, and a
+    wrong name, type or form is refused with a message naming the entry."""
+    from experiments import evaluate
+
+    argv = ["--task", "mug", "--seeds", "0", "--preset", "cpu", "--out-dir", str(tmp_path),
+            "--policy-set", "grasp_opt.n_starts=16", "place_opt.prune_after=10",
+            "n_query_points=100", "grasp_refine=false", "--tag", "tune"]
+    (cfg,) = evaluate.parse_args(argv)
+    assert cfg.policy_set == ("grasp_opt.n_starts=16", "place_opt.prune_after=10",
+                              "n_query_points=100", "grasp_refine=false")
+    _, _, pcfg = evaluation.load_policy(cfg)
+    assert (pcfg.grasp_opt.n_starts, pcfg.place_opt.prune_after, pcfg.n_query_points,
+            pcfg.grasp_refine) == (16, 10, 100, False)
+    _, _, base = evaluation.load_policy(evaluation.EvalConfig(preset="cpu"))
+    assert (pcfg.place_opt.n_starts, pcfg.grasp_opt.n_iters) == (base.place_opt.n_starts,
+                                                                  base.grasp_opt.n_iters)
+    label = evaluation.row_label(dataclasses.asdict(cfg))
+    assert "set-grasp_opt.n_starts=16" in label.split()
+    for bad, says in [("n_starts=3", "unknown field 'n_starts'"),
+                      ("grasp_opt.n_iters=1.5", "not of type int"),
+                      ("n_query_points", "expected FIELD=VALUE"),
+                      ("lr.x=1", "not a settings group")]:
+        with pytest.raises(ValueError, match=says):
+            evaluation.policy_overrides(base, [bad])
