@@ -505,12 +505,14 @@ def _parse_value(text: str, like, where: str):
 
 def policy_overrides(policy_cfg, items) -> object:
     """`policy_cfg` (a PolicyConfig) with "field=value" / "grasp_opt.field=value" entries
-    applied, each value parsed as the type of the field's current value.
+    applied, each value parsed as the type of the field's current value. The entries of one
+    settings group are applied together (so "n_starts=4 prune_to=2" may lower both).
 
     Raises:
-      ValueError: an entry without "=", an unknown field (listing the known ones) or a value
-        of the wrong type.
+      ValueError: an entry without "=", an unknown field (listing the known ones), a value
+        of the wrong type, or settings the config refuses.
     """
+    groups: dict[str, dict] = {"": {}}
     for item in items:
         name, eq, text = item.partition("=")
         if not eq:
@@ -519,8 +521,8 @@ def policy_overrides(policy_cfg, items) -> object:
         path = name.strip().split(".")
         if len(path) > 2:
             raise ValueError(f"policy override {item!r}: at most one dot (grasp_opt.FIELD)")
-        outer = policy_cfg
-        inner = getattr(outer, path[0], None) if len(path) == 2 else outer
+        group = path[0] if len(path) == 2 else ""
+        inner = getattr(policy_cfg, group, None) if group else policy_cfg
         if inner is None or not dataclasses.is_dataclass(inner):
             raise ValueError(f"policy override {item!r}: {path[0]!r} is not a settings group; "
                              "use grasp_opt.FIELD or place_opt.FIELD")
@@ -529,12 +531,11 @@ def policy_overrides(policy_cfg, items) -> object:
             raise ValueError(f"policy override {item!r}: unknown field {path[-1]!r}; known: "
                              f"{', '.join(known)}")
         value = _parse_value(text.strip(), getattr(inner, path[-1]), f"policy override {item!r}")
-        if len(path) == 2:
-            policy_cfg = dataclasses.replace(
-                outer, **{path[0]: dataclasses.replace(inner, **{path[1]: value})})
-        else:
-            policy_cfg = dataclasses.replace(outer, **{path[0]: value})
-    return policy_cfg
+        groups.setdefault(group, {})[path[-1]] = value
+    top = groups.pop("")
+    for group, fields_ in groups.items():
+        top[group] = dataclasses.replace(getattr(policy_cfg, group), **fields_)
+    return dataclasses.replace(policy_cfg, **top)
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,

@@ -473,3 +473,23 @@ def test_small_episode_runs_to_a_well_formed_record(tmp_path, monkeypatch):
                                        targets, tasks.T_world_fixture(scene, "mug"), seed=0)[0]
     assert rec.grasp_energy == float(evaluated["grasp_energy"][rec.grasp_index])
     assert rec.place_energy == float(evaluated["place_energy"][rec.place_index])
+
+
+def test_bench_solve_times_the_main_jobs_solve(tmp_path):
+    """experiments.bench_solve (issue 19): one task, two calls of the main job's solve with
+    --policy-set overrides (tiny budgets, so the test is fast); the JSON records the settings
+    and positive, finite times, the first call including compilation, and a finite energy."""
+    import json
+
+    from experiments import bench_solve
+
+    out = tmp_path / "b.json"
+    assert bench_solve.main(["--tasks", "bottle", "--repeats", "2", "--json", str(out),
+                             "--policy-set", "grasp_opt.n_starts=4", "grasp_opt.prune_to=2",
+                             "place_opt.n_starts=4", "place_opt.prune_to=2",
+                             "grasp_opt.n_iters=30", "place_opt.n_iters=30"]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["preset"] == "cpu" and "grasp_opt.n_starts=4" in rec["policy_set"]
+    (row,) = rec["rows"]
+    assert row["task"] == "bottle" and len(row["times_s"]) == 2
+    assert all(t > 0 for t in row["times_s"]) and np.isfinite(row["best_place_energy"])
