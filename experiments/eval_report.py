@@ -179,7 +179,7 @@ def _plot_summary(groups: Sequence[Group], path: pathlib.Path) -> None:
     ax.legend(fontsize=8, loc="lower left")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def _plot_failures(groups: Sequence[Group], path: pathlib.Path) -> None:
@@ -202,10 +202,10 @@ def _plot_failures(groups: Sequence[Group], path: pathlib.Path) -> None:
     ax.set_xlabel("failed trials, by first failing stage (physical pipeline)")
     ax.legend(fontsize=7, ncol=4, loc="lower right")
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
-def _save(fig, path: pathlib.Path) -> None:
+def save_figure(fig, path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
 
     tmp = path.with_name(f".{path.stem}.partial.png")

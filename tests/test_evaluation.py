@@ -427,3 +427,41 @@ def test_policy_set_overrides_reach_the_policy_and_the_label(tmp_path):
                       ("lr.x=1", "not a settings group")]:
         with pytest.raises(ValueError, match=says):
             evaluation.policy_overrides(base, [bad])
+
+
+def test_ablation_report_tables_beside_the_papers(tmp_path):
+    """experiments.ablation_report (issue 17): one-setting ablation runs of the cell on the
+    test seeds become rows of their table beside the paper's number; the default row counts
+    only the seeds the ablations ran on; dev-seed runs, other cells and multi-setting runs are
+    left out; no runs -> a clear error."""
+    from experiments import ablation_report
+
+    def run(seed, recs, **kw):
+        cfg = evaluation.EvalConfig(task="mug", pose="upright", trials=len(recs), seed=seed,
+                                    **kw)
+        rs = [dict(r, seed=seed) for r in recs]
+        evaluation.write_results(cfg, rs, evaluation.summarise(rs), {}, out_dir=tmp_path)
+
+    ok, bad = _rec(True, True, True), _rec(True, False, False, "place_miss")
+    with pytest.raises(ValueError, match="no ablation runs"):
+        ablation_report.write(tmp_path)
+    run(1, [ok, ok, ok, bad])                       # default, seed 1: 3/4
+    run(2, [bad, bad])                              # default, seed 2: not in any ablation
+    run(1, [ok, bad], layers="first", tag="layers-first")
+    run(1, [bad], random_weights=True, tag="random")
+    run(1, [ok], query_scale=0.1, tag="q")
+    run(0, [ok], query_scale=2.0, tag="q2")         # dev seed: never reported
+    run(1, [ok], query_scale=2.0, n_demos=5, tag="two")   # two settings: not a row
+    paths = ablation_report.write(tmp_path)
+    tables = json.loads(paths[0].read_text())["tables"]
+    assert set(tables) == {"layers", "query scale"}
+    layers = {r["setting"]: r for r in tables["layers"]}
+    assert list(layers) == ["random weights", "first layer", "all layers"]
+    assert layers["first layer"]["overall_teleport"]["k"] == 1 and layers["first layer"]["n"] == 2
+    assert layers["all layers"]["n"] == 4 and layers["all layers"]["seeds"] == [1]
+    assert layers["all layers"]["default_all_seeds"]["n"] == 6
+    assert layers["random weights"]["paper_overall"] == 0.0
+    assert [r["setting"] for r in tables["query scale"]] == ["0.1", "1"]
+    md = paths[1].read_text()
+    assert "| first layer | 1 | 2 |" in md and "0.65" in md
+    assert paths[2].stat().st_size > 1000
