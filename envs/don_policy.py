@@ -120,11 +120,14 @@ def view_descriptors(params, net_cfg, views: don_data.Views) -> np.ndarray:
     return np.asarray(_descriptor_fn(net_cfg)(params, views.rgb, views.depth_m))
 
 
+SHIPPED_DIR = pathlib.Path(__file__).resolve().parent.parent / "ndfjax" / "weights" / "don"
+
+
 def load_weights(root: str | pathlib.Path, category: str):
     """(params, DonTrainConfig) of a category's DON network.
 
     `root` is a training run or checkpoint folder of that category, or a folder holding one per
-    category (<root>/<category>[/ckpt]).
+    category (<root>/<category>[/ckpt]); "" is the shipped networks (SHIPPED_DIR).
 
     Raises:
       ValueError: no checkpoint found (listing where it looked), or one of another category.
@@ -132,8 +135,11 @@ def load_weights(root: str | pathlib.Path, category: str):
     from ndfjax import don
 
     if not str(root):
-        raise ValueError("the DON policy needs weights: pass --don-weights DIR (a run of "
-                         "python -m experiments.train_don, or a folder of one run per category)")
+        root = SHIPPED_DIR
+        if not (root / category / "state.json").is_file():
+            raise ValueError(f"no shipped DON weights for {category!r} in {root}: pass "
+                             "--don-weights DIR (a run of python -m experiments.train_don, or a "
+                             "folder of one run per category)")
     root = pathlib.Path(root)
     tried = [root / category / "ckpt", root / category, root / "ckpt", root]
     for folder in tried:

@@ -443,7 +443,7 @@ class EvalConfig:
       method: who supplies the candidates, one of METHODS: "ndf" (the NDF solve) or "don" (the
         Dense Object Nets baseline, envs/don_policy.py; same trials, selection and checks).
       don_weights: the DON networks (a run of experiments.train_don, or a folder of one run
-        per category), for method "don".
+        per category), for method "don"; "" = the shipped ones (ndfjax/weights/don/).
       layers, query_scale, n_demos: PolicyConfig overrides of the paper's ablations (None: the
         preset's): descriptor layers ("all", "first", "last"), query-point box scale, number of
         demos used (the first n).

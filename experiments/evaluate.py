@@ -150,7 +150,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p.add_argument("--method", default="ndf", choices=evaluation.METHODS,
                    help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
     p.add_argument("--don-weights", default="",
-                   help="DON networks: a train_don run, or a folder of one run per category")
+                   help="DON networks: a train_don run, or a folder of one run per category "
+                        "(default: the shipped ndfjax/weights/don/)")
     ab = p.add_argument_group("ablations (the paper's; give each run its own --tag)")
     ab.add_argument("--layers", default=None, choices=("all", "first", "last"),
                     help="descriptor layers (default: the preset's, all)")
@@ -167,7 +168,11 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     if a.query_scale is not None and not a.query_scale > 0:
         p.error(f"--query-scale must be > 0, got {a.query_scale}")
     if a.method == "don" and not a.don_weights:
-        p.error("--method don needs --don-weights DIR (python -m experiments.train_don)")
+        from envs import don_policy
+
+        if not don_policy.SHIPPED_DIR.is_dir():
+            p.error(f"--method don needs --don-weights DIR (python -m experiments.train_don): "
+                    f"no shipped DON weights in {don_policy.SHIPPED_DIR}")
     if a.mesh and a.task == "all":
         p.error("--mesh needs one --task (the category of the meshes)")
     try:

@@ -9,8 +9,9 @@ trains (`ndfjax.don.train`): OUT/ckpt (atomic, checksummed), OUT/train_log.jsonl
 OUT/summary.json; every --eval-every steps the correspondence error on views of
 --n-val-instances held-out training-split instances is logged. With --resume the checkpoint's
 config is used (flags other than --steps, --time-budget-s and --workers are ignored) and the
-same bank is rendered again (a pure function of the config). Evaluate with
-`python -m experiments.evaluate --method don --don-weights OUT`.
+same bank is rendered again (a pure function of the config). --export-weights DIR writes the
+params alone (float16 by default: half the size, computed in float32), as ndfjax/weights/don/
+ships them. Evaluate with `python -m experiments.evaluate --method don --don-weights OUT`.
 """
 
 from __future__ import annotations
@@ -47,6 +48,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes rendering the bank")
     p.add_argument("--use-depth", action="store_true", help="RGB-D input (default RGB)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--export-weights", default=None, metavar="DIR",
+                   help="after training, write the params as inference-only weights to DIR "
+                        "(what ndfjax/weights/don/<category>/ ships)")
+    p.add_argument("--export-dtype", default="float16", choices=("float16", "float32"),
+                   help="storage dtype of the exported weights (computed in float32)")
     for flag, (_, typ) in _OVERRIDES.items():
         p.add_argument(f"--{flag.replace('_', '-')}", dest=flag, type=typ, default=None)
     return p
@@ -102,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
                "last": next((r for r in reversed(records) if "loss" in r), None),
                "eval": next((r["eval"] for r in reversed(records) if "eval" in r), None),
                "params": don.param_count(state.params), "out": a.out}
+    if a.export_weights:
+        summary["exported"] = str(don.export_weights(Path(a.out) / "ckpt", a.export_weights,
+                                                     a.export_dtype))
     train_lib.atomic_write_bytes(Path(a.out) / "summary.json",
                                  json.dumps(summary, indent=1).encode())
     print(json.dumps(summary, indent=1))

@@ -633,6 +633,31 @@ def save_checkpoint(ckpt_dir: str | os.PathLike, state: train_lib.TrainState,
     return checkpoint.write_checkpoint(ckpt_dir, int(np.asarray(state.step)), trees, record)
 
 
+EXPORT_DTYPES = ("float32", "float16")
+
+
+def export_weights(ckpt_dir: str | os.PathLike, out_dir: str | os.PathLike,
+                   dtype: str = "float16") -> Path:
+    """Writes the params of a training checkpoint as an inference-only checkpoint in out_dir
+    (state.json + params npz, no optimiser state), stored as `dtype`: "float16" halves the size
+    of the shipped weights (11.6 -> 5.8 MB at the default size); they are computed in float32
+    after loading. Returns the path of state.json.
+
+    Raises:
+      ValueError: no checkpoint at ckpt_dir, or an unknown dtype.
+    """
+    if dtype not in EXPORT_DTYPES:
+        raise ValueError(f"dtype must be one of {EXPORT_DTYPES}, got {dtype!r}")
+    state, cfg = load_checkpoint(ckpt_dir, params_only=True)
+    params = jax.tree_util.tree_map(lambda a: np.asarray(a).astype(dtype), state.params)
+    key = np.asarray(state.key)
+    record = {"kind": "don", "key": [int(v) for v in key.reshape(-1)],
+              "key_shape": list(key.shape), "config": cfg.to_dict(), "params_dtype": dtype,
+              "exported_from": str(ckpt_dir), "saved_unix_s": time.time()}
+    return checkpoint.write_checkpoint(out_dir, int(np.asarray(state.step)), {"params": params},
+                                       record)
+
+
 def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False,
                     optimizer: optim.Optimizer | None = None
                     ) -> tuple[train_lib.TrainState, DonTrainConfig]:
@@ -662,13 +687,23 @@ def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False,
     except (TypeError, ValueError) as e:
         raise ValueError(f"{path} is corrupt or not a DON checkpoint: {e}") from e
     template = jax.eval_shape(lambda: init(jax.random.key(0), cfg.net))
+    stored = record.get("params_dtype", "float32")
+    if stored not in EXPORT_DTYPES:
+        raise ValueError(f"{path}: params_dtype {stored!r} is not one of {EXPORT_DTYPES}")
     opt_state = None
     if not params_only:
+        if "opt_state" not in record["files"]:
+            raise ValueError(f"{ckpt_dir} holds exported weights (no optimiser state): it can "
+                             "be evaluated, not resumed; resume from the training run's ckpt/")
         optimizer = optimizer or default_optimizer(cfg)
         opt_state = checkpoint.read_opt_state(ckpt_dir, record,
                                               jax.eval_shape(optimizer.init, template))
+    stored_template = jax.tree_util.tree_map(
+        lambda t: jax.ShapeDtypeStruct(t.shape, np.dtype(stored)), template)
+    params = checkpoint.read_tree(ckpt_dir, record, "params", stored_template)
+    params = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
     state = train_lib.TrainState(
-        params=checkpoint.read_tree(ckpt_dir, record, "params", template),
+        params=params,
         opt_state=opt_state,
         step=np.asarray(record["step"], np.int32),
         key=np.asarray(record["key"], np.uint32).reshape(record["key_shape"]))

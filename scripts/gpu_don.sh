@@ -7,12 +7,13 @@
 #   bash scripts/gpu_don.sh 585 150 "--downscale 2 --steps 20000" \
 #     "--task all --pose all --trials 100 --seeds 1"
 # TRAIN_S 0 skips training and evaluates the networks in carry_don/ (mug/, bowl/, bottle/,
-# each a run folder of experiments.train_don, params-only checkpoints are enough).
+# each exported weights or a run folder of experiments.train_don).
 # Each EVAL RUN is the flags of one `experiments.evaluate --method don` call; the runs share what
-# is left of TOTAL_S. Back under $OUT: don_<cat>_params.npz (3), don_runs.tar.gz (state.json,
-# train_log.jsonl, summary.json per category), results.tar.gz (eval JSONs), log.txt.
-# The optimiser state (twice the params, over the 16 MB a file may have) does not come back:
-# params-only runs are for evaluation (TRAIN_S 0), not for resuming training.
+# is left of TOTAL_S, on the exported float16 weights (what ndfjax/weights/don/ ships). Back under
+# $OUT: don_weights_<cat>.tar (weights/<cat>/: state.json + float16 params, 5.8 MB at the
+# default size), don_runs.tar.gz (train_log.jsonl, summary.json per category), results.tar.gz (eval
+# JSONs), log.txt. The training state (float32 params + Adam, 35 MB a category, over the 16 MB a
+# file may have) does not come back, so training does not resume across calls.
 set -uo pipefail
 t0=$(date +%s)
 if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
@@ -23,16 +24,16 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 total=$1; train_s=$2; train_flags=$3; shift 3
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 workers=$(nproc)
-runs=/tmp/don_runs; mkdir -p "$runs" "$OUT/results"
+runs=/tmp/don_runs; ship=/tmp/don_ship/weights; mkdir -p "$runs" "$ship" "$OUT/results"
 log="$OUT/log.txt"
 for cat in mug bowl bottle; do
-  if [ -d "carry_don/$cat" ]; then cp -r "carry_don/$cat" "$runs/$cat"; fi
+  if [ -d "carry_don/$cat" ]; then cp -r "carry_don/$cat" "$ship/$cat"; fi
   if [ "$train_s" -gt 0 ]; then
     echo "train $cat for $train_s s: $train_flags" | tee -a "$log"
     # shellcheck disable=SC2086
     timeout $(( train_s + 60 )) python -m experiments.train_don --category "$cat" \
-      --out "$runs/$cat" --resume --workers "$workers" --time-budget-s "$train_s" \
-      --no-progress $train_flags >> "$log" 2>&1
+      --out "$runs/$cat" --workers "$workers" --time-budget-s "$train_s" \
+      --export-weights "$ship/$cat" --no-progress $train_flags >> "$log" 2>&1
     echo "rc $?, $(( $(date +%s) - t0 )) s so far" | tee -a "$log"
     tail -n 1 "$runs/$cat/train_log.jsonl" | cut -c1-400
   fi
@@ -42,15 +43,14 @@ for run in "$@"; do
   if [ "$left" -lt 30 ]; then echo "no time left for: $run" | tee -a "$log"; continue; fi
   echo "evaluate --method don $run for at most $left s" | tee -a "$log"
   # shellcheck disable=SC2086
-  timeout "$left" python -m experiments.evaluate --method don --don-weights "$runs" $run \
+  timeout "$left" python -m experiments.evaluate --method don --don-weights "$ship" $run \
     --workers $(( workers - 1 )) --out-dir "$OUT/results" >> "$log" 2>&1
   echo "rc $?, $(( $(date +%s) - t0 )) s so far" | tee -a "$log"
 done
 tar -czf "$OUT/results.tar.gz" -C "$OUT" results && rm -rf "$OUT/results"
-for cat in mug bowl bottle; do
-  p=$(ls "$runs/$cat"/ckpt/params-*.npz 2>/dev/null | tail -n 1)
-  [ -n "$p" ] && cp "$p" "$OUT/don_${cat}_params.npz"
+for cat in mug bowl bottle; do  # one file each: a file back is at most 16 MB
+  [ -d "$ship/$cat" ] && tar -cf "$OUT/don_weights_$cat.tar" -C /tmp/don_ship "weights/$cat"
 done
-tar -czf "$OUT/don_runs.tar.gz" -C "$runs" --exclude='opt_state-*' --exclude='params-*' .
+tar -czf "$OUT/don_runs.tar.gz" -C "$runs" --exclude='*.npz' .
 tr "\r" "\n" < "$log" | grep -v "it/s\]\|s/it\]" | grep "train \|rc \|step\|seed\|wrote\|Error\|error\|overall\|s wall" | tail -n 60
 echo "done, $(( $(date +%s) - t0 )) s in all"

@@ -180,3 +180,30 @@ def test_training_runs_resumes_and_checkpoints_are_checked(tmp_path):
     f.write_bytes(f.read_bytes()[:-10])
     with pytest.raises(ValueError, match="corrupted or truncated"):
         don.load_checkpoint(tmp_path / "ckpt")
+
+
+def test_exported_weights_are_float16_inference_only_and_load_as_float32(tmp_path):
+    """don.export_weights: the params alone, stored as float16 (the shipped format), load as
+    float32 equal to the float16 rounding of the trained ones (rounding is the only change:
+    relative error <= 2**-11, float16's unit roundoff), give descriptors within 1e-2 of the
+    float32 network's on a tiny image, and refuse to be resumed."""
+    cfg = don.DonTrainConfig.tiny(category="bowl")
+    state = don.init_state(cfg)
+    don.save_checkpoint(tmp_path / "run" / "ckpt", state, cfg)
+    don.export_weights(tmp_path / "run" / "ckpt", tmp_path / "ship")
+    assert not list((tmp_path / "ship").glob("opt_state-*"))
+    loaded, cfg2 = don.load_checkpoint(tmp_path / "ship", params_only=True)
+    assert cfg2 == cfg
+    for a, b in zip(jax.tree_util.tree_leaves(loaded.params),
+                    jax.tree_util.tree_leaves(state.params), strict=True):
+        assert a.dtype == np.float32
+        np.testing.assert_array_equal(a, np.asarray(b).astype(np.float16).astype(np.float32))
+        np.testing.assert_allclose(a, b, rtol=2.0 ** -11, atol=1e-7)
+    img = jax.random.uniform(jax.random.key(3), (16, 16, 3)) - 0.5
+    d32 = don.descriptors(state.params, cfg.net, img)
+    d16 = don.descriptors(loaded.params, cfg.net, img)
+    np.testing.assert_allclose(d16, d32, atol=1e-2)
+    with pytest.raises(ValueError, match="exported weights"):
+        don.load_checkpoint(tmp_path / "ship")
+    with pytest.raises(ValueError, match="dtype must be"):
+        don.export_weights(tmp_path / "run" / "ckpt", tmp_path / "x", "int8")

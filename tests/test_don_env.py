@@ -134,7 +134,8 @@ def test_don_policy_keypoints_and_candidates(tmp_path):
     assert np.all(np.isfinite(sol["grasp_energy"]))
 
 
-def test_evaluate_method_don_one_trial_end_to_end(tmp_path):
+def test_evaluate_method_don_one_trial_end_to_end(tmp_path, monkeypatch):
+    from envs import don_policy
     from experiments import evaluate as evaluate_cli
 
     _tiny_weights(tmp_path / "w", "mug")
@@ -149,8 +150,9 @@ def test_evaluate_method_don_one_trial_end_to_end(tmp_path):
                                     "--render-backend", "raycast", "--max-ik-checks", "2",
                                     "--out-dir", str(out)])
     cfgs = [dataclasses.replace(c, render_downscale=8) for c in cfgs]
+    monkeypatch.setattr(don_policy, "SHIPPED_DIR", tmp_path / "none")
     with pytest.raises(SystemExit):
-        evaluate_cli.parse_args(["--method", "don"])  # no --don-weights
+        evaluate_cli.parse_args(["--method", "don"])  # no --don-weights, none shipped
     [summary] = evaluate_cli.run_cells(cfgs)
     assert summary["n"] == 1 and summary["errors"] == 0, summary["first_error"]
     data = json.loads((out / "eval_mug_upright_don_s1.json").read_text())
