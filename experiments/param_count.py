@@ -1,7 +1,9 @@
 """Parameter count and measured SE(3) equivariance errors of VN-OccNet at its default size.
 
 Run: `JAX_PLATFORMS=cpu python -m experiments.param_count [--seed 0] [--n-points 1000]
-[--n-queries 500] [--out results.json] [--memory]`.
+[--n-queries 500] [--out results.json] [--memory] [--encoder vn|pointnet]`.
+`--encoder pointnet` measures the non-equivariant control (`ndfjax.pointnet`) the same way: its
+errors are large by design (docs/EVIDENCE.md, section 5).
 
 Encodes a synthetic object-sized cloud and its copies under random SE(3) transforms (including
 near-identity and near-180-degree rotations) with the randomly initialised default network, and
@@ -30,6 +32,7 @@ class ParamCountConfig:
     n_queries: int = 500  # query points per pose, as in the reference
     out: str | None = None
     memory: bool = False
+    encoder: str = "vn"  # OccNetConfig.encoder
 
 
 def _rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -54,7 +57,7 @@ def _stats(err: np.ndarray) -> dict:
 
 
 def measure_equivariance(cfg: ParamCountConfig) -> dict:
-    occ_cfg = occnet.OccNetConfig()
+    occ_cfg = occnet.OccNetConfig(encoder=cfg.encoder)
     params = occnet.init(jax.random.PRNGKey(cfg.seed), occ_cfg)
     rng = np.random.default_rng(cfg.seed)
     cloud = _synthetic_cloud(rng, cfg.n_points)
@@ -163,6 +166,7 @@ if __name__ == "__main__":
     parser.add_argument("--n-queries", type=int, default=ParamCountConfig.n_queries)
     parser.add_argument("--out", type=str, default=None)
     parser.add_argument("--memory", action="store_true")
+    parser.add_argument("--encoder", choices=occnet.ENCODERS, default=ParamCountConfig.encoder)
     args = parser.parse_args()
     main(
         ParamCountConfig(
@@ -171,5 +175,6 @@ if __name__ == "__main__":
             n_queries=args.n_queries,
             out=args.out,
             memory=args.memory,
+            encoder=args.encoder,
         )
     )

@@ -4,13 +4,15 @@ Every TrainConfig field is a flag: top-level fields as `--lr`, `--batch-size`, .
 as `--net-<field>`, the sample generator's as `--sample-<field>` and its cloud's as
 `--sample-cloud-<field>` (dashes for underscores;
 tuples comma-separated; booleans true/false). `--preset tiny|reference` picks the base config
-that the flags override. See docs/TRAINING.md.
+that the flags override. `--encoder vn|pointnet` and `--pose-mode upright|arbitrary|mixed` are
+short for `--net-encoder` and `--sample-pose-mode`. See docs/TRAINING.md.
 
     python -m experiments.train_occnet --preset reference --out runs/occnet --time-budget-s 3300
     python -m experiments.train_occnet --out runs/occnet --resume            # continue
     python -m experiments.train_occnet --preset reference --benchmark-steps 50
     python -m experiments.train_occnet --out runs/occnet --export-weights ndfjax/weights/occnet
     python -m experiments.train_occnet --meshes DIR --category mug --out runs/my_mugs  # own meshes
+    python -m experiments.train_occnet --encoder pointnet --pose-mode upright --out runs/pn_up
 """
 
 from __future__ import annotations
@@ -48,8 +50,15 @@ def _parse_value(text: str, hint):
     raise argparse.ArgumentTypeError(f"cannot parse a flag of type {hint}")
 
 
+# Short spellings of often-used nested fields (the long ones work too).
+_ALIASES = {
+    "cfg__net__encoder": ("--encoder",),  # vn | pointnet (ndfjax.occnet.ENCODERS)
+    "cfg__sample__pose_mode": ("--pose-mode",),  # upright | arbitrary | mixed (data.POSE_MODES)
+}
+
+
 def _add_flags(group, cls, prefix: str, dest_prefix: str) -> None:
-    """One flag per leaf field of the (nested) dataclass cls."""
+    """One flag per leaf field of the (nested) dataclass cls (plus its `_ALIASES`)."""
     hints = _field_types(cls)
     for f in dataclasses.fields(cls):
         hint = hints[f.name]
@@ -58,6 +67,7 @@ def _add_flags(group, cls, prefix: str, dest_prefix: str) -> None:
             continue
         group.add_argument(
             f"--{prefix}{f.name}".replace("_", "-"),
+            *_ALIASES.get(f"{dest_prefix}{f.name}", ()),
             dest=f"{dest_prefix}{f.name}",
             type=lambda t, h=hint: _parse_value(t, h),
             default=None,

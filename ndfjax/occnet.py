@@ -13,6 +13,11 @@ Architecture (as the reference Neural Descriptor Fields implementation):
   over the k neighbours, VNLinear(h -> 2h), then `n_encoder_blocks` VN ResNet blocks (2h -> h);
   after every block but the last, the block output is concatenated with its mean over points.
   Mean over points, VNLeakyReLU (per channel), VNLinear(h -> latent): z of shape (latent, 3).
+* Encoder option `OccNetConfig.encoder="pointnet"`: a plain PointNet (`ndfjax.pointnet`: shared
+  per-point MLP, max pool, linear head to (latent, 3)) in place of the VN encoder, the same
+  decoder and descriptors; the non-equivariant control of docs/EVIDENCE.md section 5. `init`
+  and `_encode_network` pick the encoder through the table `_ENCODERS`, the only place that
+  knows them.
 * Decoder ("DecoderInner"). For a query p (centred, scaled): invariant features
   [|p|^2, <p, z_c> (latent), <z_c, (W z)_c> (latent)] (2*latent + 1 = 513 at defaults);
   fc_in -> `n_decoder_blocks` ResNet FC blocks (ReLU inside) -> LeakyReLU(0.2) -> fc_out -> logit.
@@ -22,8 +27,9 @@ Architecture (as the reference Neural Descriptor Fields implementation):
   output (decoder width, 256 at defaults). Descriptors are L2-normalised with a guarded norm.
 
 Parameter count at defaults: 1,757,185 (encoder 901,888 + decoder 855,297), the reference's
-~1.76 M. Initialisation follows PyTorch `nn.Linear` defaults (uniform +-1/sqrt(fan_in) for weights
-and biases); unlike the reference, no layer is zero-initialised.
+~1.76 M; with encoder="pointnet" 1,677,057 (encoder 821,760). Initialisation follows PyTorch
+`nn.Linear` defaults (uniform +-1/sqrt(fan_in) for weights and biases); unlike the reference,
+no layer is zero-initialised.
 """
 
 from __future__ import annotations
@@ -35,9 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import validate, vn
+from ndfjax import pointnet, validate, vn
 
 LAYER_CHOICES = ("all", "first", "last")
+# "vn": the Vector Neuron encoder above (SE(3)-equivariant, the shipped weights'); "pointnet": the
+# plain PointNet of `ndfjax.pointnet`, the non-equivariant control (docs/EVIDENCE.md, section 5).
+ENCODERS = ("vn", "pointnet")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,9 +63,13 @@ class OccNetConfig:
       scale: multiplies centred coordinates before the network (10.0 as in the reference).
       negative_slope: LeakyReLU slope, both VN and scalar (0.2 as in the reference).
       eps: VN LeakyReLU projection epsilon.
+      encoder: "vn" (Vector Neuron encoder, SE(3)-equivariant) or "pointnet" (a plain PointNet,
+        `ndfjax.pointnet`, with hidden_dim as its width; k, n_encoder_blocks and eps then do not
+        change it, and a cloud still needs k points, so both encoders take the same inputs).
+        Configs saved before this field existed load as "vn".
 
-    Sizes, k, scale and eps must be > 0, n_decoder_blocks >= 0, negative_slope in [0, 1)
-    (ValueError otherwise).
+    Sizes, k, scale and eps must be > 0, n_decoder_blocks >= 0, negative_slope in [0, 1),
+    encoder one of ENCODERS (ValueError otherwise).
     """
 
     hidden_dim: int = 128
@@ -68,6 +81,7 @@ class OccNetConfig:
     scale: float = 10.0
     negative_slope: float = 0.2
     eps: float = 1e-6
+    encoder: str = "vn"
 
     def __post_init__(self):
         validate.positive("OccNetConfig", hidden_dim=self.hidden_dim, latent_dim=self.latent_dim,
@@ -76,6 +90,8 @@ class OccNetConfig:
         validate.non_negative("OccNetConfig", n_decoder_blocks=self.n_decoder_blocks)
         validate.in_range("OccNetConfig", "negative_slope", self.negative_slope, 0.0, 1.0,
                           hi_open=True)
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"OccNetConfig.encoder={self.encoder!r}; use one of {ENCODERS}.")
 
     @classmethod
     def tiny(cls) -> OccNetConfig:
@@ -131,17 +147,8 @@ def init(key: jax.Array, cfg: OccNetConfig) -> dict:
       Nested dict {"encoder": {...}, "decoder": {...}} of float32 arrays.
     """
     key_enc, key_dec = jax.random.split(key)
-    h, c = cfg.hidden_dim, cfg.latent_dim
-    keys = jax.random.split(key_enc, cfg.n_encoder_blocks + 4)
-    encoder = {
-        "conv_pos": vn.vn_linear_leaky_relu_init(keys[0], 3, h),
-        "fc_pos": vn.vn_linear_init(keys[1], h, 2 * h),
-        "actvn_c": vn.vn_leaky_relu_init(keys[2], h),
-        "fc_c": vn.vn_linear_init(keys[3], h, c),
-    }
-    for i in range(cfg.n_encoder_blocks):
-        encoder[f"block_{i}"] = vn.vn_resnet_block_init(keys[4 + i], 2 * h, h, h)
-
+    c = cfg.latent_dim
+    encoder = _ENCODERS[cfg.encoder][0](key_enc, cfg)
     d = cfg.decoder_hidden
     keys = jax.random.split(key_dec, cfg.n_decoder_blocks + 3)
     decoder = {
@@ -153,6 +160,21 @@ def init(key: jax.Array, cfg: OccNetConfig) -> dict:
         key_0, key_1 = jax.random.split(keys[3 + i])
         decoder[f"block_{i}"] = {"fc_0": _dense_init(key_0, d, d), "fc_1": _dense_init(key_1, d, d)}
     return {"encoder": encoder, "decoder": decoder}
+
+
+def _vn_encoder_init(key_enc: jax.Array, cfg: OccNetConfig) -> dict:
+    """Parameters of the VN encoder (cfg.encoder == "vn")."""
+    h, c = cfg.hidden_dim, cfg.latent_dim
+    keys = jax.random.split(key_enc, cfg.n_encoder_blocks + 4)
+    encoder = {
+        "conv_pos": vn.vn_linear_leaky_relu_init(keys[0], 3, h),
+        "fc_pos": vn.vn_linear_init(keys[1], h, 2 * h),
+        "actvn_c": vn.vn_leaky_relu_init(keys[2], h),
+        "fc_c": vn.vn_linear_init(keys[3], h, c),
+    }
+    for i in range(cfg.n_encoder_blocks):
+        encoder[f"block_{i}"] = vn.vn_resnet_block_init(keys[4 + i], 2 * h, h, h)
+    return encoder
 
 
 def param_count(params) -> int:
@@ -273,10 +295,9 @@ def _knn_edge_features(x: jax.Array, k: int) -> jax.Array:
     return jnp.stack([x_j - x_i, x_i, jnp.cross(x_j, x_i)], axis=-2)
 
 
-def _encode_network(params: dict, cfg: OccNetConfig, x: jax.Array) -> jax.Array:
-    """The encoder on a centred, scaled cloud x (N, 3); returns z (latent_dim, 3)."""
+def _vn_encode(enc: dict, cfg: OccNetConfig, x: jax.Array) -> jax.Array:
+    """The VN encoder on a centred, scaled cloud x (N, 3); returns z (latent_dim, 3)."""
     slope, eps = cfg.negative_slope, cfg.eps
-    enc = params["encoder"]
     feat = _knn_edge_features(x, cfg.k)  # (N, k, 3, 3)
     edge_layer = jax.vmap(
         jax.vmap(lambda f: vn.vn_linear_leaky_relu(enc["conv_pos"], f, slope, eps))
@@ -292,6 +313,19 @@ def _encode_network(params: dict, cfg: OccNetConfig, x: jax.Array) -> jax.Array:
     net = vn.mean_pool(net)  # (h, 3)
     net = vn.vn_leaky_relu(enc["actvn_c"], net, slope, eps)
     return vn.vn_linear(enc["fc_c"], net)  # (latent, 3)
+
+
+# The one place that knows the encoders: cfg.encoder -> (init(key, cfg), encode(enc, cfg, x)).
+_ENCODERS = {
+    "vn": (_vn_encoder_init, _vn_encode),
+    "pointnet": (lambda key, cfg: pointnet.init(key, cfg.hidden_dim, cfg.latent_dim),
+                 lambda enc, cfg, x: pointnet.encode(enc, x)),
+}
+
+
+def _encode_network(params: dict, cfg: OccNetConfig, x: jax.Array) -> jax.Array:
+    """The configured encoder on a centred, scaled cloud x (N, 3); returns z (latent_dim, 3)."""
+    return _ENCODERS[cfg.encoder][1](params["encoder"], cfg, x)
 
 
 def encode_unchecked(params: dict, cfg: OccNetConfig, cloud_world: jax.Array) -> Latent:
