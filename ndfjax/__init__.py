@@ -22,6 +22,7 @@ from ndfjax import (
     fields,
     occnet,
     optim,
+    pointnet,
     policy,
     pose_opt,
     pretrained,
