@@ -20,7 +20,8 @@
 # also accepted: a control trained on arbitrary poses only). For a CPU smoke run of this script:
 # EQ_PRESET=tiny (default reference), EQ_MEASURE_FLAGS=--quick (extra experiments.equivariance
 # flags), EQ_TRIALS (default 100; 0 skips experiments.evaluate), EQ_PT_PAIRS (default 100; 0
-# skips the point transfer).
+# skips the point transfer). EQ_MEASURES (default "equivariance evaluate transfer") picks the
+# measurements of step 2, e.g. "evaluate" alone to finish in a later call what did not fit.
 set -uo pipefail
 t0=$(date +%s)
 budget=$1
@@ -29,6 +30,8 @@ modes=${EQ_MODES:-"upright mixed"}
 preset=${EQ_PRESET:-reference}
 trials=${EQ_TRIALS:-100}
 pt_pairs=${EQ_PT_PAIRS:-100}
+measures=${EQ_MEASURES:-"equivariance evaluate transfer"}
+wants() { case " $measures " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 if ls .gl/*.deb >/dev/null 2>&1; then  # EGL/GL loaders, only for the evaluation's rendering
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
@@ -78,13 +81,15 @@ if [ "$finished" = 1 ]; then
       --export-weights "/tmp/weights_pointnet_$mode" >> "$OUT/logs/export.txt" 2>&1 || finished=0
   done
 fi
-if [ "$finished" = 1 ] && [ "$(left)" -gt 60 ]; then
+if [ "$finished" = 1 ] && [ "$(left)" -gt 60 ] && wants equivariance; then
   echo "equivariance for at most $(( $(left) - 20 )) s"
   # shellcheck disable=SC2086
   timeout $(( $(left) - 20 )) python -m experiments.equivariance --weights $weights --seed 1 \
     --out-dir "$OUT/results" ${EQ_MEASURE_FLAGS:-} > "$OUT/logs/equivariance.txt" 2>&1
   echo "rc $?, $(( $(date +%s) - t0 )) s so far"
   grep "^|" "$OUT/logs/equivariance.txt" | head -n 30
+fi
+if [ "$finished" = 1 ] && wants evaluate; then
   if [ "$trials" = 0 ]; then
     echo "EQ_TRIALS=0: experiments.evaluate skipped"
   elif python -c "import mujoco" 2>/dev/null; then
@@ -103,6 +108,8 @@ if [ "$finished" = 1 ] && [ "$(left)" -gt 60 ]; then
   else
     echo "no MuJoCo (carry .whl and .gl): experiments.evaluate skipped"
   fi
+fi
+if [ "$finished" = 1 ] && wants transfer; then
   for mode in $modes; do
     l=$(( $(left) - 20 ))
     if [ "$pt_pairs" = 0 ] || [ "$l" -lt 60 ]; then echo "point transfer $mode skipped"; continue; fi

@@ -9,7 +9,8 @@ What the tests prove:
   * `experiments.train_occnet --encoder pointnet --pose-mode upright` trains, checkpoints,
     resumes and exports; the weights load through `load_pretrained` and the evaluation's
     `load_policy`; the policy solves with a PointNet without a branch;
-  * `experiments.equivariance` runs end to end on tiny models and writes its three files (slow).
+  * `experiments.equivariance` runs end to end on tiny models and writes its three files, and
+    `experiments.evaluate --weights DIR` runs with PointNet weights (both slow).
 """
 
 from __future__ import annotations
@@ -266,3 +267,20 @@ def test_equivariance_program_end_to_end(tmp_path):
             assert eq_pn[pose][kind]["desc_l2_mean"] > _MIN_CHANGE_NOT_EQUIVARIANT
     table = (out / "equivariance.md").read_text()
     assert "| vn | vn | mixed |" in table and "| pointnet | pointnet | mixed |" in table
+
+
+@pytest.mark.slow
+def test_evaluate_cli_runs_with_pointnet_weights(tmp_path):
+    """`experiments.evaluate --weights DIR` with an (untrained, tiny) PointNet: two teleport
+    trials of the mug on the development seed run to records without errors (~30 s)."""
+    from experiments import evaluate as evaluate_cli
+
+    weights = _tiny_weights(tmp_path / "pn", "pointnet")
+    cfgs = evaluate_cli.parse_args([
+        "--weights", str(weights), "--task", "mug", "--pose", "upright", "--trials", "2",
+        "--seeds", "0", "--tag", "pn", "--workers", "1", "--teleport-only", "--preset", "cpu",
+        "--render-backend", "raycast", "--max-ik-checks", "2", "--out-dir", str(tmp_path)])
+    (summary,) = evaluate_cli.run_cells(cfgs)
+    assert summary["n"] == 2 and summary["errors"] == 0
+    data = json.loads((tmp_path / "eval_mug_upright_pn_s0.json").read_text())
+    assert data["config"]["weights"] == str(weights) and len(data["records"]) == 2
