@@ -123,17 +123,8 @@ class Latent(NamedTuple):
 # ---------------------------------------------------------------------------------------------
 
 
-def _dense_init(key: jax.Array, d_in: int, d_out: int) -> dict:
-    key_w, key_b = jax.random.split(key)
-    bound = 1.0 / np.sqrt(d_in)
-    return {
-        "W": jax.random.uniform(key_w, (d_out, d_in), jnp.float32, -bound, bound),
-        "b": jax.random.uniform(key_b, (d_out,), jnp.float32, -bound, bound),
-    }
-
-
-def _dense(params: dict, x: jax.Array) -> jax.Array:
-    return params["W"] @ x + params["b"]
+_dense_init = vn.dense_init
+_dense = vn.dense
 
 
 def init(key: jax.Array, cfg: OccNetConfig) -> dict:

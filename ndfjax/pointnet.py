@@ -27,19 +27,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+from ndfjax import vn
 
 # The per-point MLP's widths as multiples of hidden_dim.
 WIDTH_MULTIPLIERS = (1, 2, 4, 4)
-
-
-def _dense_init(key: jax.Array, d_in: int, d_out: int) -> dict:
-    key_w, key_b = jax.random.split(key)
-    bound = 1.0 / np.sqrt(d_in)
-    return {
-        "W": jax.random.uniform(key_w, (d_out, d_in), jnp.float32, -bound, bound),
-        "b": jax.random.uniform(key_b, (d_out,), jnp.float32, -bound, bound),
-    }
 
 
 def init(key: jax.Array, hidden_dim: int, latent_dim: int) -> dict:
@@ -55,9 +47,9 @@ def init(key: jax.Array, hidden_dim: int, latent_dim: int) -> dict:
     """
     widths = [3, *(m * hidden_dim for m in WIDTH_MULTIPLIERS)]
     keys = jax.random.split(key, len(WIDTH_MULTIPLIERS) + 1)
-    params = {f"mlp_{i}": _dense_init(keys[i], widths[i], widths[i + 1])
+    params = {f"mlp_{i}": vn.dense_init(keys[i], widths[i], widths[i + 1])
               for i in range(len(WIDTH_MULTIPLIERS))}
-    params["head"] = _dense_init(keys[-1], widths[-1], 3 * latent_dim)
+    params["head"] = vn.dense_init(keys[-1], widths[-1], 3 * latent_dim)
     return params
 
 

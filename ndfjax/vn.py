@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # As in the reference implementation: LeakyReLU slope 0.2 and eps 1e-6 in the projection.
 DEFAULT_NEGATIVE_SLOPE = 0.2
@@ -25,6 +26,22 @@ DEFAULT_EPS = 1e-6
 def _uniform_fan_in(key: jax.Array, shape: tuple[int, ...], fan_in: int) -> jax.Array:
     bound = 1.0 / jnp.sqrt(jnp.float32(max(fan_in, 1)))
     return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
+def dense_init(key: jax.Array, d_in: int, d_out: int) -> dict:
+    """A scalar linear layer (the decoder's, PointNet's): W (d_out, d_in) and b (d_out,)
+    uniform in +-1/sqrt(d_in), as torch.nn.Linear."""
+    key_w, key_b = jax.random.split(key)
+    bound = 1.0 / np.sqrt(d_in)
+    return {
+        "W": jax.random.uniform(key_w, (d_out, d_in), jnp.float32, -bound, bound),
+        "b": jax.random.uniform(key_b, (d_out,), jnp.float32, -bound, bound),
+    }
+
+
+def dense(params: dict, x: jax.Array) -> jax.Array:
+    """W x + b of a `dense_init` layer, for one (d_in,) vector."""
+    return params["W"] @ x + params["b"]
 
 
 # ---------------------------------------------------------------------------------------------
