@@ -268,6 +268,8 @@ class WorkerConfig:
       mcap_dir: write one MCAP per trial there ("" = none).
       views_downscale: also render the cameras' colour, depth and mask images at this downscale
         (envs.don_data.render_views; for methods that solve from images); 0 = none.
+      reobserve: re-observe the object in the hand after the lift and correct the place
+        (envs/reobserve.py, default settings).
     """
 
     n_cloud_points: int = 1500
@@ -278,6 +280,7 @@ class WorkerConfig:
     physical: bool = True
     mcap_dir: str = ""
     views_downscale: int = 0
+    reobserve: bool = False
 
 
 def _render_cfg(wcfg: WorkerConfig):
@@ -350,8 +353,12 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
     scene, T, name = build_trial_scene(spec)
     if obs["cloud"] is None:
         rec.failure_stage, rec.detail = "no_cloud", obs["reason"]
+    from envs import reobserve
+
     ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(**wcfg.select),
-                                    physical=wcfg.physical)
+                                    physical=wcfg.physical,
+                                    reobserve=reobserve.ReobserveConfig() if wcfg.reobserve
+                                    else None)
     inputs = policy_env.EpisodeInputs(
         obs["cloud"], *(None if sol is None else (sol["T_world_tcp_grasp"], sol["grasp_energy"],
                                                   sol["T_rel"], sol["place_energy"])))
@@ -367,7 +374,8 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
             policy_env.log_observation(writer, scene, obs.get("images"), obs["cloud"])
             if sol is not None and targets is not None:
                 policy_env.log_stages(writer, _Obj(targets), _Obj(sol))
-        policy_env.run_host_episode(scene, spec.task, inputs, rec, ecfg, T, writer)
+        policy_env.run_host_episode(scene, spec.task, inputs, rec, ecfg, T, writer,
+                                    _render_cfg(wcfg))
         if writer is not None:
             writer.log_outcome(policy_env.outcome_dict(rec))
             writer.close()
@@ -449,6 +457,9 @@ class EvalConfig:
         demos used (the first n).
       random_weights: the network with freshly initialised weights (key 0) in place of the
         trained ones (the paper's "random weights" row).
+      reobserve: after the lift, re-observe the object in the hand and correct the place for
+        how it moved there (envs/reobserve.py; issue 16). Off by default, so that earlier
+        result files stay comparable.
     """
 
     task: str = "mug"
@@ -478,6 +489,7 @@ class EvalConfig:
     query_scale: float | None = None
     n_demos: int | None = None
     random_weights: bool = False
+    reobserve: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -600,7 +612,8 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                         select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks},
                         physical=cfg.physical,
                         mcap_dir=cfg.log_mcap,
-                        views_downscale=targets.downscale if cfg.method == "don" else 0)
+                        views_downscale=targets.downscale if cfg.method == "don" else 0,
+                        reobserve=cfg.reobserve)
     with timer("observe"):
         obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     with timer("solve"):

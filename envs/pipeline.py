@@ -3,7 +3,8 @@ execute -> check, each stage a function that returns a value.
 
     scene --observe--> cloud --propose--> candidates --select--> Choice
           --check_teleport--> PlaceCheck      (the predicted place pose, state restored)
-          --execute--> Execution              (grasp, lift, grasp check, place, physical check)
+          --execute--> Execution              (grasp, lift, grasp check, [re-observe], place,
+                                               physical check)
 
 * observe (`observe`): the fused object cloud of the four depth cameras (envs.render).
 * propose: the caller's. The expert's candidates are its task's `expert_plans`
@@ -12,6 +13,9 @@ execute -> check, each stage a function that returns a value.
 * select: the caller's. The expert takes the first plan whose key poses have IK solutions
   (`demonstrator.plan_is_feasible`); the policy's rule is envs/selection.py. Both end in a
   `Choice`: the grasp and place poses, the first closing stage and the pre-place approach.
+* re-observe (optional, `execute`'s `reobserve`): after the lift, a stage may look at the held
+  object again and return the Choice to place with (envs/reobserve.py: the policy's in-hand
+  re-observation; off by default, and never used by the expert).
 * execute and check (`check_teleport`, `execute`): shared. `execute` runs envs.robot's phases
   (grasp with a two-stage close, lift, place with release) and the task's checks
   (envs.tasks.check_grasp, check_place_physical) and returns what each produced; each caller
@@ -140,6 +144,7 @@ class Execution(NamedTuple):
       grasp_check: envs.tasks.GraspCheck after the lift.
       place_motion: the place phase's result (approach, place, release, retreat).
       place_check: envs.tasks.PlaceCheck of the physical check.
+      reobservation: what the re-observe stage returned besides its Choice (None: not run).
     """
 
     executor: robot.Executor
@@ -147,6 +152,7 @@ class Execution(NamedTuple):
     grasp_check: tasks.GraspCheck | None = None
     place_motion: robot.PhaseResult | None = None
     place_check: tasks.PlaceCheck | None = None
+    reobservation: Any = None
 
     @property
     def released_where_blocked(self) -> bool:
@@ -166,9 +172,12 @@ def execute(scene: scene_lib.Scene, task: str | tasks.Task, choice: Choice,
             T_world_obj_start: np.ndarray, motion: robot.MotionConfig, rules: ExecutionRules,
             *, physical: bool = True, settle_s: float = tasks.PHYSICAL_SETTLE_S,
             log: robot.TrajectoryLog | None = None,
-            on_phase: Callable[[str, scene_lib.Scene], None] | None = None) -> Execution:
-    """Grasp (two-stage close), lift, grasp check; with `physical`, place, release and the
-    physical place check after `settle_s` of physics (logged like the motions; read-only).
+            on_phase: Callable[[str, scene_lib.Scene], None] | None = None,
+            reobserve: Callable[[robot.Executor, Choice], tuple[Choice, Any]] | None = None,
+            ) -> Execution:
+    """Grasp (two-stage close), lift, grasp check; with `physical`, [re-observe,] place,
+    release and the physical place check after `settle_s` of physics (logged like the motions;
+    read-only).
 
     Args:
       scene: the scene, reset with the object held at T_world_obj_start.
@@ -181,7 +190,10 @@ def execute(scene: scene_lib.Scene, task: str | tasks.Task, choice: Choice,
       settle_s: physics before the physical place check, seconds.
       log: the Executor's trajectory log (None: a new envs.robot.TrajectoryLog).
       on_phase: called as on_phase(name, scene) after each phase that ran: "grasp", "lift",
-        "place" (released, retreated), "settled" (after the physical check's physics).
+        "reobserve", "place" (released, retreated), "settled" (after the physical check's
+        physics).
+      reobserve: the re-observe stage, (executor, choice) -> (the Choice to place with, what it
+        saw), run after a successful grasp check when `physical` (None: skipped).
 
     Returns:
       Execution.
@@ -203,18 +215,22 @@ def execute(scene: scene_lib.Scene, task: str | tasks.Task, choice: Choice,
     grasp_chk = tasks.check_grasp(scene, T_world_obj_start)
     if not grasp_chk.success or not physical:
         return Execution(ex, r, grasp_chk)
+    seen = None
+    if reobserve is not None:
+        choice, seen = reobserve(ex, choice)
+        phase_done("reobserve")
     p = robot.place(ex, choice.T_world_tcp_place, choice.preplace_offset_world)
     phase_done("place")
     unclean = rules.place_check_after_unclean_place and p.reason in _UNCLEAN_PLACE
     if not p.success and not unclean:
-        return Execution(ex, r, grasp_chk, p)
+        return Execution(ex, r, grasp_chk, p, reobservation=seen)
     if scene_lib.is_held(scene):
         scene_lib.hold_object(scene, False)
     idx = robot.robot_index(scene.model)
     phys = tasks.check_place_physical(scene, task, settle_s,
                                       on_step=lambda sc: ex.log.maybe_record(sc, idx))
     phase_done("settled")
-    return Execution(ex, r, grasp_chk, p, phys)
+    return Execution(ex, r, grasp_chk, p, phys, seen)
 
 
 def motion_timings(ex: robot.Executor, scene: scene_lib.Scene) -> dict:

@@ -12,8 +12,10 @@ use (`policy_env.select_candidates`, `policy_env.load_demo_set`, ...):
   envs/selection.py      SelectConfig, Selection, select_candidates;
   envs/demo_set.py       DemoSet, demo_set_from_records, load_demo_set, targets_from_demos;
   envs/episode_record.py EpisodeRecord, outcome_dict;
-  envs/policy_log.py     log_observation, log_solution, log_stages, log_execution;
-  envs/pipeline.py       observe, Choice, execute, motion settings (EMPTY_CLOSE_M, ...).
+  envs/policy_log.py     log_observation, log_solution, log_stages, log_execution,
+                         log_reobservation;
+  envs/pipeline.py       observe, Choice, execute, motion settings (EMPTY_CLOSE_M, ...);
+  envs/reobserve.py      the optional in-hand re-observation after the lift (EpisodeConfig).
 
 Execution: grasp with a two-stage close (the first stage closes to the observed feature's width,
 `preclose_opening`), lift (grasp check `envs.tasks.check_grasp`), place (mugs come in along the
@@ -31,7 +33,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from envs import failures, pipeline, query_points, robot, tasks
+from envs import failures, pipeline, query_points, reobserve, robot, tasks
 from envs import scene as scene_lib
 from envs.demo_set import (  # noqa: F401  (re-exported: the policy's public API)
     DemoSet,
@@ -58,6 +60,7 @@ from envs.policy_log import (  # noqa: F401
     ensure_parent,
     log_execution,
     log_observation,
+    log_reobservation,
     log_solution,
     log_stages,
     open_writer,
@@ -78,11 +81,14 @@ class EpisodeConfig:
         describes the teleport pipeline.
       motion_overrides: fields of envs.robot.MotionConfig to override (the IK config always gets
         the scene's collision geoms).
+      reobserve: the in-hand re-observation after the lift (envs/reobserve.py; physical
+        episodes only); None: off, the place is executed as planned.
     """
 
     select: SelectConfig = dataclasses.field(default_factory=SelectConfig)
     physical: bool = True
     motion_overrides: tuple[tuple[str, Any], ...] = ()
+    reobserve: reobserve.ReobserveConfig | None = None
 
     def motion(self, scene: scene_lib.Scene) -> robot.MotionConfig:
         """The episode's motion settings: `pipeline.motion_config` with POLICY_MOTION, then
@@ -133,14 +139,18 @@ def observe(scene: scene_lib.Scene, render_cfg, seed: int):
 def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                       sel: Selection, cfg: EpisodeConfig, T_world_obj_start: np.ndarray,
                       cloud_world: np.ndarray, log: robot.TrajectoryLog | None = None,
-                      on_phase=None, preclose_m: float | None = None) -> robot.Executor:
-    """Teleport check, then grasp, lift (grasp check), place, release and the physical check
-    (the last two only with cfg.physical): `pipeline.check_teleport` and `pipeline.execute`.
+                      on_phase=None, preclose_m: float | None = None,
+                      render_cfg=None) -> pipeline.Execution:
+    """Teleport check, then grasp, lift (grasp check), [re-observe,] place, release and the
+    physical check (the last three only with cfg.physical): `pipeline.check_teleport` and
+    `pipeline.execute`.
 
-    Fills `record` in place and returns the Executor (its log holds the trajectory).
+    Fills `record` in place and returns the Execution (its executor's log holds the trajectory).
     `on_phase(name, scene)`, if given, is called after each phase that ran: "grasp", "lift",
-    "place" (released, retreated) and "settled" (after the physical check's physics).
-    `preclose_m` overrides the first closing stage's opening (default: from the cloud).
+    "reobserve", "place" (released, retreated) and "settled" (after the physical check's
+    physics). `preclose_m` overrides the first closing stage's opening (default: from the
+    cloud). `render_cfg` (envs.render.RenderConfig) renders the in-hand cloud when
+    cfg.reobserve is on (default: the first cloud's size, GL falling back to ray casting).
     """
     timer = StageTimer(record.timings)
     with timer("teleport"):
@@ -155,15 +165,60 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
         record.selection["preclose_m"] = preclose
         choice = pipeline.Choice(sel.T_world_tcp_grasp, sel.T_world_tcp_place,
                                  sel.T_world_obj_place, preclose, preplace_offset(scene, task))
+        stage, truth = None, {}
+        if cfg.reobserve is not None and cfg.physical:
+            stage = reobserve.stage(cfg.reobserve, cloud_world,
+                                    _in_hand_observer(record, cloud_world, render_cfg))
+            on_phase = _measuring(on_phase, truth)
         run = pipeline.execute(scene, task, choice, T_world_obj_start, motion,
                                pipeline.POLICY_RULES, physical=cfg.physical, log=log,
-                               on_phase=on_phase)
+                               on_phase=on_phase, reobserve=stage)
         _record_outcome(record, run, tele.reason, cfg.physical)
+    if run.reobservation is not None:
+        _record_reobservation(record, run.reobservation, sel, T_world_obj_start, truth)
     record.poses["T_world_obj_final"] = scene_lib.get_object_pose(scene).tolist()
     record.timings["ik"] = run.executor.ik_s
     record.timings["physics"] = run.executor.physics_s
     record.timings["sim"] = float(scene.data.time)
-    return run.executor
+    return run
+
+
+def _in_hand_observer(record: EpisodeRecord, cloud_world: np.ndarray, render_cfg):
+    """scene -> `pipeline.observe` of the held object, with the trial's own render draw
+    (stream 4 of (seed, trial): independent of the first observation's)."""
+    if render_cfg is None:
+        from envs import render
+
+        render_cfg = render.RenderConfig(n_points=len(cloud_world))
+    rng = np.random.default_rng([int(record.seed), int(record.trial), 4])
+    return lambda scene: pipeline.observe(scene, render_cfg, rng)
+
+
+def _measuring(on_phase, truth: dict):
+    """`on_phase` that also keeps the object's TRUE pose at the re-observation in `truth`
+    (measurement for the record only; the stage never sees it)."""
+    def phase(name, scene):
+        if name == "reobserve":
+            truth["T_world_obj"] = scene_lib.get_object_pose(scene)
+        if on_phase is not None:
+            on_phase(name, scene)
+    return phase
+
+
+def _record_reobservation(record: EpisodeRecord, seen: reobserve.Reobservation, sel: Selection,
+                          T_world_obj_start: np.ndarray, truth: dict) -> None:
+    """selection["reobserve"] (what the stage saw and decided, and the measured in-hand pose
+    errors without and with it) and the re-observation's poses."""
+    summary = seen.summary()
+    if "T_world_obj" in truth:
+        summary["measured"] = reobserve.place_errors(T_world_obj_start, sel.T_world_tcp_grasp,
+                                                     seen, truth["T_world_obj"])
+        record.poses["T_world_obj_reobserve_true"] = truth["T_world_obj"].tolist()
+    record.selection["reobserve"] = summary
+    record.poses["T_world_tcp_reobserve"] = seen.T_world_tcp.tolist()
+    record.poses["T_world_tcp_place_reobserved"] = seen.T_world_tcp_place.tolist()
+    if seen.T_motion_world is not None:
+        record.poses["T_motion_reobserved"] = seen.T_motion_world.tolist()
 
 
 def _record_outcome(record: EpisodeRecord, run: pipeline.Execution, teleport_reason: str,
@@ -205,7 +260,7 @@ def _record_outcome(record: EpisodeRecord, run: pipeline.Execution, teleport_rea
 
 def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
                      record: EpisodeRecord, cfg: EpisodeConfig, T_world_obj_start: np.ndarray,
-                     writer=None) -> EpisodeRecord:
+                     writer=None, render_cfg=None) -> EpisodeRecord:
     """Selection, execution and checks for a solved trial (the evaluation's phase 3).
 
     Args:
@@ -215,7 +270,9 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
       record: the record to fill (its failure_stage may already be set, e.g. "no_cloud").
       cfg: episode settings.
       T_world_obj_start: (4, 4).
-      writer: optional EpisodeWriter (already opened); poses, trajectory and outcome are logged.
+      writer: optional EpisodeWriter (already opened); poses, trajectory and outcome are logged
+        (and, with cfg.reobserve, the in-hand cloud and the corrected place).
+      render_cfg: the in-hand re-observation's render settings (`execute_and_check`).
 
     Returns:
       The record.
@@ -243,11 +300,13 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
         writer.log_pose("grasp", sel.T_world_tcp_grasp)
         writer.log_pose("place", sel.T_world_tcp_place)
         playback = episode_playback.PlaybackRecorder(scene.model, motion.log_hz)
-    execute_and_check(scene, task, record, sel, cfg, T_world_obj_start,
-                      np.asarray(inputs.cloud_world), log=playback,
-                      on_phase=None if playback is None else playback.on_phase)
+    run = execute_and_check(scene, task, record, sel, cfg, T_world_obj_start,
+                            np.asarray(inputs.cloud_world), log=playback,
+                            on_phase=None if playback is None else playback.on_phase,
+                            render_cfg=render_cfg)
     if writer is not None:
         log_execution(writer, scene, record, playback)
+        log_reobservation(writer, run.reobservation)
     return record
 
 
@@ -332,4 +391,5 @@ def _observe_solve_execute(scene, task, params, net_cfg, policy_cfg, targets, T_
         log_stages(writer, targets, sol)
     inputs = EpisodeInputs(cloud, sol.T_world_tcp_grasp, sol.grasp_energy, sol.T_rel,
                            sol.place_energy)
-    run_host_episode(scene, task, inputs, record, episode_cfg, T_world_obj_start, writer)
+    run_host_episode(scene, task, inputs, record, episode_cfg, T_world_obj_start, writer,
+                     render_cfg)

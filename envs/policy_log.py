@@ -1,6 +1,6 @@
 """MCAP logging of a policy episode (envs.episode_log.EpisodeWriter): the observation, both
-stages' starts and targets, and the executed trajectory with what a viewer needs to play it
-back (docs/LOGGING.md).
+stages' starts and targets, the executed trajectory with what a viewer needs to play it back,
+and the in-hand re-observation when it ran (docs/LOGGING.md).
 """
 
 from __future__ import annotations
@@ -95,3 +95,15 @@ def log_stages(writer, targets, sol) -> None:
                  sol.grasp_energy, np.asarray(targets.grasp_demo_pts) + c, sol.grasp_traj)
     log_solution(writer, "place", np.asarray(targets.place_query_pts), T_p, sol.place_energy,
                  np.asarray(targets.place_demo_pts) + c, sol.place_traj)
+
+
+def log_reobservation(writer, seen) -> None:
+    """The in-hand re-observation (envs/reobserve.py `Reobservation`, None: not run) at the
+    simulation time it looked: its cloud on /cloud/object_in_hand and the place it chose to
+    execute as the pose "place_reobserved"."""
+    if seen is None:
+        return
+    t = float(seen.sim_time_s)
+    if seen.cloud_world is not None:
+        writer.log_cloud("/cloud/object_in_hand", np.asarray(seen.cloud_world, np.float64), t=t)
+    writer.log_pose("place_reobserved", seen.T_world_tcp_place, t=t)

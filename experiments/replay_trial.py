@@ -7,7 +7,8 @@ The trial's scene is rebuilt from the file's config (task, pose, seed, trial ind
 instance and start pose), and the chosen grasp and place poses stored in the record (`poses`,
 with the recorded first closing stage `selection.preclose_m`) are executed and checked as in the
 evaluation; the physics is deterministic, so the outcome repeats. The cloud is rendered again
-(1000 points) only for the MCAP log.
+(1000 points) only for the MCAP log, or, for a run with `--reobserve on`, as the evaluation did,
+for the in-hand re-observation, which is run again.
 Prints the original and the replayed outcome, and writes a PNG with one frame per phase (grasp,
 lift, place, settled) and optionally an MCAP log. Headless machines: MUJOCO_GL=egl.
 """
@@ -58,7 +59,14 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
     if not np.allclose(T0, rec["poses"]["T_world_obj_start"], atol=1e-9):
         raise SystemExit("the rebuilt start pose differs from the recorded one: the file comes "
                          "from another version of the trial randomisation")
-    wcfg = evaluation.WorkerConfig(n_cloud_points=1000, render_backend=cfg.render_backend)
+    # With the re-observation on, its registration uses the first cloud: render it as the
+    # evaluation did (the preset's size); otherwise the cloud is only logged.
+    n_points = 1000
+    if cfg.reobserve:
+        from ndfjax import policy
+
+        n_points = policy.PolicyConfig.preset(cfg.preset).n_cloud_points
+    wcfg = evaluation.WorkerConfig(n_cloud_points=n_points, render_backend=cfg.render_backend)
     obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg),
                                   evaluation._render_seed(spec))
     if obs is None:
@@ -80,11 +88,16 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
         if render_frames:
             frames.append((name, demonstrator.render_rgb(sc, cfg.task)))
 
-    ecfg = policy_env.EpisodeConfig(physical=cfg.physical)
+    from envs import reobserve
+
+    ecfg = policy_env.EpisodeConfig(
+        physical=cfg.physical,
+        reobserve=reobserve.ReobserveConfig() if cfg.reobserve else None)
     log = robot.TrajectoryLog() if mcap_path else None
     policy_env.execute_and_check(scene, cfg.task, new, sel, ecfg, T0, cloud, log,
                                  on_phase=phase,
-                                 preclose_m=rec["selection"].get("preclose_m"))
+                                 preclose_m=rec["selection"].get("preclose_m"),
+                                 render_cfg=evaluation._render_cfg(wcfg))
     if mcap_path:
         with episode_log.EpisodeWriter(policy_env.ensure_parent(mcap_path), task=cfg.task,
                                        seed=cfg.seed, metadata={"trial": rec["trial"],
