@@ -140,7 +140,8 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                       sel: Selection, cfg: EpisodeConfig, T_world_obj_start: np.ndarray,
                       cloud_world: np.ndarray, log: robot.TrajectoryLog | None = None,
                       on_phase=None, preclose_m: float | None = None,
-                      render_cfg=None) -> pipeline.Execution:
+                      render_cfg=None, place_alternatives: np.ndarray = ()
+                      ) -> pipeline.Execution:
     """Teleport check, then grasp, lift (grasp check), [re-observe,] place, release and the
     physical check (the last three only with cfg.physical): `pipeline.check_teleport` and
     `pipeline.execute`.
@@ -150,7 +151,8 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
     "reobserve", "place" (released, retreated) and "settled" (after the physical check's
     physics). `preclose_m` overrides the first closing stage's opening (default: from the
     cloud). `render_cfg` (envs.render.RenderConfig) renders the in-hand cloud when
-    cfg.reobserve is on (default: the first cloud's size, GL falling back to ray casting).
+    cfg.reobserve is on (default: the first cloud's size, GL falling back to ray casting);
+    `place_alternatives` ((K, 4, 4) object motions) are the place starts it may fall back on.
     """
     timer = StageTimer(record.timings)
     with timer("teleport"):
@@ -168,7 +170,8 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
         stage, truth = None, {}
         if cfg.reobserve is not None and cfg.physical:
             stage = reobserve.stage(cfg.reobserve, cloud_world,
-                                    _in_hand_observer(record, cloud_world, render_cfg))
+                                    _in_hand_observer(record, cloud_world, render_cfg),
+                                    place_alternatives)
             on_phase = _measuring(on_phase, truth)
         run = pipeline.execute(scene, task, choice, T_world_obj_start, motion,
                                pipeline.POLICY_RULES, physical=cfg.physical, log=log,
@@ -300,14 +303,38 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
         writer.log_pose("grasp", sel.T_world_tcp_grasp)
         writer.log_pose("place", sel.T_world_tcp_place)
         playback = episode_playback.PlaybackRecorder(scene.model, motion.log_hz)
+    alternatives = ()
+    if cfg.reobserve is not None:  # recorded, so that a replay falls back on the same starts
+        alternatives = _place_alternatives(scene, task, inputs, sel, cfg, pe)
+        record.poses["T_rel_place_alternatives"] = alternatives.tolist()
     run = execute_and_check(scene, task, record, sel, cfg, T_world_obj_start,
                             np.asarray(inputs.cloud_world), log=playback,
                             on_phase=None if playback is None else playback.on_phase,
-                            render_cfg=render_cfg)
+                            render_cfg=render_cfg, place_alternatives=alternatives)
     if writer is not None:
         log_execution(writer, scene, record, playback)
         log_reobservation(writer, run.reobservation)
     return record
+
+
+def _place_alternatives(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
+                        sel: Selection, cfg: EpisodeConfig, pe: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) the place starts other than the chosen one that pass the selection's geometric
+    test (envs/selection.py `place_rejection`), in energy order, at most
+    cfg.reobserve.max_alternatives: what the re-observation falls back on."""
+    from envs import hand_geometry, selection
+
+    fixture = hand_geometry.env_primitives(scene, tasks.fixture_geoms(scene, task))
+    cloud = np.asarray(inputs.cloud_world)
+    T_rel_all = np.asarray(inputs.T_rel)
+    out = []
+    for i in np.argsort(np.where(np.isfinite(pe), pe, np.inf), kind="stable"):
+        if len(out) >= cfg.reobserve.max_alternatives:
+            break
+        if i != sel.place_index and not selection.place_rejection(T_rel_all[i], pe[i], cloud,
+                                                                  fixture, cfg.select):
+            out.append(np.asarray(T_rel_all[i], np.float64))
+    return np.asarray(out, np.float64).reshape(-1, 4, 4)
 
 
 def _record_selection(record: EpisodeRecord, sel: Selection, ge: np.ndarray, pe: np.ndarray,

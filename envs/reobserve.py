@@ -18,9 +18,11 @@ its handle where it started), and re-aims the place for the object as it now sit
 
 so that the object reaches the same planned place pose (T_rel @ T_world_obj_before). When the
 object did not move in the hand, M = T_world_tcp_now @ inv(T_world_tcp_grasp) and the place is
-unchanged. The planned place is kept (with the reason) when the object is not seen, the
-correction is implausibly large (`max_shift_m`, `max_angle_deg`, at the TCP), or the corrected
-place cannot be planned from where the arm is (`envs.robot` entry plan, as the place will).
+unchanged. When the corrected place cannot be planned from where the arm is (`envs.robot`
+entry plan, as the place will), the next place starts of the solve (energy order, those passing
+the selection's geometric test; at most `max_alternatives`) are corrected and tried in turn. The
+planned place is kept (with the reason) when the object is not seen, the correction is
+implausibly large (`max_shift_m`, `max_angle_deg`, at the TCP), or no corrected place plans.
 
 Only what the robot observes goes in: the two clouds, the chosen grasp and place, and the
 gripper's own pose; never the object's true pose or mesh. (The evaluation records the true pose
@@ -53,6 +55,7 @@ class ReobserveConfig:
         (about twice the clouds' point spacing, 2-3 mm at 1000 points).
       max_shift_m, max_angle_deg: a correction moving the TCP-frame object more than this is
         taken as a failed registration and the planned place is kept.
+      max_alternatives: other place starts tried when the corrected chosen one does not plan.
     """
 
     icp: registration.ICPConfig = dataclasses.field(
@@ -61,6 +64,7 @@ class ReobserveConfig:
     score_tau_m: float = 0.005
     max_shift_m: float = 0.08
     max_angle_deg: float = 60.0
+    max_alternatives: int = 3
 
 
 class Reobservation(NamedTuple):
@@ -73,6 +77,8 @@ class Reobservation(NamedTuple):
       T_world_tcp_place: (4, 4) the place to execute (corrected, or the planned one).
       used: the corrected place is executed.
       reason: "" when used, else why not ("not_visible: ...", "implausible", "infeasible").
+      place_rank: which place was corrected and executed: 0 the chosen start, k the k-th
+        alternative; -1 none (the planned place kept).
       correction_mm, correction_deg: the object's motion in the hand as observed (at the TCP).
       score: the registration's truncated Chamfer cost, metres^2 (nan without one).
       rmse_m: the registration's trimmed RMS pair distance, metres (nan without one).
@@ -85,6 +91,7 @@ class Reobservation(NamedTuple):
     T_world_tcp_place: np.ndarray
     used: bool
     reason: str
+    place_rank: int = -1
     correction_mm: float = float("nan")
     correction_deg: float = float("nan")
     score: float = float("nan")
@@ -94,6 +101,7 @@ class Reobservation(NamedTuple):
     def summary(self) -> dict:
         """JSON-ready scalars (the record's selection["reobserve"])."""
         return {"used": bool(self.used), "reason": self.reason,
+                "place_rank": int(self.place_rank),
                 "correction_mm": float(self.correction_mm),
                 "correction_deg": float(self.correction_deg),
                 "score": float(self.score), "rmse_m": float(self.rmse_m),
@@ -174,7 +182,8 @@ def in_hand_motion_tcp(T_world_tcp_grasp: np.ndarray, T_motion_world: np.ndarray
 def reobserve_place(scene: scene_lib.Scene, T_world_tcp_grasp: np.ndarray,
                     T_world_tcp_place: np.ndarray, cloud_before_world: np.ndarray,
                     observe: Callable[[scene_lib.Scene], tuple], cfg: ReobserveConfig,
-                    place_feasible: Callable[[np.ndarray], bool]) -> Reobservation:
+                    place_feasible: Callable[[np.ndarray], bool],
+                    T_rel_alternatives: np.ndarray = ()) -> Reobservation:
     """The stage: observe the held object, register, correct the place (module docstring).
 
     Args:
@@ -185,6 +194,8 @@ def reobserve_place(scene: scene_lib.Scene, T_world_tcp_grasp: np.ndarray,
         episode's render settings and draw).
       cfg: settings.
       place_feasible: T_world_tcp_place -> whether the place motion plans from here.
+      T_rel_alternatives: (K, 4, 4) object motions of other place starts, in the order to try
+        (the first cfg.max_alternatives are), when the corrected chosen place does not plan.
 
     Returns:
       Reobservation.
@@ -206,9 +217,13 @@ def reobserve_place(scene: scene_lib.Scene, T_world_tcp_grasp: np.ndarray,
     planned = np.asarray(T_world_tcp_place, np.float64)
     if mm > cfg.max_shift_m * 1e3 or deg > cfg.max_angle_deg:
         return Reobservation(cloud, T_now, M, planned, False, "implausible", **seen)
-    if not place_feasible(T_new):
-        return Reobservation(cloud, T_now, M, planned, False, "infeasible", **seen)
-    return Reobservation(cloud, T_now, M, T_new, True, "", **seen)
+    T_grasp = np.asarray(T_world_tcp_grasp, np.float64)
+    tries = [T_new] + [corrected_place(np.asarray(T_rel, np.float64) @ T_grasp, T_grasp, M, T_now)
+                       for T_rel in list(T_rel_alternatives)[:cfg.max_alternatives]]
+    for rank, T in enumerate(tries):
+        if place_feasible(T):
+            return Reobservation(cloud, T_now, M, T, True, "", rank, **seen)
+    return Reobservation(cloud, T_now, M, planned, False, "infeasible", **seen)
 
 
 def place_plans(ex: robot.Executor, preplace_offset_world: np.ndarray | None
@@ -223,7 +238,7 @@ def place_plans(ex: robot.Executor, preplace_offset_world: np.ndarray | None
 
 
 def stage(cfg: ReobserveConfig, cloud_before_world: np.ndarray,
-          observe: Callable[[scene_lib.Scene], tuple]):
+          observe: Callable[[scene_lib.Scene], tuple], T_rel_alternatives: np.ndarray = ()):
     """The re-observe stage for `pipeline.execute(..., reobserve=...)`:
     (executor, Choice) -> (the Choice with the place to execute, Reobservation)."""
     cloud_before = np.asarray(cloud_before_world, np.float64)
@@ -231,7 +246,8 @@ def stage(cfg: ReobserveConfig, cloud_before_world: np.ndarray,
     def run(ex: robot.Executor, choice):
         seen = reobserve_place(ex.scene, choice.T_world_tcp_grasp, choice.T_world_tcp_place,
                                cloud_before, observe, cfg,
-                               place_plans(ex, choice.preplace_offset_world))
+                               place_plans(ex, choice.preplace_offset_world),
+                               T_rel_alternatives)
         return choice._replace(T_world_tcp_place=seen.T_world_tcp_place), seen
     return run
 

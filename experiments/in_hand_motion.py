@@ -1,7 +1,7 @@
 """How far does the object move in the hand? Measured by replaying recorded evaluation trials.
 
     python -m experiments.in_hand_motion [--results results] [--seed 1] [--per-cell 25]
-        [--out results]
+        [--out results] [--reobserve]
 
 The policy plans the place from the grasp it chose, assuming the object stays where it was
 relative to the gripper: T_tcp_obj = inv(T_world_tcp_grasp) @ T_world_obj_start. For the first
@@ -13,12 +13,20 @@ re-observation would look again). The error of the assumption is reported as a t
 and a rotation (deg), per task: mean and 90th percentile over the trials whose grasp held, and
 split by whether the physical place then succeeded.
 
-Writes results/in_hand_motion.json and .md. Measurement only (nothing is tuned on it).
+With `--reobserve`, each trial is also replayed with the in-hand re-observation on
+(envs/reobserve.py; same chosen grasp and place): the same error after the correction (the
+place error it leaves: the place moves the object rigidly with the hand) and the physical place
+with and without it. The results folder may hold the seed's files as
+eval_<task>_<pose>_s<seed>.json or, for an older run, eval_<task>_<pose>.json of that seed.
+
+Writes results/in_hand_motion.json and .md (with --reobserve: in_hand_motion_reobserve_s<seed>).
+Measurement only (nothing is tuned on it).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 
@@ -42,9 +50,11 @@ def _error(T_expected: np.ndarray, T_actual: np.ndarray) -> tuple[float, float]:
     return d_mm, float(np.degrees(ang))
 
 
-def measure_trial(path: str, trial: int) -> dict | None:
-    """Replays one trial; the in-hand error at "grasp" and "lift", or None without a lift."""
+def measure_trial(path: str, trial: int, reobserve: bool = False) -> dict | None:
+    """Replays one trial; the in-hand error at "grasp" and "lift", or None without a lift.
+    With `reobserve`, replayed again with the re-observation on: "reobs_*" keys."""
     cfg, rec = replay_trial.load_trial(path, trial)
+    cfg = dataclasses.replace(cfg, reobserve=False)
     T_grasp = np.asarray(rec["poses"]["T_world_tcp_grasp"], np.float64)
     T_start = np.asarray(rec["poses"]["T_world_obj_start"], np.float64)
     expected = np.linalg.inv(T_grasp) @ T_start
@@ -65,11 +75,23 @@ def measure_trial(path: str, trial: int) -> dict | None:
            "replay_matches_record": d["failure_stage"] == rec["failure_stage"]}
     for phase in ("grasp", "lift"):
         out[f"{phase}_mm"], out[f"{phase}_deg"] = _error(expected, seen[phase])
+    if reobserve:
+        on, _ = replay_trial.replay(dataclasses.replace(cfg, reobserve=True), rec,
+                                    render_frames=False)
+        r = on.selection.get("reobserve", {})
+        m = r.get("measured", {})
+        out.update({"reobs_used": bool(r.get("used", False)), "reobs_reason": r.get("reason", ""),
+                    "reobs_before_mm": m.get("before_mm", np.nan),
+                    "reobs_before_deg": m.get("before_deg", np.nan),
+                    "reobs_after_mm": m.get("after_mm", np.nan),
+                    "reobs_after_deg": m.get("after_deg", np.nan),
+                    "place_physical_reobserve": bool(on.place_success_physical)})
     return out
 
 
 def _stats(v) -> dict:
     v = np.asarray(v, np.float64)
+    v = v[np.isfinite(v)]
     return {"n": int(len(v)), "mean": float(v.mean()), "p90": float(np.percentile(v, 90))} \
         if len(v) else {"n": 0}
 
@@ -84,8 +106,54 @@ def summarise(rows: list[dict]) -> list[dict]:
         for ok in (True, False):
             s[f"lift_mm_place_{'ok' if ok else 'failed'}"] = _stats(
                 [r["lift_mm"] for r in rs if r["place_physical"] == ok])
+        if rs and "reobs_after_mm" in rs[0]:
+            for k in ("reobs_before_mm", "reobs_before_deg", "reobs_after_mm", "reobs_after_deg"):
+                s[k] = _stats([r[k] for r in rs])
+            s["place_physical_off"] = sum(r["place_physical"] for r in rs)
+            s["place_physical_on"] = sum(r["place_physical_reobserve"] for r in rs)
+            s["reobs_used"] = sum(r["reobs_used"] for r in rs)
         out.append(s)
     return out
+
+
+def reobserve_markdown(summary: list[dict], seed: int, per_cell: int, results: str) -> str:
+    """The table of `--reobserve`: the in-hand (= place) error without and with the correction,
+    and the physical places of the same replayed trials off and on."""
+    lines = [f"# In-hand re-observation on replayed trials (seed {seed})", "",
+             f"`python -m experiments.in_hand_motion --seed {seed} --per-cell {per_cell} "
+             f"--results {results} --reobserve`: the first {per_cell} trials with a grasp of "
+             "each upright and arbitrary cell, replayed with the recorded grasp and place, "
+             "re-observation off and on (envs/reobserve.py). Error of the object's pose in the "
+             "hand as the place assumes it, against the true one at the re-observation (after "
+             "the lift): mean (90th percentile); physical places of the same trials.", "",
+             "| task | n | planned: mm | deg | re-observed: mm | deg | correction used | "
+             "physical place off | on |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        if "reobs_after_mm" not in s:
+            continue
+
+        def f(k, s=s):
+            v = s[k]
+            return "-" if not v.get("n") else f"{v['mean']:.1f} ({v['p90']:.1f})"
+        lines.append(f"| {s['task']} | {s['n']} | {f('reobs_before_mm')} | "
+                     f"{f('reobs_before_deg')} | {f('reobs_after_mm')} | {f('reobs_after_deg')} | "
+                     f"{s['reobs_used']} | {s['place_physical_off']} | "
+                     f"{s['place_physical_on']} |")
+    return "\n".join(lines) + "\n"
+
+
+def results_file(folder: str, task: str, pose: str, seed: int) -> pathlib.Path:
+    """The seed's results file of a cell: eval_<task>_<pose>_s<seed>.json(.gz), else an older
+    run's eval_<task>_<pose>.json(.gz) whose config has that seed."""
+    base = pathlib.Path(folder)
+    for js in (base / f"eval_{task}_{pose}_s{seed}.json", base / f"eval_{task}_{pose}.json"):
+        for f in (js, evaluation.gz_path(js)):
+            if f.is_file() and (f.name.endswith(f"_s{seed}.json") or f.name.endswith(
+                    f"_s{seed}.json.gz")
+                    or evaluation.read_results(f)["config"].get("seed") == seed):
+                return f
+    raise SystemExit(f"no results of seed {seed} for {task} {pose} in {base}: run the "
+                     "evaluation of that seed first")
 
 
 def table_markdown(summary: list[dict], seed: int, per_cell: int) -> str:
@@ -113,20 +181,19 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--per-cell", type=int, default=25)
     p.add_argument("--out", default="results")
+    p.add_argument("--reobserve", action="store_true",
+                   help="also replay with the in-hand re-observation on (place error after it)")
     a = p.parse_args(argv)
     if a.per_cell < 1:
         p.error("--per-cell must be >= 1")
     rows, watch = [], Stopwatch()
     for task in TASKS:
         for pose in POSES:
-            js = pathlib.Path(a.results) / f"eval_{task}_{pose}_s{a.seed}.json"
-            js = js if js.is_file() else evaluation.gz_path(js)
-            if not js.is_file():
-                raise SystemExit(f"{js} is missing: run the evaluation of seed {a.seed} first")
+            js = results_file(a.results, task, pose, a.seed)
             recs = [r for r in evaluation.read_results(js)["records"]
                     if "T_world_tcp_grasp" in r.get("poses", {}) and r["grasp_success"]]
             for r in recs[: a.per_cell]:
-                row = measure_trial(str(js), int(r["trial"]))
+                row = measure_trial(str(js), int(r["trial"]), a.reobserve)
                 if row is not None:
                     rows.append(row)
             print(f"{task} {pose}: {len(rows)} rows, {watch.elapsed():.0f} s")
@@ -134,12 +201,14 @@ def main(argv=None) -> dict:
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     payload = {"seed": a.seed, "per_cell": a.per_cell, "summary": summary, "rows": rows}
-    for name, text in (("in_hand_motion.json", json.dumps(payload, indent=1)),
-                       ("in_hand_motion.md", table_markdown(summary, a.seed, a.per_cell))):
+    stem = f"in_hand_motion_reobserve_s{a.seed}" if a.reobserve else "in_hand_motion"
+    table = (reobserve_markdown(summary, a.seed, a.per_cell, a.results) if a.reobserve
+             else table_markdown(summary, a.seed, a.per_cell))
+    for name, text in ((f"{stem}.json", json.dumps(payload, indent=1)), (f"{stem}.md", table)):
         tmp = out / f".{name}.partial"
         tmp.write_text(text)
         tmp.replace(out / name)
-    print(table_markdown(summary, a.seed, a.per_cell))
+    print(table)
     return payload
 
 

@@ -97,7 +97,9 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
     policy_env.execute_and_check(scene, cfg.task, new, sel, ecfg, T0, cloud, log,
                                  on_phase=phase,
                                  preclose_m=rec["selection"].get("preclose_m"),
-                                 render_cfg=evaluation._render_cfg(wcfg))
+                                 render_cfg=evaluation._render_cfg(wcfg),
+                                 place_alternatives=P.get("T_rel_place_alternatives",
+                                                          np.zeros((0, 4, 4))))
     if mcap_path:
         with episode_log.EpisodeWriter(policy_env.ensure_parent(mcap_path), task=cfg.task,
                                        seed=cfg.seed, metadata={"trial": rec["trial"],

@@ -26,6 +26,7 @@ from ndfjax import (
     pose_opt,
     pretrained,
     raycast,
+    registration,
     se3,
     shapes,
     torch_ckpt,

@@ -176,9 +176,12 @@ def test_the_stage_keeps_the_planned_place_when_it_cannot_do_better(mug_surface)
     moved = _apply(reobserve.hand_motion(T_grasp, T_now), cloud)
     cfg = reobserve.ReobserveConfig()
 
-    def run(observed, feasible=True):
+    T_rel_other = _rigid(-0.5, (0, 0, 1), (0.0, 0.3, 0.3))
+
+    def run(observed, feasible=True, alternatives=()):
+        check = feasible if callable(feasible) else (lambda T: feasible)
         return reobserve.reobserve_place(scene, T_grasp, T_place, cloud,
-                                         lambda sc: observed, cfg, lambda T: feasible)
+                                         lambda sc: observed, cfg, check, alternatives)
 
     blind = run((None, "no camera sees it"))
     assert not blind.used and blind.reason.startswith("not_visible") and blind.cloud_world is None
@@ -186,13 +189,19 @@ def test_the_stage_keeps_the_planned_place_when_it_cannot_do_better(mug_surface)
     ok = run((_Obs(moved), ""))
     assert ok.used and ok.reason == "" and ok.correction_mm < 1.0
     np.testing.assert_allclose(ok.T_world_tcp_place, T_place, atol=1e-3)
-    no_plan = run((_Obs(moved), ""), feasible=False)
-    assert not no_plan.used and no_plan.reason == "infeasible"
+    assert ok.place_rank == 0
+    no_plan = run((_Obs(moved), ""), feasible=False, alternatives=[T_rel_other])
+    assert not no_plan.used and no_plan.reason == "infeasible" and no_plan.place_rank == -1
     np.testing.assert_array_equal(no_plan.T_world_tcp_place, T_place)
+    # The chosen start's corrected place does not plan, the first alternative's does.
+    second = run((_Obs(moved), ""), feasible=lambda T: not np.allclose(T, ok.T_world_tcp_place),
+                 alternatives=[T_rel_other, T_rel_other])
+    assert second.used and second.place_rank == 1
+    np.testing.assert_allclose(second.T_world_tcp_place, T_rel_other @ T_grasp, atol=1e-3)
     far = run((_Obs(moved + [0.0, 0.0, 0.2]), ""))  # 20 cm: not a motion in the hand
     assert not far.used and far.reason == "implausible"
-    assert set(ok.summary()) == {"used", "reason", "correction_mm", "correction_deg", "score",
-                                 "rmse_m", "n_points"}
+    assert set(ok.summary()) == {"used", "reason", "place_rank", "correction_mm",
+                                 "correction_deg", "score", "rmse_m", "n_points"}
 
 
 def test_the_flag_is_recorded_labelled_and_parsed(tmp_path):
@@ -211,3 +220,42 @@ def test_the_flag_is_recorded_labelled_and_parsed(tmp_path):
     assert not evaluate.parse_args(["--seeds", "0", "--out-dir", str(tmp_path)])[0].reobserve
     with pytest.raises(SystemExit):
         evaluate.parse_args(["--reobserve", "yes", "--out-dir", str(tmp_path)])
+
+
+def test_an_episode_with_the_stage_records_and_logs_it(tmp_path):
+    """One short bowl episode (expert candidates, no network; tests/test_episode_playback.py's
+    scene and inputs) with the stage on, logged: the record carries the stage's summary, its
+    poses and the measured in-hand errors, and the MCAP log the in-hand cloud. The registered
+    object position must be within 1 cm of the truth (a frame mix-up is off by centimetres)."""
+    from mcap.reader import make_reader
+
+    from envs import episode_log, policy_env
+    from envs import render as render_lib
+    from tests import test_episode_playback as tep
+
+    scene, T0, params = tep._fresh_scene()
+    try:
+        inputs = tep.inputs.__wrapped__()
+    except AttributeError:  # pytest versions without __wrapped__ on fixtures
+        pytest.skip("cannot build the playback test's inputs here")
+    render_cfg = render_lib.RenderConfig(downscale=4, n_points=500)
+    cfg = policy_env.EpisodeConfig(reobserve=reobserve.ReobserveConfig())
+    path = tmp_path / "bowl.mcap"
+    scene, T0, _ = tep._fresh_scene()
+    with episode_log.EpisodeWriter(path, task="bowl", seed=tep._SEED) as w:
+        rec = policy_env.run_host_episode(scene, "bowl", inputs, tep._record(), cfg, T0, w,
+                                          render_cfg)
+        w.log_outcome(policy_env.outcome_dict(rec))
+    assert rec.grasp_success, rec.failure_stage
+    s = rec.selection["reobserve"]
+    assert s["n_points"] == 500 and np.isfinite(s["score"]), s
+    assert s["used"] == (s["reason"] == ""), s
+    assert s["measured"]["after_mm"] < 10.0, s
+    for k in ("T_world_tcp_reobserve", "T_world_tcp_place_reobserved", "T_motion_reobserved",
+              "T_world_obj_reobserve_true"):
+        assert np.asarray(rec.poses[k]).shape == (4, 4)
+    alts = np.asarray(rec.poses["T_rel_place_alternatives"]).reshape(-1, 4, 4)
+    assert len(alts) <= cfg.reobserve.max_alternatives
+    with open(path, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {"/cloud/object_in_hand", "/pose/place_reobserved"} <= topics
