@@ -44,3 +44,26 @@ def test_a_replayed_trial_reads_the_object_in_the_tcp_frame():
     row = ihm.measure_trial(js, int(rec["trial"]))
     assert row is not None and row["replay_matches_record"]
     assert row["grasp_mm"] < 10.0 and row["grasp_deg"] < 5.0
+
+
+def test_reobserve_summary_and_table_count_the_replays():
+    rows = [{"task": "mug", "grasp_mm": 1.0, "grasp_deg": 0.1, "lift_mm": 10.0, "lift_deg": 8.0,
+             "place_physical": off, "place_physical_reobserve": on, "reobs_used": used,
+             "reobs_before_mm": 10.0, "reobs_before_deg": 8.0, "reobs_after_mm": after,
+             "reobs_after_deg": 1.0}
+            for off, on, used, after in ((False, True, True, 1.0), (True, True, True, 3.0),
+                                         (True, False, False, float("nan")))]
+    s = {x["task"]: x for x in ihm.summarise(rows)}["mug"]
+    assert (s["place_physical_off"], s["place_physical_on"], s["reobs_used"]) == (2, 2, 2)
+    assert s["reobs_after_mm"]["n"] == 2 and s["reobs_after_mm"]["mean"] == pytest.approx(2.0)
+    table = ihm.reobserve_markdown(ihm.summarise(rows), 0, 3, "results")
+    assert "| mug | 3 | 10.0 (10.0) | 8.0 (8.0) | 2.0 (2.8) | 1.0 (1.0) | 2 | 2 | 2 |" in table
+
+
+def test_results_file_takes_an_older_run_of_the_same_seed(tmp_path):
+    import json
+
+    (tmp_path / "eval_mug_upright.json").write_text(json.dumps({"config": {"seed": 0}}))
+    assert ihm.results_file(str(tmp_path), "mug", "upright", 0).name == "eval_mug_upright.json"
+    with pytest.raises(SystemExit, match="seed 1"):
+        ihm.results_file(str(tmp_path), "mug", "upright", 1)
