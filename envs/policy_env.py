@@ -218,6 +218,7 @@ def _record_reobservation(record: EpisodeRecord, seen: reobserve.Reobservation, 
                                                      seen, truth["T_world_obj"])
         record.poses["T_world_obj_reobserve_true"] = truth["T_world_obj"].tolist()
     record.selection["reobserve"] = summary
+    record.timings["reobserve"] = float(seen.wall_s)
     record.poses["T_world_tcp_reobserve"] = seen.T_world_tcp.tolist()
     record.poses["T_world_tcp_place_reobserved"] = seen.T_world_tcp_place.tolist()
     if seen.T_motion_world is not None:

@@ -39,6 +39,7 @@ import numpy as np
 
 from envs import robot
 from envs import scene as scene_lib
+from envs.timing import Stopwatch
 from ndfjax import registration, se3
 
 
@@ -83,6 +84,7 @@ class Reobservation(NamedTuple):
       score: the registration's truncated Chamfer cost, metres^2 (nan without one).
       rmse_m: the registration's trimmed RMS pair distance, metres (nan without one).
       sim_time_s: the simulation time when it looked, seconds.
+      wall_s: wall seconds the stage took (render, registration, plans).
     """
 
     cloud_world: np.ndarray | None
@@ -97,6 +99,7 @@ class Reobservation(NamedTuple):
     score: float = float("nan")
     rmse_m: float = float("nan")
     sim_time_s: float = float("nan")
+    wall_s: float = float("nan")
 
     def summary(self) -> dict:
         """JSON-ready scalars (the record's selection["reobserve"])."""
@@ -200,6 +203,14 @@ def reobserve_place(scene: scene_lib.Scene, T_world_tcp_grasp: np.ndarray,
     Returns:
       Reobservation.
     """
+    watch = Stopwatch()
+    seen = _reobserve_place(scene, T_world_tcp_grasp, T_world_tcp_place, cloud_before_world,
+                            observe, cfg, place_feasible, T_rel_alternatives)
+    return seen._replace(wall_s=watch.elapsed())
+
+
+def _reobserve_place(scene, T_world_tcp_grasp, T_world_tcp_place, cloud_before_world, observe,
+                     cfg, place_feasible, T_rel_alternatives) -> Reobservation:
     idx = robot.robot_index(scene.model)
     T_now = robot.site_pose(scene.data, idx.tcp_site)
     t_s = float(scene.data.time)

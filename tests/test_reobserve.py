@@ -187,7 +187,7 @@ def test_the_stage_keeps_the_planned_place_when_it_cannot_do_better(mug_surface)
     assert not blind.used and blind.reason.startswith("not_visible") and blind.cloud_world is None
     np.testing.assert_array_equal(blind.T_world_tcp_place, T_place)
     ok = run((_Obs(moved), ""))
-    assert ok.used and ok.reason == "" and ok.correction_mm < 1.0
+    assert ok.used and ok.reason == "" and ok.correction_mm < 1.0 and ok.wall_s > 0
     np.testing.assert_allclose(ok.T_world_tcp_place, T_place, atol=1e-3)
     assert ok.place_rank == 0
     no_plan = run((_Obs(moved), ""), feasible=False, alternatives=[T_rel_other])
