@@ -54,6 +54,11 @@ class ReobserveConfig:
         through the TCP, degrees (the measured in-hand turns reach 20-40 degrees).
       score_tau_m: truncation distance of the score that picks among the starts, metres
         (about twice the clouds' point spacing, 2-3 mm at 1000 points).
+      turn_cost, turn_scale_deg: what a start's result turned by turn_scale_deg from the hand
+        motion's own costs, relative to that one's score (`registration.icp_multistart`). 0.1
+        (dev seed 0, replayed trials, 20 per cell, error of the in-hand rotation, mean): mugs
+        keep 1.0 deg (upright) up to 0.12, where 0.15 lets a wrong turn through; bottles (a
+        spin about their axis fits as well) 9.6 -> 5.9 deg, bowls 8.4 -> 5.6.
       max_shift_m, max_angle_deg: a correction moving the TCP-frame object more than this is
         taken as a failed registration and the planned place is kept.
       max_alternatives: other place starts tried when the corrected chosen one does not plan.
@@ -63,6 +68,8 @@ class ReobserveConfig:
         default_factory=lambda: registration.ICPConfig(trim_fraction=0.9))
     start_angles_deg: tuple[float, ...] = (-30.0, -15.0, 15.0, 30.0)
     score_tau_m: float = 0.005
+    turn_cost: float = 0.1
+    turn_scale_deg: float = 30.0
     max_shift_m: float = 0.08
     max_angle_deg: float = 60.0
     max_alternatives: int = 3
@@ -155,7 +162,7 @@ def estimate_object_motion(cloud_before_world: np.ndarray, cloud_after_world: np
     starts = motion_starts(T_world_tcp_grasp, T_world_tcp_now, cfg.start_angles_deg)
     T_inits = np.stack([np.linalg.inv(M) for M in starts])  # ICP maps after -> before
     res = registration.icp_multistart(cloud_after_world, cloud_before_world, T_inits, cfg.icp,
-                                      cfg.score_tau_m)
+                                      cfg.score_tau_m, cfg.turn_cost, cfg.turn_scale_deg)
     return np.linalg.inv(res.best.T_target_source), res.best, float(res.scores[res.best_index])
 
 

@@ -153,27 +153,38 @@ class MultiStartResult(NamedTuple):
     """What `icp_multistart` found.
 
     Attributes:
-      best: the ICPResult of the start with the lowest score.
+      best: the chosen start's ICPResult.
       best_index: which start that was.
       scores: (K,) every start's `truncated_chamfer` after its ICP, metres^2.
+      turns_deg: (K,) the rotation between each start's result and the first start's, degrees.
     """
 
     best: ICPResult
     best_index: int
     scores: np.ndarray
+    turns_deg: np.ndarray
 
 
 def icp_multistart(source_points: np.ndarray, target_points: np.ndarray, T_inits: np.ndarray,
-                   cfg: ICPConfig | None = None, score_tau_m: float = 0.005) -> MultiStartResult:
-    """`icp` from each of several starting guesses; the result whose aligned clouds have the
-    lowest `truncated_chamfer` (a local ICP keeps a near-symmetric object's small asymmetric part,
-    a mug's handle, wherever it starts; the starts cover the turns it cannot see).
+                   cfg: ICPConfig | None = None, score_tau_m: float = 0.005,
+                   turn_cost: float = 0.0, turn_scale_deg: float = 30.0) -> MultiStartResult:
+    """`icp` from each of several starting guesses, the first being the prior guess; the result
+    with the lowest cost
+
+        score_k / score_0 + turn_cost * (turn_k / turn_scale_deg)^2
+
+    where score is the aligned clouds' `truncated_chamfer` and turn_k the rotation between
+    start k's result and start 0's. A local ICP keeps a near-symmetric object's small
+    asymmetric part (a mug's handle) wherever it starts, so other starts cover the turns it
+    cannot see; `turn_cost` makes a turn away from the prior buy a proportionately better fit,
+    so that on a symmetric object (where every turn fits as well) the prior's is kept.
 
     Args:
       source_points: (N, 3) metres; target_points: (M, 3) metres.
-      T_inits: (K, 4, 4) starting guesses of T_target_source, K >= 1.
+      T_inits: (K, 4, 4) starting guesses of T_target_source, K >= 1, the prior first.
       cfg: ICP settings (None: ICPConfig()).
       score_tau_m: the truncation distance of the score, metres.
+      turn_cost, turn_scale_deg: the turn's cost (0: the lowest score wins).
 
     Returns:
       MultiStartResult (the first start wins ties).
@@ -190,5 +201,10 @@ def icp_multistart(source_points: np.ndarray, target_points: np.ndarray, T_inits
         moved = src @ r.T_target_source[:3, :3].T + r.T_target_source[:3, 3]
         results.append(r)
         scores.append(truncated_chamfer(moved, dst, score_tau_m))
-    k = int(np.argmin(scores))
-    return MultiStartResult(results[k], k, np.asarray(scores))
+    R0 = results[0].T_target_source[:3, :3]
+    turns = np.array([np.degrees(np.arccos(np.clip(
+        (np.trace(R0.T @ r.T_target_source[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))) for r in results])
+    scores = np.asarray(scores)
+    cost = scores / max(scores[0], 1e-30) + turn_cost * (turns / turn_scale_deg) ** 2
+    k = int(np.argmin(cost))
+    return MultiStartResult(results[k], k, scores, turns)

@@ -259,3 +259,24 @@ def test_an_episode_with_the_stage_records_and_logs_it(tmp_path):
     with open(path, "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert {"/cloud/object_in_hand", "/pose/place_reobserved"} <= topics
+
+
+def test_a_symmetric_object_keeps_the_hands_turn():
+    """A cylinder (a bottle's body) fits equally well after any turn about its axis: the turn
+    cost keeps the hand motion's own result (a spurious spin would turn the gripper about the
+    placed object). Tolerance: _REG_TOL_DEG, as for the mug."""
+    rng = np.random.default_rng(0)
+
+    def cylinder(n):
+        a, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.0, 0.2, n)
+        return np.stack([0.035 * np.cos(a), 0.035 * np.sin(a), z], 1)
+
+    T_grasp = se3.make_T(se3.rot_y(np.pi / 2, xp=np), np.array([0.0, -0.035, 0.15]), xp=np)
+    T_now = T_grasp.copy()
+    T_now[2, 3] += 0.15
+    M_true = T_now @ _rigid(0.0, (0, 0, 1), (0.0, 0.0, 0.004)) @ np.linalg.inv(T_grasp)
+    before, after = cylinder(1500), _apply(M_true, cylinder(1500))
+    cfg = reobserve.ReobserveConfig()
+    assert cfg.turn_cost > 0
+    M, _, _ = reobserve.estimate_object_motion(before, after, T_grasp, T_now, cfg)
+    assert _err(M, M_true)[1] < _REG_TOL_DEG
