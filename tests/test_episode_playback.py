@@ -33,6 +33,12 @@ def _fresh_scene():
 
 @pytest.fixture(scope="module")
 def inputs():
+    return expert_inputs()
+
+
+def expert_inputs():
+    """The episode's inputs: the expert's first three candidates as the "solution", and the
+    cloud (skips the test without an OpenGL context). Also used by tests/test_reobserve.py."""
     scene, T0, params = _fresh_scene()
     plans = demonstrator.candidate_plans("bowl", params, T0, scene.cfg,
                                          com_obj=scene.model.body_ipos[scene.object_body])

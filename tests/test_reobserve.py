@@ -233,11 +233,7 @@ def test_an_episode_with_the_stage_records_and_logs_it(tmp_path):
     from envs import render as render_lib
     from tests import test_episode_playback as tep
 
-    scene, T0, params = tep._fresh_scene()
-    try:
-        inputs = tep.inputs.__wrapped__()
-    except AttributeError:  # pytest versions without __wrapped__ on fixtures
-        pytest.skip("cannot build the playback test's inputs here")
+    inputs = tep.expert_inputs()
     render_cfg = render_lib.RenderConfig(downscale=4, n_points=500)
     cfg = policy_env.EpisodeConfig(reobserve=reobserve.ReobserveConfig())
     path = tmp_path / "bowl.mcap"
