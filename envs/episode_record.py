@@ -31,13 +31,18 @@ class EpisodeRecord:
         envs.failures.FAILURE_STAGES.
       detail: the failing step's own reason (motion phase reason, check reason, error).
       grasp_index, place_index: chosen starts (-1: none). grasp_energy, place_energy: theirs.
-      selection: {"enabled", "fallback", "rejected" {reason: n}, "ik_checks"}.
+      selection: {"enabled", "fallback", "rejected" {reason: n}, "ik_checks"}, and with the
+        in-hand re-observation on, "reobserve" (`envs.reobserve.Reobservation.summary`, plus
+        "measured": the in-hand pose errors without and with it; docs/POLICY.md).
       teleport_reason, physical_reason: the place checks' reasons ("" on success).
       timings: seconds per step ("render", "solve", "select", "teleport", "execute", ...).
       poses: 4x4 nested lists, world frame: "T_world_obj_start", the chosen "T_world_tcp_grasp",
         "T_world_tcp_place" and "T_world_obj_place", and the object's pose at the end of the
         episode, "T_world_obj_final" (enough to replay the execution:
-        `python -m experiments.replay_trial`).
+        `python -m experiments.replay_trial`); with the re-observation on also
+        "T_world_tcp_reobserve", "T_motion_reobserved", "T_world_tcp_place_reobserved" (the
+        executed place), "T_rel_place_alternatives" ((K, 4, 4)) and, for measurement only,
+        "T_world_obj_reobserve_true".
     """
 
     trial: int

@@ -10,7 +10,9 @@ object's geom, so the gripper's and arm's pixels are not in the cloud; they only
 the object), registers the in-hand cloud to the first cloud (`ndfjax.registration`, trimmed ICP
 from several starts: the hand's own motion, and that turned by `start_angles_deg` about each TCP
 axis through the TCP, since a rim-held mug pivots about the pads, while a local ICP would keep
-its handle where it started), and re-aims the place for the object as it now sits in the hand:
+its handle where it started; a turn away from the hand's own start must buy a proportionately
+better fit, so that a bowl or bottle, which fits as well after any spin about its axis, keeps
+the hand's), and re-aims the place for the object as it now sits in the hand:
 
     M                  the object's world motion between the views: cloud_after = M cloud_before
     T_world_obj_now    = M @ T_world_obj_before       (never needed: only M is used)
@@ -148,7 +150,9 @@ def estimate_object_motion(cloud_before_world: np.ndarray, cloud_after_world: np
     """The object's world motion M between two observed clouds (cloud_after ~ M cloud_before).
 
     The in-hand cloud is registered onto the first one (it is the more partial: the gripper
-    hides part of the object), from every `motion_starts` guess; the lowest score wins.
+    hides part of the object), from every `motion_starts` guess; the lowest cost wins (the
+    score relative to the hand motion's start, plus cfg.turn_cost for turning away from it:
+    `registration.icp_multistart`).
 
     Args:
       cloud_before_world: (N, 3) the cloud the place was planned from, metres.

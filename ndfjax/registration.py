@@ -11,7 +11,8 @@ cKDTree), keeps the `trim_fraction` closest pairs (the two clouds overlap only p
 gripper hides part of the held object, and lifted it shows faces the table hid), and solves the
 best rigid motion of the kept pairs in closed form (Kabsch / Umeyama, SVD, reflection
 excluded). It stops when the update moves no point by more than `tol_m` or after
-`iterations`.
+`iterations`. `icp_multistart` runs it from several guesses and picks by a symmetric truncated
+Chamfer cost (`truncated_chamfer`), optionally charging for turning away from the first guess.
 
 Host NumPy (float64); no JAX, no MuJoCo.
 """
