@@ -44,7 +44,8 @@ def _setting(cfg: dict) -> tuple[str, str] | None:
     set_ = [k for k in _ABLATION_KEYS if cfg.get(k) not in (None, False, 0)]
     if len(set_) > 1 or cfg.get("meshes") or cfg.get("method", "ndf") != "ndf":
         return None
-    if cfg.get("policy_set") or cfg.get("place_frame") or not cfg.get("select", True):
+    if (cfg.get("policy_set") or cfg.get("place_frame") or cfg.get("reobserve")
+            or not cfg.get("select", True)):
         return None
     if not set_:
         return ("default", "default") if not cfg.get("tag") else None

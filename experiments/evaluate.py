@@ -5,7 +5,8 @@
         [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
         [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
         [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights] \
-        [--policy-set grasp_opt.n_starts=16 ...]
+        [--policy-set grasp_opt.n_starts=16 ...] \
+        [--reobserve on|off]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
 Seeds: 0 is the development seed (replays, tuning, ablations); the test seeds 1, 2, 3 (the
@@ -152,6 +153,9 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p.add_argument("--don-weights", default="",
                    help="DON networks: a train_don run, or a folder of one run per category "
                         "(default: the shipped ndfjax/weights/don/)")
+    p.add_argument("--reobserve", default="off", choices=("on", "off"),
+                   help="after the lift, re-observe the object in the hand and correct the "
+                        "place (envs/reobserve.py; default off)")
     ab = p.add_argument_group("ablations (the paper's; give each run its own --tag)")
     ab.add_argument("--layers", default=None, choices=("all", "first", "last"),
                     help="descriptor layers (default: the preset's, all)")
@@ -189,7 +193,7 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
         query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
-        policy_set=tuple(a.policy_set))
+        policy_set=tuple(a.policy_set), reobserve=a.reobserve == "on")
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

@@ -27,6 +27,7 @@ from ndfjax import (
     pose_opt,
     pretrained,
     raycast,
+    registration,
     se3,
     shapes,
     torch_ckpt,
