@@ -20,6 +20,7 @@ from ndfjax import (
     data,
     don,
     fields,
+    fused_energy,
     occnet,
     optim,
     policy,
@@ -40,6 +41,7 @@ from ndfjax.fields import (
     pose_energy,
     target_descriptor,
 )
+from ndfjax.fused_energy import EnergyConfig
 from ndfjax.occnet import (
     Latent,
     OccNetConfig,

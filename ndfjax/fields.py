@@ -88,6 +88,20 @@ def descriptor_distance(desc: jax.Array, target: jax.Array, metric: str = "l1") 
     return jnp.mean(jnp.sum(diff * diff, axis=-1))
 
 
+def check_energy_args(
+    cfg: OccNetConfig, T_world_q, query_pts_q, target, layers: str = "all"
+) -> None:
+    """Raises ValueError unless T_world_q (4, 4), query_pts_q (Q, 3) and target (Q, D) fit."""
+    d = occnet.descriptor_dim(cfg, layers)
+    if tuple(target.shape) != (query_pts_q.shape[0], d):
+        raise ValueError(
+            f"target must have shape (Q, D) = ({query_pts_q.shape[0]}, {d}) for layers="
+            f"{layers!r}, got {tuple(target.shape)}."
+        )
+    _check_pose(T_world_q)
+    _check_query(query_pts_q)
+
+
 def pose_energy(
     params: dict,
     cfg: OccNetConfig,
@@ -115,14 +129,8 @@ def pose_energy(
     """
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {METRICS}, got {metric!r}.")
+    check_energy_args(cfg, T_world_q, query_pts_q, target, layers)
     d = occnet.descriptor_dim(cfg, layers)
-    if tuple(target.shape) != (query_pts_q.shape[0], d):
-        raise ValueError(
-            f"target must have shape (Q, D) = ({query_pts_q.shape[0]}, {d}) for layers="
-            f"{layers!r}, got {tuple(target.shape)}."
-        )
-    _check_pose(T_world_q)
-    _check_query(query_pts_q)
     R_world_q, t_world_q = T_world_q[:3, :3], T_world_q[:3, 3]
     query_pts_world = query_pts_q @ R_world_q.T + t_world_q  # (Q, 3)
 
@@ -179,17 +187,21 @@ def batched_pose_energy(
     Returns:
       (B,) energies.
     """
+    return map_poses(
+        lambda T: pose_energy(params, cfg, latent, T, query_pts_q, target, metric, layers),
+        T_batch, chunk_size)
+
+
+def map_poses(energy_fn, T_batch: jax.Array, chunk_size: int | None = None) -> jax.Array:
+    """energy_fn (4, 4) -> () over T_batch (B, 4, 4) -> (B,): one vmap, or chunk_size poses at a
+    time (`jax.lax.map`) when chunk_size is an integer (see `batched_pose_energy`)."""
     if T_batch.ndim != 3 or tuple(T_batch.shape[1:]) != (4, 4):
         raise ValueError(f"T_batch must have shape (B, 4, 4), got {tuple(T_batch.shape)}.")
-
-    def energy(T):
-        return pose_energy(params, cfg, latent, T, query_pts_q, target, metric, layers)
-
     if chunk_size is None:
-        return jax.vmap(energy)(T_batch)
+        return jax.vmap(energy_fn)(T_batch)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive integer or None, got {chunk_size}.")
-    return jax.lax.map(energy, T_batch, batch_size=chunk_size)
+    return jax.lax.map(energy_fn, T_batch, batch_size=chunk_size)
 
 
 def target_descriptor(

@@ -46,7 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import fields, occnet, pose_opt, se3, validate
+from ndfjax import fields, fused_energy, occnet, pose_opt, se3, validate
+from ndfjax.fused_energy import EnergyConfig
 from ndfjax.occnet import OccNetConfig
 from ndfjax.pose_opt import PoseOptConfig
 
@@ -80,6 +81,8 @@ class PolicyConfig:
         paper's query-point-scale ablation: 0.1 to 10 times the box); 1 leaves them as given.
       n_demos: use the first n of the K demonstrations (the paper's number-of-demos ablation);
         0 uses all.
+      energy: how the pose energies are computed (`fused_energy.EnergyConfig`: the reference
+        `fields.pose_energy` by default; "fused" and bf16 are measured in BENCHMARKS.md).
     """
 
     layers: str = "all"
@@ -95,6 +98,7 @@ class PolicyConfig:
     place_frame: str = "object"
     query_scale: float = 1.0
     n_demos: int = 0
+    energy: EnergyConfig = dataclasses.field(default_factory=EnergyConfig)
 
     def __post_init__(self):
         if self.layers not in occnet.LAYER_CHOICES:
@@ -550,12 +554,14 @@ def solve(params: dict, net_cfg: OccNetConfig, cfg: PolicyConfig, targets: Targe
     latent = occnet.encode_unchecked(params, net_cfg, cloud_world)
 
     def grasp_energy(T_world_tcp):
-        return fields.pose_energy(params, net_cfg, latent, T_world_tcp, targets.grasp_query_pts,
-                                  targets.grasp_target, cfg.metric, cfg.layers)
+        return fused_energy.pose_energy(params, net_cfg, latent, T_world_tcp,
+                                        targets.grasp_query_pts, targets.grasp_target,
+                                        cfg.metric, cfg.layers, cfg.energy)
 
     def place_energy(T_world_p):
-        return fields.pose_energy(params, net_cfg, latent, T_world_p, targets.place_query_pts,
-                                  targets.place_target, cfg.metric, cfg.layers)
+        return fused_energy.pose_energy(params, net_cfg, latent, T_world_p,
+                                        targets.place_query_pts, targets.place_target,
+                                        cfg.metric, cfg.layers, cfg.energy)
 
     grasp = pose_opt.optimize_poses(grasp_energy, key_grasp, latent.center_world, cfg.grasp_opt)
     place = pose_opt.optimize_poses(place_energy, key_place, latent.center_world, cfg.place_opt)

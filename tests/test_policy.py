@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from ndfjax import fields, occnet, policy
+from ndfjax.fused_energy import EnergyConfig
 from ndfjax.pose_opt import PoseOptConfig
 
 _NET = occnet.OccNetConfig.tiny()
@@ -150,6 +151,20 @@ def test_batched_solve_equals_single_trial_and_shapes():
     # T_rel is the inversion of the returned fixture poses.
     np.testing.assert_allclose(sol.T_rel[1, 0], T_fix[0] @ np.linalg.inv(
         sol.T_world_fixture_hat[1, 0]), atol=1e-4)
+
+
+def test_fused_energy_solve_follows_the_reference_solve():
+    """PolicyConfig.energy selects the fused energy; 3 iterations give the same poses."""
+    rng = np.random.default_rng(3)
+    clouds, T_grasp, T_rel, T_fix, q_g, q_f = _demo_arrays(rng)
+    tg = policy.build_targets(_PARAMS, _NET, _CFG, clouds, T_grasp, q_g, T_rel, T_fix, q_f)
+    cfg_fused = dataclasses.replace(_CFG, energy=EnergyConfig(impl="fused", point_chunk=5))
+    keys = policy.trial_keys(7, [0])
+    ref = policy.solve_trials(_PARAMS, _NET, _CFG, tg, clouds[0][None, :40], T_fix[0], keys)
+    got = policy.solve_trials(_PARAMS, _NET, cfg_fused, tg, clouds[0][None, :40], T_fix[0], keys)
+    np.testing.assert_allclose(got.grasp_energy, ref.grasp_energy, rtol=1e-4)
+    np.testing.assert_allclose(got.place_energy, ref.place_energy, rtol=1e-4)
+    np.testing.assert_allclose(got.T_rel, ref.T_rel, atol=1e-4)
 
 
 def test_main_job_and_evaluation_return_the_same_poses():

@@ -1,0 +1,300 @@
+"""The pose energy computed piece by piece and chunk by chunk: a faster `fields.pose_energy`.
+
+`fields.pose_energy` stays the definition (and the tests' oracle). This module computes the same
+number with less work and less memory, for the optimiser's forward and backward passes:
+
+* The decoder's first layer is folded into the latent. Its input is [|p|^2, z p, z_inv] (2c+1
+  features; z_inv does not depend on the point), so fc_in(features) = |p|^2 w_0 + (W_z z) p + b'
+  with W_z z a (d, 3) matrix and b' = W_inv z_inv + b computed once per latent: a (d, 3) product
+  per point instead of (d, 2c+1), about 17 % fewer FLOPs at defaults, and the (2c+1)-wide input
+  row is never built.
+* The distance is accumulated piece by piece: the descriptor is the concatenation of the layer
+  activations divided by one norm, so |desc - t|_1 = sum over pieces of |a_k / |a| - t_k|_1 (l2
+  likewise). The (Q, D) descriptor (D = 2049 at defaults) and its difference are never formed.
+  The norm needs every piece of a point before any term can be summed, so one point's pieces are
+  live together; chunking bounds how many points that is. (For l2 the expanded form
+  s^2 |a|^2 - 2 s <a, t> + |t|^2 would need no pieces at all, but it cancels catastrophically
+  near the optimum, where the energy is 1e-4 of its terms, so it is not used.)
+* Chunks: `point_chunk` query points of one pose at a time (a `jax.lax.scan`; under the
+  optimiser's vmap over starts each step handles point_chunk points of every start), each chunk
+  under `jax.checkpoint`, so the backward pass recomputes a chunk's activations instead of
+  keeping those of all points. The last chunk is padded with zero-weight points.
+* Precision "bf16": the d x d block matmuls take bfloat16 inputs and accumulate in float32
+  (`preferred_element_type`); the residual stream, the rank-3 products (z p, (W_z z) p), the norm
+  and the distance stay in float32. On GPUs with bf16 tensor cores this doubles matmul throughput
+  over TF32 and halves the matmul inputs' bytes.
+
+No Pallas kernel: with the "l1" metric the 2c+1 + d (1 + n_blocks) activations of a point (2049
+floats) must all exist before the norm, and a point tile of them does not fit in a GPU's shared
+memory at a useful tile size, so a kernel would need two forward passes plus a hand-written
+backward (custom_vjp) whose speed cannot be checked without a GPU. XLA fusion comes first; see
+BENCHMARKS.md ("Fused pose energy").
+
+`EnergyConfig` selects the implementation (`PolicyConfig.energy`); the default is the reference,
+unchanged until the GPU measurements say otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ndfjax import fields, vn
+from ndfjax.occnet import Latent, OccNetConfig
+
+IMPLS = ("reference", "fused")
+PRECISIONS = ("float32", "bf16")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnergyConfig:
+    """How the pose energy is computed (static: it shapes the computation).
+
+    Attributes:
+      impl: "reference" (`fields.pose_energy`, the default) or "fused" (this module).
+      precision: "float32": matmuls in the arrays' own dtype (float32 in use; float64 in x64
+        tests), at JAX's matmul precision setting; "bf16": the decoder's d x d matmuls in
+        bfloat16 with float32 accumulation ("fused" only).
+      point_chunk: "fused" only: query points per chunk (None: all points of a pose at once).
+      remat: "fused" only: recompute each chunk's activations in the backward pass
+        (`jax.checkpoint`) instead of storing them; only used with point_chunk.
+    """
+
+    impl: str = "reference"
+    precision: str = "float32"
+    point_chunk: int | None = None
+    remat: bool = True
+
+    def __post_init__(self):
+        if self.impl not in IMPLS:
+            raise ValueError(f"EnergyConfig.impl must be one of {IMPLS}, got {self.impl!r}.")
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"EnergyConfig.precision must be one of {PRECISIONS}, got {self.precision!r}."
+            )
+        if self.point_chunk is not None and self.point_chunk < 1:
+            raise ValueError(
+                f"EnergyConfig.point_chunk must be >= 1 or None, got {self.point_chunk}."
+            )
+        if self.impl == "reference" and (self.precision != "float32" or self.point_chunk):
+            raise ValueError(
+                "EnergyConfig: precision 'bf16' and point_chunk need impl='fused' (the reference "
+                f"is float32, unchunked); got precision={self.precision!r}, "
+                f"point_chunk={self.point_chunk}."
+            )
+
+
+class _Folded(NamedTuple):
+    """Per-latent constants of the decoder (computed once, shared by all poses and points).
+
+    Attributes:
+      z_t: (3, c) latent vectors, transposed: z p = p @ z_t.
+      z_inv: (c,) invariant features <z_c, (W z)_c> (the same for every point).
+      w_p2: (d,) fc_in's column for |p|^2.
+      A_t: (3, d) fc_in folded with z: (W_z z)^T.
+      b_in: (d,) fc_in's bias plus its z_inv part.
+      blocks: per ResNet block (W_0^T, b_0, W_1^T, b_1), weights (d, d) in the matmul dtype.
+    """
+
+    z_t: jax.Array
+    z_inv: jax.Array
+    w_p2: jax.Array
+    A_t: jax.Array
+    b_in: jax.Array
+    blocks: tuple
+
+
+def _fold(params: dict, cfg: OccNetConfig, latent: Latent, precision: str) -> _Folded:
+    dec = params["decoder"]
+    c = cfg.latent_dim
+    W_in, b_in = dec["fc_in"]["W"], dec["fc_in"]["b"]  # (d, 2c+1), (d,)
+    z = latent.z  # (c, 3)
+    z_inv = vn.vn_self_invariant(dec["z_in"], z)  # (c,)
+    w_dtype = jnp.bfloat16 if precision == "bf16" else W_in.dtype
+    blocks = tuple(
+        (
+            dec[f"block_{i}"]["fc_0"]["W"].T.astype(w_dtype),
+            dec[f"block_{i}"]["fc_0"]["b"],
+            dec[f"block_{i}"]["fc_1"]["W"].T.astype(w_dtype),
+            dec[f"block_{i}"]["fc_1"]["b"],
+        )
+        for i in range(cfg.n_decoder_blocks)
+    )
+    return _Folded(
+        z_t=z.T,
+        z_inv=z_inv,
+        w_p2=W_in[:, 0],
+        A_t=(W_in[:, 1 : c + 1] @ z).T,
+        b_in=W_in[:, c + 1 :] @ z_inv + b_in,
+        blocks=blocks,
+    )
+
+
+def _matmul(x: jax.Array, W_t: jax.Array) -> jax.Array:
+    """x (N, d_in) @ W_t (d_in, d_out); bf16 weights take bf16 inputs, accumulate in float32."""
+    if W_t.dtype == jnp.bfloat16:
+        return jnp.dot(x.astype(jnp.bfloat16), W_t, preferred_element_type=jnp.float32)
+    return x @ W_t
+
+
+def _pieces(folded: _Folded, cfg: OccNetConfig, p: jax.Array, layers: str) -> list:
+    """The descriptor's pieces of N points in the network frame p (N, 3), with target columns.
+
+    Returns:
+      [(activation, first target column)], activation (N, w) or (w,) for the point-independent
+      z_inv piece; concatenated in column order they are `occnet.descriptor_pieces`.
+    """
+    c, n_in, d = cfg.latent_dim, 2 * cfg.latent_dim + 1, cfg.decoder_hidden
+    p2 = jnp.sum(p * p, axis=-1, keepdims=True)  # (N, 1)
+    pieces = []
+    if layers != "last":
+        pieces += [(p2, 0), (p @ folded.z_t, 1), (folded.z_inv, 1 + c)]  # (N,1) (N,c) (c,)
+    if layers == "first":
+        return pieces
+    net = p2 * folded.w_p2 + p @ folded.A_t + folded.b_in  # (N, d) = fc_in(features)
+    if layers == "all":
+        pieces.append((net, n_in))
+    for i, (W0_t, b0, W1_t, b1) in enumerate(folded.blocks):
+        h = _matmul(jax.nn.relu(net), W0_t) + b0
+        net = net + _matmul(jax.nn.relu(h), W1_t) + b1  # float32 residual stream
+        if layers == "all":
+            pieces.append((net, n_in + d * (i + 1)))
+    if layers == "last":
+        pieces.append((net, 0))
+    return pieces
+
+
+def _chunk_sum(folded, cfg, layers, metric, p, target, weight):
+    """Sum over N points of the per-point distance terms (before the energy's mean).
+
+    Args:
+      p: (N, 3) points, network frame; target: (N, D); weight: (N,) 1 or 0 (padding).
+    """
+    pieces = _pieces(folded, cfg, p, layers)
+    sq = sum(jnp.sum(a * a, axis=-1) for a, _ in pieces)  # (N,) or () for z_inv, broadcast
+    is_zero = sq <= 0.0
+    # Double where: 1/sqrt(sq) and its gradient are infinite at sq = 0 (as vn.safe_normalize).
+    inv_norm = jnp.where(is_zero, 0.0, jax.lax.rsqrt(jnp.where(is_zero, 1.0, sq)))[:, None]
+    total = 0.0
+    for a, start in pieces:
+        diff = a * inv_norm - target[:, start : start + a.shape[-1]]  # (N, w)
+        total = total + jnp.sum((jnp.abs(diff) if metric == "l1" else diff * diff), axis=-1)
+    return jnp.sum(total * weight)
+
+
+def fused_pose_energy(
+    params: dict,
+    cfg: OccNetConfig,
+    latent: Latent,
+    T_world_q: jax.Array,
+    query_pts_q: jax.Array,
+    target: jax.Array,
+    metric: str = "l1",
+    layers: str = "all",
+    precision: str = "float32",
+    point_chunk: int | None = None,
+    remat: bool = True,
+) -> jax.Array:
+    """Energy of one pose, equal to `fields.pose_energy` up to float rounding (module docstring).
+
+    Args:
+      params: occnet parameters.
+      cfg: network sizes.
+      latent: encoding of the scene cloud P.
+      T_world_q: (4, 4) pose.
+      query_pts_q: (Q, 3) query points in frame q, metres.
+      target: (Q, D) target descriptors.
+      metric: "l1" or "l2" (see `fields.descriptor_distance`).
+      layers: "all", "first" or "last"; must match how target was built.
+      precision: "float32" or "bf16" (see `EnergyConfig`).
+      point_chunk: query points per chunk; None: all at once.
+      remat: recompute chunk activations in the backward pass (with point_chunk only).
+
+    Returns:
+      () energy.
+    """
+    if metric not in fields.METRICS:
+        raise ValueError(f"metric must be one of {fields.METRICS}, got {metric!r}.")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
+    fields.check_energy_args(cfg, T_world_q, query_pts_q, target, layers)
+    n_query, dim = target.shape
+    folded = _fold(params, cfg, latent, precision)
+    R_world_q, t_world_q = T_world_q[:3, :3], T_world_q[:3, 3]
+    # The same operations as occnet's decoder on query_pts_world, so float32 inputs agree bitwise.
+    p = (query_pts_q @ R_world_q.T + t_world_q - latent.center_world) * cfg.scale  # (Q, 3)
+
+    def chunk_sum(p, target, weight):
+        return _chunk_sum(folded, cfg, layers, metric, p, target, weight)
+
+    if point_chunk is None or point_chunk >= n_query:
+        total = chunk_sum(p, target, jnp.ones(n_query, p.dtype))
+    else:
+        n_chunks = math.ceil(n_query / point_chunk)
+        pad = n_chunks * point_chunk - n_query
+        weight = jnp.concatenate([jnp.ones(n_query, p.dtype), jnp.zeros(pad, p.dtype)])
+        p = jnp.pad(p, ((0, pad), (0, 0))).reshape(n_chunks, point_chunk, 3)
+        target = jnp.pad(target, ((0, pad), (0, 0))).reshape(n_chunks, point_chunk, dim)
+        body = jax.checkpoint(chunk_sum) if remat else chunk_sum
+
+        def step(acc, xs):
+            return acc + body(*xs), None
+
+        total, _ = jax.lax.scan(step, jnp.zeros((), p.dtype),
+                                (p, target, weight.reshape(n_chunks, point_chunk)))
+    if metric == "l1":
+        return total / (n_query * dim)
+    return total / n_query
+
+
+def pose_energy(
+    params: dict,
+    cfg: OccNetConfig,
+    latent: Latent,
+    T_world_q: jax.Array,
+    query_pts_q: jax.Array,
+    target: jax.Array,
+    metric: str = "l1",
+    layers: str = "all",
+    energy: EnergyConfig | None = None,
+) -> jax.Array:
+    """The pose energy by the implementation `energy` selects (None: the reference).
+
+    Args and returns as `fields.pose_energy`; energy: an `EnergyConfig`.
+    """
+    energy = energy or EnergyConfig()
+    if energy.impl == "reference":
+        return fields.pose_energy(params, cfg, latent, T_world_q, query_pts_q, target, metric,
+                                  layers)
+    return fused_pose_energy(params, cfg, latent, T_world_q, query_pts_q, target, metric, layers,
+                             energy.precision, energy.point_chunk, energy.remat)
+
+
+def batched_pose_energy(
+    params: dict,
+    cfg: OccNetConfig,
+    latent: Latent,
+    T_batch: jax.Array,
+    query_pts_q: jax.Array,
+    target: jax.Array,
+    metric: str = "l1",
+    layers: str = "all",
+    energy: EnergyConfig | None = None,
+    chunk_size: int | None = None,
+) -> jax.Array:
+    """Energies of B poses (B, 4, 4) -> (B,) by `energy`'s implementation.
+
+    As `fields.batched_pose_energy` (which the reference calls), chunk_size poses at a time.
+    """
+    energy = energy or EnergyConfig()
+    if energy.impl == "reference":
+        return fields.batched_pose_energy(params, cfg, latent, T_batch, query_pts_q, target,
+                                          metric, layers, chunk_size)
+    return fields.map_poses(
+        lambda T: pose_energy(params, cfg, latent, T, query_pts_q, target, metric, layers,
+                              energy),
+        T_batch, chunk_size)
