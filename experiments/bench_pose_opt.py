@@ -1,13 +1,32 @@
 """Benchmark of multi-start pose optimisation through the descriptor field.
 
-    python -m experiments.bench_pose_opt [--json PATH] [--quick] [--precision default,highest]
+    python -m experiments.bench_pose_opt [--json PATH] [--md PATH] [--quick]
+        [--precision default,highest] [--variants reference,fused,fused-bf16]
+        [--reference-json TORCH.jsonl] [--time-budget-s S]
 
 At the default network size (OccNetConfig()), a 1500-point cloud, 500 query points and 500 Adam
 iterations, times one full jitted optimisation (encoding the cloud once, then the multi-start
 solve; after compilation, median of a few runs) for M in {10, 100, 1000} starts, plus pruned
 variants (many starts for a few iterations, then the best few for the rest), and the energy of
-4096 poses (fields.batched_pose_energy). Each solve also reports its quality: the best final
-energy and the best pose's error to the true pose, so a speed trick that finds worse poses shows.
+4096 poses (batched_pose_energy). Each solve also reports its quality: the best final energy and
+the best pose's error to the true pose, so a speed trick that finds worse poses shows.
+
+Energy variants (`--variants`, `fused_energy.EnergyConfig`): "reference" (fields.pose_energy),
+"fused" (fused_energy, float32) and "fused-bf16" (bf16 matmuls, float32 accumulation); every row
+names its variant, so the three stand side by side. `--reference-json` takes the JSON lines of
+the original PyTorch loop (`bench_ndf_robot.py`, see the shared anchor's USE.md) measured in the
+same GPU call and puts its seconds beside the matching rows.
+
+Rooflines: each row gives its FLOP/s and bytes/s as fractions of the card's peaks (`ROOFLINES`,
+keyed by `jax.Device.device_kind`; an unknown device gets no fractions). FLOPs are counted
+analytically (`fused_energy.flops_per_point`: the matmuls, 2 per multiply-add; a value-and-
+gradient step counts twice the forward, since the backward's input-gradient products have the
+forward's shapes and no weight gradient is formed; remat's recomputation is not counted, it is
+overhead, not work). Bytes are XLA's own estimate (`compiled.cost_analysis()["bytes accessed"]`:
+operand and result bytes of every HLO op, cache-unaware) of one unchunked call: the energy call,
+or one value-and-gradient step of all starts times the iterations for a solve. The peak that
+applies is bf16 for "fused-bf16", TF32 for float32 at JAX's "default" matmul precision on a GPU
+and full float32 at "highest".
 
 The problem: an L-shaped cloud (no symmetry) P, query points at a pose T0 near it, target =
 pose_descriptor(P, T0); the cloud is then moved by a random rigid A and the optimiser must find
@@ -16,9 +35,9 @@ has O(1) norm (at the plain init |z| ~ 1e-4 and the field is almost blind to rot
 tests/test_pose_opt.py); its energy landscape is not a trained network's, but the cost per
 iteration is exactly the trained network's.
 
-Matmul precision: at JAX's "default" precision, float32 matmuls on recent NVIDIA GPUs may run in
-TF32 (10-bit mantissa inputs, per the JAX docs); "highest" forces full float32. Both are measured
-by default and printed per row.
+Rows run in order of importance (the energy, 10 starts, 1000 starts, 100 starts, pruned) and the
+JSON is rewritten after every row, so a run cut short by `--time-budget-s` (rows not started in
+time are recorded as skipped) or by a timeout keeps what it measured.
 """
 
 from __future__ import annotations
@@ -26,6 +45,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import time
 
@@ -33,11 +53,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import fields, occnet, pose_opt, se3
+from ndfjax import fields, fused_energy, occnet, pose_opt, se3
+from ndfjax.fused_energy import EnergyConfig
 
-# Targets of the project and the reference PyTorch implementation's numbers on an H100.
-TARGETS = {"10 starts": "<= 0.3 s", "1000 starts": "<= 5 s", "4096-pose energy": "<= 15 ms"}
-REFERENCE_H100 = {10: "5.8 s", 100: "37 s", 1000: "OOM"}
+# Issue 19's targets on the H100, seconds.
+TARGETS_S = {"energy 4096": 0.008, "starts 10": 0.15, "starts 1000": 4.0}
+# Peak rates of the cards, from NVIDIA's datasheets (dense tensor-core FLOP/s, no sparsity;
+# HBM bytes/s). H100 SXM5 and H200 share the compute peaks; the H200's memory is faster.
+ROOFLINES = {
+    "NVIDIA H100 80GB HBM3": dict(bf16=989e12, tf32=495e12, fp32=67e12, hbm=3.35e12),
+    "NVIDIA H200": dict(bf16=989e12, tf32=495e12, fp32=67e12, hbm=4.8e12),
+}
+VARIANTS = {
+    "reference": EnergyConfig(),
+    "fused": EnergyConfig(impl="fused"),
+    "fused-bf16": EnergyConfig(impl="fused", precision="bf16"),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,20 +84,34 @@ class BenchConfig:
       pruned: (n_starts, prune_to, prune_after) variants.
       n_energy_poses: batch size of the batched energy timing.
       repeats: timed runs per row (after one compile+warm-up run); the median is reported.
-      precisions: jax.default_matmul_precision values to measure.
+      precisions: jax.default_matmul_precision values to measure ("fused-bf16" runs under the
+        first only: its matmuls are bf16 whatever the setting).
+      variants: energy implementations, keys of VARIANTS.
+      point_chunk: EnergyConfig.point_chunk of the fused variants (None: unchunked).
       lr: Adam learning rate.
+      time_budget_s: rows not started within this many seconds are recorded as skipped.
+      cost_analysis: also compile each row's unchunked step for XLA's byte (and FLOP) counts.
     """
 
     net: occnet.OccNetConfig = dataclasses.field(default_factory=occnet.OccNetConfig)
     n_points: int = 1500
     n_query: int = 500
     n_iters: int = 500
-    starts: tuple[int, ...] = (10, 100, 1000)
-    pruned: tuple[tuple[int, int, int], ...] = ((100, 10, 50), (1000, 10, 50), (1000, 10, 25))
+    starts: tuple[int, ...] = (10, 1000, 100)
+    pruned: tuple[tuple[int, int, int], ...] = ((1000, 10, 25), (1000, 10, 50), (100, 10, 50))
     n_energy_poses: int = 4096
     repeats: int = 3
     precisions: tuple[str, ...] = ("default", "highest")
+    variants: tuple[str, ...] = ("reference", "fused", "fused-bf16")
+    point_chunk: int | None = None
     lr: float = 1e-2
+    time_budget_s: float | None = None
+    cost_analysis: bool = True
+
+    def __post_init__(self):
+        unknown = [v for v in self.variants if v not in VARIANTS]
+        if unknown:
+            raise ValueError(f"unknown variants {unknown}; choose from {sorted(VARIANTS)}.")
 
     @classmethod
     def quick(cls) -> BenchConfig:
@@ -84,6 +129,76 @@ class BenchConfig:
         )
 
 
+def energy_config(variant: str, point_chunk: int | None = None) -> EnergyConfig:
+    """The EnergyConfig of a variant; point_chunk applies to the fused ones."""
+    cfg = VARIANTS[variant]
+    return dataclasses.replace(cfg, point_chunk=point_chunk) if cfg.impl == "fused" else cfg
+
+
+def peak_flops(device_kind: str, variant: str, precision: str, platform: str) -> float | None:
+    """The roofline FLOP/s that applies to a row, or None (unknown device, or not a GPU)."""
+    roof = ROOFLINES.get(device_kind)
+    if roof is None or platform != "gpu":
+        return None
+    if VARIANTS[variant].precision == "bf16":
+        return roof["bf16"]
+    return roof["fp32"] if precision in ("highest", "float32") else roof["tf32"]
+
+
+def roofline_fractions(row: dict, device_kind: str, platform: str) -> dict:
+    """FLOP/s and bytes/s of a timed row (from flops / xla_bytes), and as fractions of the
+    card's peaks where the card is known (flop_frac, bytes_frac)."""
+    out = {}
+    secs = row.get("seconds")
+    if not secs:
+        return out
+    if row.get("flops"):
+        out["flop_per_s"] = row["flops"] / secs
+        peak = peak_flops(device_kind, row["variant"], row["precision"], platform)
+        if peak:
+            out["flop_frac"] = out["flop_per_s"] / peak
+    if row.get("xla_bytes"):
+        out["bytes_per_s"] = row["xla_bytes"] / secs
+        roof = ROOFLINES.get(device_kind)
+        if roof and platform == "gpu":
+            out["bytes_frac"] = out["bytes_per_s"] / roof["hbm"]
+    return out
+
+
+def solve_flops(net: occnet.OccNetConfig, impl: str, n_query: int, n_iters: int, n_starts: int,
+                prune_to: int | None = None, prune_after: int | None = None) -> float:
+    """Analytic FLOPs of one solve: value-and-gradient steps (2x forward) and energy calls."""
+    per_point = fused_energy.flops_per_point(net, impl)
+    if prune_to is None:
+        steps, evals = n_starts * n_iters, n_starts
+    else:
+        steps = n_starts * prune_after + prune_to * (n_iters - prune_after)
+        evals = n_starts + prune_to
+    return float(per_point * n_query * (2 * steps + evals))
+
+
+def read_reference_rows(path: str | None) -> list[dict]:
+    """The JSON lines of bench_ndf_robot.py (the PyTorch loop), as rows; [] without a file."""
+    if not path:
+        return []
+    if not os.path.isfile(path):
+        print(f"reference file {path} not found: no PyTorch rows")
+        return []
+    rows = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if not line.startswith("{"):
+                continue
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if "n_inits" in r:
+                rows.append(dict(kind="reference_pytorch", **r))
+    return rows
+
+
 def _l_shape(rng: np.random.Generator, n: int, size_m: float = 0.12) -> np.ndarray:
     """(n, 3) points filling an L-shaped block about size_m across."""
     s = size_m / 0.12
@@ -92,26 +207,35 @@ def _l_shape(rng: np.random.Generator, n: int, size_m: float = 0.12) -> np.ndarr
     return np.concatenate([a, b]).astype(np.float32)
 
 
-def _problem(cfg: BenchConfig, seed: int = 0):
+def problem(net: occnet.OccNetConfig, n_points: int, n_query: int, seed: int = 0):
     """Network params, moved cloud, query points, target, true pose."""
     rng = np.random.default_rng(seed)
-    params = occnet.init(jax.random.key(seed), cfg.net)
-    cloud_obj = jnp.asarray(_l_shape(rng, cfg.n_points))
-    z = occnet.encode(params, cfg.net, cloud_obj).z
+    params = occnet.init(jax.random.key(seed), net)
+    cloud_obj = jnp.asarray(_l_shape(rng, n_points))
+    z = occnet.encode(params, net, cloud_obj).z
     gain = 1.0 / float(jnp.mean(jnp.linalg.norm(z, axis=1)))
     params["encoder"]["fc_c"]["W"] = params["encoder"]["fc_c"]["W"] * gain
-    query_pts_q = jnp.asarray(rng.uniform(-0.05, 0.05, (cfg.n_query, 3)), jnp.float32)
+    query_pts_q = jnp.asarray(rng.uniform(-0.05, 0.05, (n_query, 3)), jnp.float32)
     key_T0, key_A = jax.random.split(jax.random.key(seed + 1))
     T_obj_q = se3.make_T(se3.random_rotation(key_T0), jnp.array([0.06, 0.02, 0.05]))
-    latent_obj = occnet.encode(params, cfg.net, cloud_obj)
-    target = fields.pose_descriptor(params, cfg.net, latent_obj, T_obj_q, query_pts_q)
+    latent_obj = occnet.encode(params, net, cloud_obj)
+    target = fields.pose_descriptor(params, net, latent_obj, T_obj_q, query_pts_q)
     T_world_obj = se3.make_T(se3.random_rotation(key_A), jnp.array([0.1, -0.2, 0.15]))
     cloud_world = se3.transform_points(T_world_obj, cloud_obj)
     return params, cloud_world, query_pts_q, target, T_world_obj @ T_obj_q
 
 
-def _median_time(fn, args_per_run) -> tuple[float, object]:
-    out = jax.block_until_ready(fn(*args_per_run[0]))  # compile + warm-up
+def random_poses(center: jax.Array, n: int, seed: int = 99) -> jax.Array:
+    """(n, 4, 4) random rotations, translations ~5 cm around center."""
+    key_R, key_t = jax.random.split(jax.random.key(seed))
+    R = jax.vmap(se3.random_rotation)(jax.random.split(key_R, n))
+    t = center + 0.05 * jax.random.normal(key_t, (n, 3))
+    return jax.vmap(se3.make_T)(R, t)
+
+
+def median_time(fn, args_per_run) -> tuple[float, object]:
+    """Median wall time of fn over args_per_run[1:], after a compile + warm-up on [0]."""
+    out = jax.block_until_ready(fn(*args_per_run[0]))
     times = []
     for args in args_per_run[1:]:
         t0 = time.perf_counter()
@@ -120,20 +244,124 @@ def _median_time(fn, args_per_run) -> tuple[float, object]:
     return statistics.median(times), out
 
 
-def _solve_fn(params, net_cfg: occnet.OccNetConfig, opt_cfg: pose_opt.PoseOptConfig):
+def xla_cost(jitted, *args) -> dict:
+    """XLA's flops / bytes accessed of jitted(*args) (compiled once more); {} if unavailable."""
+    try:
+        ca = jitted.lower(*args).compile().cost_analysis()
+    except Exception as e:  # noqa: BLE001 - an estimate only; the timing stands without it
+        print(f"  cost analysis failed: {type(e).__name__}: {e}"[:200])
+        return {}
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    out = {}
+    if ca and ca.get("flops") is not None:
+        out["xla_flops"] = float(ca["flops"])
+    if ca and ca.get("bytes accessed") is not None:
+        out["xla_bytes"] = float(ca["bytes accessed"])
+    return out
+
+
+def _solve_fn(params, net, opt_cfg: pose_opt.PoseOptConfig, energy: EnergyConfig):
     @jax.jit
     def solve(cloud_world, query_pts_q, target, key):
-        latent = occnet.encode(params, net_cfg, cloud_world)
+        latent = occnet.encode(params, net, cloud_world)
 
         def energy_fn(T_world_q):
-            return fields.pose_energy(params, net_cfg, latent, T_world_q, query_pts_q, target)
+            return fused_energy.pose_energy(params, net, latent, T_world_q, query_pts_q, target,
+                                            energy=energy)
 
         return pose_opt.optimize_poses(energy_fn, key, latent.center_world, opt_cfg)
 
     return solve
 
 
-def main(cfg: BenchConfig, json_path: str | None = None) -> list[dict]:
+def _step_cost(params, net, latent, query_pts_q, target, energy: EnergyConfig, n: int) -> dict:
+    """XLA cost of one value-and-gradient step of n starts, unchunked (see the module doc)."""
+    energy = dataclasses.replace(energy, point_chunk=None) if energy.impl == "fused" else energy
+    step = jax.jit(jax.vmap(jax.value_and_grad(
+        lambda T: fused_energy.pose_energy(params, net, latent, T, query_pts_q, target,
+                                           energy=energy))))
+    return xla_cost(step, random_poses(latent.center_world, n))
+
+
+def _energy_row(cfg, prob, latent, variant, precision) -> dict:
+    params, cloud_world, query_pts_q, target, _ = prob
+    energy = energy_config(variant, cfg.point_chunk)
+    B = cfg.n_energy_poses
+    T_batch = random_poses(jnp.mean(cloud_world, 0), B)
+
+    @jax.jit
+    def energies(latent, T_batch):
+        return fused_energy.batched_pose_energy(params, cfg.net, latent, T_batch, query_pts_q,
+                                                target, energy=energy)
+
+    secs, _ = median_time(energies, [(latent, T_batch)] * (cfg.repeats + 1))
+    row = dict(kind="energy", n_poses=B, seconds=secs,
+               flops=float(fused_energy.flops_per_point(cfg.net, energy.impl) * B * cfg.n_query))
+    if cfg.cost_analysis:
+        unchunked = dataclasses.replace(energy, point_chunk=None) if energy.impl == "fused" \
+            else energy
+        row.update(xla_cost(jax.jit(lambda lat, Tb: fused_energy.batched_pose_energy(
+            params, cfg.net, lat, Tb, query_pts_q, target, energy=unchunked)), latent, T_batch))
+    return row
+
+
+def _solve_row(cfg, prob, latent, variant, m, prune_to, prune_after) -> dict:
+    params, cloud_world, query_pts_q, target, T_true = prob
+    energy = energy_config(variant, cfg.point_chunk)
+    opt_cfg = pose_opt.PoseOptConfig(n_starts=m, n_iters=cfg.n_iters, lr=cfg.lr,
+                                     prune_to=prune_to, prune_after=prune_after or 50)
+    solve = _solve_fn(params, cfg.net, opt_cfg, energy)
+    args = [(cloud_world, query_pts_q, target, jax.random.key(10 + r))
+            for r in range(cfg.repeats + 1)]
+    secs, res = median_time(solve, args)
+    row = dict(
+        kind="solve", n_starts=m, prune_to=prune_to, prune_after=prune_after, seconds=secs,
+        ms_per_iter=1000 * secs / cfg.n_iters, best_energy=float(res.best_energy),
+        best_rot_err_deg=float(np.degrees(se3.geodesic_distance(res.best_T[:3, :3],
+                                                                T_true[:3, :3]))),
+        best_trans_err_mm=1000 * float(jnp.linalg.norm(res.best_T[:3, 3] - T_true[:3, 3])),
+        flops=solve_flops(cfg.net, energy.impl, cfg.n_query, cfg.n_iters, m, prune_to,
+                          prune_after),
+    )
+    if cfg.cost_analysis and prune_to is None:
+        step = _step_cost(params, cfg.net, latent, query_pts_q, target, energy, m)
+        row.update({k: v * cfg.n_iters for k, v in step.items()})
+    return row
+
+
+def _row_label(r: dict) -> str:
+    if r["kind"] == "energy":
+        return f"energy {r['n_poses']}"
+    if r.get("prune_to") is None:
+        return f"starts {r['n_starts']}"
+    return f"{r['n_starts']}->{r['prune_to']}@{r['prune_after']}"
+
+
+def _write_json(path: str | None, payload: dict) -> None:
+    if not path:
+        return
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=2, default=str)
+    os.replace(tmp, path)
+
+
+def _jobs(cfg: BenchConfig):
+    """(precision, variant, kind, args) in the order they run (most important first)."""
+    sizes = [("energy", None)] + [("solve", (m, None, None)) for m in cfg.starts]
+    sizes += [("solve", p) for p in cfg.pruned]
+    for kind, size in sizes:
+        for i, precision in enumerate(cfg.precisions):
+            for variant in cfg.variants:
+                if VARIANTS[variant].precision == "bf16" and i > 0:
+                    continue
+                yield precision, variant, kind, size
+
+
+def main(cfg: BenchConfig, json_path: str | None = None, md_path: str | None = None,
+         reference_json: str | None = None) -> list[dict]:
+    t_start = time.perf_counter()
     device = jax.devices()[0]
     print(f"device: {device.platform} / {device.device_kind}; jax {jax.__version__}")
     print(
@@ -141,144 +369,144 @@ def main(cfg: BenchConfig, json_path: str | None = None) -> list[dict]:
         f"{cfg.net.n_decoder_blocks}; cloud {cfg.n_points} pts, {cfg.n_query} query pts, "
         f"{cfg.n_iters} iterations, median of {cfg.repeats} runs after compilation"
     )
-    params, cloud_world, query_pts_q, target, T_true = _problem(cfg)
-    rows = []
-    variants = [(m, None, None) for m in cfg.starts] + list(cfg.pruned)
-    for precision in cfg.precisions:
-        with jax.default_matmul_precision(precision):
-            for m, prune_to, prune_after in variants:
-                opt_cfg = pose_opt.PoseOptConfig(
-                    n_starts=m,
-                    n_iters=cfg.n_iters,
-                    lr=cfg.lr,
-                    prune_to=prune_to,
-                    prune_after=prune_after if prune_after is not None else 50,
-                )
-                solve = _solve_fn(params, cfg.net, opt_cfg)
-                args = [
-                    (cloud_world, query_pts_q, target, jax.random.key(10 + r))
-                    for r in range(cfg.repeats + 1)
-                ]
-                try:
-                    secs, res = _median_time(solve, args)
-                except Exception as e:  # noqa: BLE001 - report OOM and go on
-                    print(f"M={m} prune_to={prune_to}: failed: {type(e).__name__}: {e}"[:300])
-                    rows.append(
-                        dict(
-                            kind="solve",
-                            precision=precision,
-                            n_starts=m,
-                            prune_to=prune_to,
-                            prune_after=prune_after,
-                            error=str(e)[:300],
-                        )
-                    )
-                    continue
-                rot_deg = float(
-                    np.degrees(se3.geodesic_distance(res.best_T[:3, :3], T_true[:3, :3]))
-                )
-                trans_mm = 1000 * float(jnp.linalg.norm(res.best_T[:3, 3] - T_true[:3, 3]))
-                rows.append(
-                    dict(
-                        kind="solve",
-                        precision=precision,
-                        n_starts=m,
-                        prune_to=prune_to,
-                        prune_after=prune_after,
-                        seconds=secs,
-                        ms_per_iter=1000 * secs / cfg.n_iters,
-                        best_energy=float(res.best_energy),
-                        best_rot_err_deg=rot_deg,
-                        best_trans_err_mm=trans_mm,
-                    )
-                )
-                r = rows[-1]
-                label = f"{m}" if prune_to is None else f"{m}->{prune_to}@{prune_after}"
-                print(
-                    f"  [{precision:>7}] M={label:>14}: {secs:8.4f} s"
-                    f"  {r['ms_per_iter']:8.3f} ms/it"
-                    f"  best E {r['best_energy']:.4g}  err {rot_deg:.2f} deg {trans_mm:.2f} mm",
-                    flush=True,
-                )
-
-            # Energy of a batch of poses (one jitted call).
-            key_R, key_t = jax.random.split(jax.random.key(99))
-            B = cfg.n_energy_poses
-            R = jax.vmap(se3.random_rotation)(jax.random.split(key_R, B))
-            t = jnp.mean(cloud_world, 0) + 0.05 * jax.random.normal(key_t, (B, 3))
-            T_batch = jax.vmap(se3.make_T)(R, t)
-
-            # The cloud is encoded once beforehand: this times only the B pose energies.
-            latent = jax.jit(lambda c: occnet.encode(params, cfg.net, c))(cloud_world)
-
-            @jax.jit
-            def energies(latent, T_batch):
-                return fields.batched_pose_energy(
-                    params, cfg.net, latent, T_batch, query_pts_q, target
-                )
-
-            try:
-                secs, _ = _median_time(energies, [(latent, T_batch)] * (cfg.repeats + 1))
-                rows.append(dict(kind="energy", precision=precision, n_poses=B, seconds=secs))
-                print(f"  [{precision:>7}] energy of {B} poses: {1000 * secs:.3f} ms")
-            except Exception as e:  # noqa: BLE001
-                print(f"energy of {B} poses failed: {type(e).__name__}: {e}"[:300])
-                rows.append(dict(kind="energy", precision=precision, n_poses=B, error=str(e)[:300]))
-
-    _print_table(rows, device.device_kind)
+    prob = problem(cfg.net, cfg.n_points, cfg.n_query)
+    params, cloud_world = prob[0], prob[1]
+    latent = jax.jit(lambda c: occnet.encode(params, cfg.net, c))(cloud_world)
+    rows = read_reference_rows(reference_json)
+    payload = dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
+                   config=dataclasses.asdict(cfg), rooflines=ROOFLINES, targets_s=TARGETS_S,
+                   rows=rows)
+    for precision, variant, kind, size in _jobs(cfg):
+        base = dict(variant=variant, impl=VARIANTS[variant].impl,
+                    dtype=VARIANTS[variant].precision, precision=precision,
+                    point_chunk=cfg.point_chunk if VARIANTS[variant].impl == "fused" else None)
+        if kind == "solve":
+            base.update(kind="solve", n_starts=size[0], prune_to=size[1], prune_after=size[2])
+        else:
+            base.update(kind="energy", n_poses=cfg.n_energy_poses)
+        elapsed = time.perf_counter() - t_start
+        if cfg.time_budget_s is not None and elapsed > cfg.time_budget_s:
+            rows.append(dict(base, skipped=f"time budget {cfg.time_budget_s} s spent"))
+            continue
+        try:
+            with jax.default_matmul_precision(precision):
+                if kind == "energy":
+                    r = _energy_row(cfg, prob, latent, variant, precision)
+                else:
+                    r = _solve_row(cfg, prob, latent, variant, *size)
+        except Exception as e:  # noqa: BLE001 - report OOM and go on
+            msg = f"{type(e).__name__}: {e}"
+            print(f"  [{precision:>7}] {variant:>10} {_row_label(base)}: failed: {msg}"[:300])
+            rows.append(dict(base, error=msg[:300]))
+            _write_json(json_path, payload)
+            continue
+        r = dict(base, **r)
+        r.update(roofline_fractions(r, device.device_kind, device.platform))
+        target = TARGETS_S.get(_row_label(r))
+        if target is not None:
+            r["target_s"], r["target_met"] = target, r["seconds"] <= target
+        rows.append(r)
+        quality = (f"  best E {r['best_energy']:.4g}  err {r['best_rot_err_deg']:.2f} deg "
+                   f"{r['best_trans_err_mm']:.2f} mm" if kind == "solve" else "")
+        frac = f"  {100 * r['flop_frac']:.1f} % of peak FLOP/s" if "flop_frac" in r else ""
+        print(f"  [{precision:>7}] {variant:>10} {_row_label(r):>16}: {r['seconds']:9.4f} s"
+              f"{quality}{frac}", flush=True)
+        _write_json(json_path, payload)
+    table = markdown_table(rows, device.device_kind)
+    print("\n" + table)
+    _write_json(json_path, payload)
     if json_path:
-        with open(json_path, "w") as f:
-            json.dump(
-                dict(device=device.device_kind, config=dataclasses.asdict(cfg), rows=rows),
-                f,
-                indent=2,
-                default=str,
-            )
         print(f"wrote {json_path}")
+    if md_path:
+        with open(f"{md_path}.tmp", "w") as f:
+            f.write(table + "\n")
+        os.replace(f"{md_path}.tmp", md_path)
     return rows
 
 
-def _print_table(rows: list[dict], device_kind: str) -> None:
-    print(
-        f"\n| precision | M | seconds | ms/iter | best E | rot err deg | trans err mm | target "
-        f"| reference PyTorch (H100) |   [{device_kind}]"
-    )
-    print("|---|---|---|---|---|---|---|---|---|")
+def _fmt(x, spec: str) -> str:
+    return "" if x is None else format(x, spec)
+
+
+def markdown_table(rows: list[dict], device_kind: str) -> str:
+    """The rows as a Markdown table, the PyTorch loop's seconds beside matching solves."""
+    ref = {(r["n_inits"], bool(r.get("tf32"))): r for r in rows if r["kind"] == "reference_pytorch"}
+
+    def ref_cell(r):
+        if r["kind"] != "solve" or r.get("prune_to") is not None:
+            return ""
+        cells = []
+        for tf32, name in ((False, "fp32"), (True, "TF32")):
+            x = ref.get((r["n_starts"], tf32))
+            if x is not None:
+                cells.append(f"{name} {x['seconds']:.3g} s" if "seconds" in x
+                             else f"{name} {x.get('error', 'failed')}")
+        return ", ".join(cells)
+
+    lines = [
+        f"Device: {device_kind}",
+        "",
+        "| variant | matmul precision | row | seconds | ms/iter | best E | rot err deg "
+        "| trans err mm | % peak FLOP/s | % HBM bytes/s (XLA est.) | target | PyTorch loop, "
+        "same run |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        if "error" in r:
-            n = r.get("n_starts", r.get("n_poses"))
-            print(f"| {r['precision']} | {n} | failed | | | | | |")
+        if r["kind"] == "reference_pytorch":
             continue
-        if r["kind"] == "solve":
-            m = r["n_starts"]
-            label = f"{m}" if r["prune_to"] is None else f"{m}->{r['prune_to']}@{r['prune_after']}"
-            target = {10: TARGETS["10 starts"], 1000: TARGETS["1000 starts"]}.get(m, "")
-            ref = REFERENCE_H100.get(m, "") if r["prune_to"] is None else ""
-            print(
-                f"| {r['precision']} | {label} | {r['seconds']:.4f} | {r['ms_per_iter']:.3f} | "
-                f"{r['best_energy']:.4g} | {r['best_rot_err_deg']:.2f} | "
-                f"{r['best_trans_err_mm']:.2f} | {target} | {ref} |"
-            )
-        else:
-            print(
-                f"| {r['precision']} | {r['n_poses']} poses (energy) | {r['seconds']:.4f} | | | |"
-                " "
-                f"| {TARGETS['4096-pose energy']} | |"
-            )
+        label = _row_label(r)
+        if "seconds" not in r:
+            why = r.get("skipped") or f"failed: {r.get('error', '')[:60]}"
+            lines.append(f"| {r['variant']} | {r['precision']} | {label} | {why} "
+                         "| | | | | | | | |")
+            continue
+        target = ""
+        if "target_s" in r:
+            target = f"<= {r['target_s']:g} s ({'met' if r['target_met'] else 'missed'})"
+        flop_pct = _fmt(100 * r["flop_frac"] if "flop_frac" in r else None, ".1f")
+        bytes_pct = _fmt(100 * r["bytes_frac"] if "bytes_frac" in r else None, ".1f")
+        lines.append(
+            f"| {r['variant']} | {r['precision']} | {label} | {r['seconds']:.4f} "
+            f"| {_fmt(r.get('ms_per_iter'), '.3f')} | {_fmt(r.get('best_energy'), '.4g')} "
+            f"| {_fmt(r.get('best_rot_err_deg'), '.2f')} "
+            f"| {_fmt(r.get('best_trans_err_mm'), '.2f')} "
+            f"| {flop_pct} | {bytes_pct} | {target} | {ref_cell(r)} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", default=None, help="write the results to this JSON file")
+    parser.add_argument("--md", default=None, help="write the Markdown table to this file")
     parser.add_argument("--quick", action="store_true", help="tiny config (CPU smoke test)")
     parser.add_argument(
         "--precision", default=None, help="comma-separated matmul precisions, e.g. default,highest"
     )
+    parser.add_argument("--variants", default=None,
+                        help=f"comma-separated energy variants from {sorted(VARIANTS)}")
+    parser.add_argument("--point-chunk", type=int, default=None,
+                        help="query points per chunk in the fused variants (default: unchunked)")
+    parser.add_argument("--starts", default=None, help="comma-separated unpruned M values")
+    parser.add_argument("--no-pruned", action="store_true", help="skip the pruned rows")
+    parser.add_argument("--no-cost-analysis", action="store_true",
+                        help="skip XLA's byte counts (one compilation less per row)")
+    parser.add_argument("--reference-json", default=None,
+                        help="JSON lines of the PyTorch loop (bench_ndf_robot.py), same run")
+    parser.add_argument("--time-budget-s", type=float, default=None)
     parser.add_argument("--repeats", type=int, default=None)
     a = parser.parse_args()
     config = BenchConfig.quick() if a.quick else BenchConfig()
+    over = {}
     if a.precision:
-        config = dataclasses.replace(config, precisions=tuple(a.precision.split(",")))
+        over["precisions"] = tuple(a.precision.split(","))
+    if a.variants:
+        over["variants"] = tuple(a.variants.split(","))
+    if a.starts:
+        over["starts"] = tuple(int(m) for m in a.starts.split(","))
+    if a.no_pruned:
+        over["pruned"] = ()
     if a.repeats:
-        config = dataclasses.replace(config, repeats=a.repeats)
-    main(config, a.json)
+        over["repeats"] = a.repeats
+    over.update(point_chunk=a.point_chunk, time_budget_s=a.time_budget_s,
+                cost_analysis=not a.no_cost_analysis)
+    main(dataclasses.replace(config, **over), a.json, a.md, a.reference_json)

@@ -298,3 +298,34 @@ def batched_pose_energy(
         lambda T: pose_energy(params, cfg, latent, T, query_pts_q, target, metric, layers,
                               energy),
         T_batch, chunk_size)
+
+
+def flops_per_point(cfg: OccNetConfig, impl: str = "reference", layers: str = "all") -> int:
+    """Matmul FLOPs (2 per multiply-add) of one query point's energy term, forward pass.
+
+    With c = latent_dim, d = decoder_hidden, n = n_decoder_blocks:
+      z p: 2 * 3c (the first piece; also fc_in's input in the reference);
+      fc_in: 2 * (2c + 1) * d in the reference, 2 * 3 * d folded ("fused");
+      blocks: n * 2 * (2 * d^2).
+    layers="first" needs z p only, "last" skips z p in the fused form. Elementwise work (ReLU,
+    norm, distance) is left out: ~2049 x a few operations, about 1 % at defaults. At defaults
+    the reference counts 1,574,912 and the fused form 1,313,792 FLOPs per point.
+
+    Args:
+      cfg: network sizes.
+      impl: "reference" or "fused".
+      layers: "all", "first" or "last".
+
+    Returns:
+      FLOPs per point.
+    """
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}.")
+    c, d, n = cfg.latent_dim, cfg.decoder_hidden, cfg.n_decoder_blocks
+    zp = 2 * 3 * c
+    if layers == "first":
+        return zp
+    blocks = n * 2 * 2 * d * d
+    if impl == "reference":
+        return zp + 2 * (2 * c + 1) * d + blocks
+    return (0 if layers == "last" else zp) + 2 * 3 * d + blocks
