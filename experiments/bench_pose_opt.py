@@ -210,16 +210,18 @@ def _l_shape(rng: np.random.Generator, n: int, size_m: float = 0.12) -> np.ndarr
 def problem(net: occnet.OccNetConfig, n_points: int, n_query: int, seed: int = 0):
     """Network params, moved cloud, query points, target, true pose."""
     rng = np.random.default_rng(seed)
-    params = occnet.init(jax.random.key(seed), net)
+    params = jax.jit(occnet.init, static_argnums=1)(jax.random.key(seed), net)
     cloud_obj = jnp.asarray(_l_shape(rng, n_points))
-    z = occnet.encode(params, net, cloud_obj).z
+    encode = jax.jit(lambda p, c: occnet.encode(p, net, c))
+    z = encode(params, cloud_obj).z
     gain = 1.0 / float(jnp.mean(jnp.linalg.norm(z, axis=1)))
     params["encoder"]["fc_c"]["W"] = params["encoder"]["fc_c"]["W"] * gain
     query_pts_q = jnp.asarray(rng.uniform(-0.05, 0.05, (n_query, 3)), jnp.float32)
     key_T0, key_A = jax.random.split(jax.random.key(seed + 1))
     T_obj_q = se3.make_T(se3.random_rotation(key_T0), jnp.array([0.06, 0.02, 0.05]))
-    latent_obj = occnet.encode(params, net, cloud_obj)
-    target = fields.pose_descriptor(params, net, latent_obj, T_obj_q, query_pts_q)
+    latent_obj = encode(params, cloud_obj)
+    target = jax.jit(lambda p, lat, T, q: fields.pose_descriptor(p, net, lat, T, q))(
+        params, latent_obj, T_obj_q, query_pts_q)
     T_world_obj = se3.make_T(se3.random_rotation(key_A), jnp.array([0.1, -0.2, 0.15]))
     cloud_world = se3.transform_points(T_world_obj, cloud_obj)
     return params, cloud_world, query_pts_q, target, T_world_obj @ T_obj_q

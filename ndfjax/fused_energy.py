@@ -137,8 +137,38 @@ def _fold(params: dict, cfg: OccNetConfig, latent: Latent, precision: str) -> _F
 def _matmul(x: jax.Array, W_t: jax.Array) -> jax.Array:
     """x (N, d_in) @ W_t (d_in, d_out); bf16 weights take bf16 inputs, accumulate in float32."""
     if W_t.dtype == jnp.bfloat16:
-        return jnp.dot(x.astype(jnp.bfloat16), W_t, preferred_element_type=jnp.float32)
+        return _matmul_bf16(x, W_t)
     return x @ W_t
+
+
+def _dot_bf16(a: jax.Array, b: jax.Array) -> jax.Array:
+    return jnp.dot(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16),
+                   preferred_element_type=jnp.float32)
+
+
+@jax.custom_vjp
+def _matmul_bf16(x: jax.Array, W_t: jax.Array) -> jax.Array:
+    """float32 x (N, d_in) @ bf16 W_t (d_in, d_out) -> float32, bf16 products.
+
+    A custom VJP so that the backward products are bf16 as well: JAX's own transpose of a
+    bf16 x bf16 -> float32 product multiplies the float32 cotangent by the bf16 weights, which a
+    GPU runs as a float32 (or TF32) product, and rounds the input's cotangent to bf16.
+    """
+    return _dot_bf16(x, W_t)
+
+
+def _matmul_bf16_fwd(x, W_t):
+    return _dot_bf16(x, W_t), (x.astype(jnp.bfloat16), W_t)
+
+
+def _matmul_bf16_bwd(res, g):
+    x_bf16, W_t = res
+    g_x = _dot_bf16(g, W_t.T)  # (N, d_in) float32
+    g_W = _dot_bf16(x_bf16.T, g).astype(W_t.dtype)  # (d_in, d_out); dropped unless needed
+    return g_x, g_W
+
+
+_matmul_bf16.defvjp(_matmul_bf16_fwd, _matmul_bf16_bwd)
 
 
 def _pieces(folded: _Folded, cfg: OccNetConfig, p: jax.Array, layers: str) -> list:
