@@ -37,6 +37,8 @@ def row_label(cfg: dict) -> str:
         parts.append(f"demos-{cfg['n_demos']}")
     if cfg.get("random_weights"):
         parts.append("random-weights")
+    if cfg.get("energy"):
+        parts.append(f"energy-{cfg['energy']}")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

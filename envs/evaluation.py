@@ -449,6 +449,8 @@ class EvalConfig:
         demos used (the first n).
       random_weights: the network with freshly initialised weights (key 0) in place of the
         trained ones (the paper's "random weights" row).
+      energy: how the solve computes pose energies, a key of `ndfjax.fused_energy.VARIANTS`
+        ("reference", "fused", "fused-bf16"; None: the preset's, the reference).
     """
 
     task: str = "mug"
@@ -478,10 +480,16 @@ class EvalConfig:
     query_scale: float | None = None
     n_demos: int | None = None
     random_weights: bool = False
+    energy: str | None = None
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"EvalConfig.method={self.method!r}; choose one of {METHODS}")
+        from ndfjax import fused_energy
+
+        if self.energy is not None and self.energy not in fused_energy.VARIANTS:
+            raise ValueError(f"EvalConfig.energy={self.energy!r}; choose one of "
+                             f"{sorted(fused_energy.VARIANTS)}")
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
@@ -543,6 +551,10 @@ def load_policy(cfg: EvalConfig):
         over["solve_chunk"] = cfg.solve_chunk
     if cfg.place_frame is not None:
         over["place_frame"] = cfg.place_frame
+    if cfg.energy is not None:
+        from ndfjax import fused_energy
+
+        over["energy"] = fused_energy.VARIANTS[cfg.energy]
     policy_cfg = policy.PolicyConfig.preset(cfg.preset, **over)
     # With MCAP logs, record the energy of every start at every iteration (for the plots).
     return params, net_cfg, policy_cfg.with_trajectory(bool(cfg.log_mcap))

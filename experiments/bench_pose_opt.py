@@ -2,7 +2,8 @@
 
     python -m experiments.bench_pose_opt [--json PATH] [--md PATH] [--quick]
         [--precision default,highest] [--variants reference,fused,fused-bf16]
-        [--reference-json TORCH.jsonl] [--time-budget-s S]
+        [--reference-json TORCH.jsonl] [--time-budget-s S] [--starts 10,1000] [--no-pruned]
+        [--n-iters N] [--n-query Q] [--energy-poses B] [--point-chunk C] [--no-cost-analysis]
 
 At the default network size (OccNetConfig()), a 1500-point cloud, 500 query points and 500 Adam
 iterations, times one full jitted optimisation (encoding the cloud once, then the multi-start
@@ -64,11 +65,7 @@ ROOFLINES = {
     "NVIDIA H100 80GB HBM3": dict(bf16=989e12, tf32=495e12, fp32=67e12, hbm=3.35e12),
     "NVIDIA H200": dict(bf16=989e12, tf32=495e12, fp32=67e12, hbm=4.8e12),
 }
-VARIANTS = {
-    "reference": EnergyConfig(),
-    "fused": EnergyConfig(impl="fused"),
-    "fused-bf16": EnergyConfig(impl="fused", precision="bf16"),
-}
+VARIANTS = fused_energy.VARIANTS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -490,6 +487,10 @@ if __name__ == "__main__":
                         help="query points per chunk in the fused variants (default: unchunked)")
     parser.add_argument("--starts", default=None, help="comma-separated unpruned M values")
     parser.add_argument("--no-pruned", action="store_true", help="skip the pruned rows")
+    parser.add_argument("--n-iters", type=int, default=None, help="Adam iterations per solve")
+    parser.add_argument("--n-query", type=int, default=None, help="query points")
+    parser.add_argument("--energy-poses", type=int, default=None,
+                        help="poses of the batched energy row")
     parser.add_argument("--no-cost-analysis", action="store_true",
                         help="skip XLA's byte counts (one compilation less per row)")
     parser.add_argument("--reference-json", default=None,
@@ -507,8 +508,10 @@ if __name__ == "__main__":
         over["starts"] = tuple(int(m) for m in a.starts.split(","))
     if a.no_pruned:
         over["pruned"] = ()
-    if a.repeats:
-        over["repeats"] = a.repeats
+    for flag, field in (("repeats", "repeats"), ("n_iters", "n_iters"), ("n_query", "n_query"),
+                        ("energy_poses", "n_energy_poses")):
+        if getattr(a, flag):
+            over[field] = getattr(a, flag)
     over.update(point_chunk=a.point_chunk, time_budget_s=a.time_budget_s,
                 cost_analysis=not a.no_cost_analysis)
     main(dataclasses.replace(config, **over), a.json, a.md, a.reference_json)

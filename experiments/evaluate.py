@@ -4,7 +4,8 @@
         [--workers W] [--preset gpu|cpu|reference] [--no-select] [--grasp-refine] \
         [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
         [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
-        [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights]
+        [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights] \
+        [--energy reference|fused|fused-bf16]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
 Seeds: 0 is the development seed (replays, tuning, ablations); the test seeds 1, 2, 3 (the
@@ -150,6 +151,9 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
                    help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
     p.add_argument("--don-weights", default="",
                    help="DON networks: a train_don run, or a folder of one run per category")
+    p.add_argument("--energy", default=None, choices=("reference", "fused", "fused-bf16"),
+                   help="how the solve computes pose energies (default: the preset's, the "
+                        "reference; give other runs their own --tag; BENCHMARKS.md)")
     ab = p.add_argument_group("ablations (the paper's; give each run its own --tag)")
     ab.add_argument("--layers", default=None, choices=("all", "first", "last"),
                     help="descriptor layers (default: the preset's, all)")
@@ -179,7 +183,8 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
-        query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights)
+        query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
+        energy=a.energy)
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

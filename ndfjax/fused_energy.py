@@ -88,6 +88,14 @@ class EnergyConfig:
             )
 
 
+# Named settings, as the benchmarks and the evaluation's --energy flag call them.
+VARIANTS = {
+    "reference": EnergyConfig(),
+    "fused": EnergyConfig(impl="fused"),
+    "fused-bf16": EnergyConfig(impl="fused", precision="bf16"),
+}
+
+
 class _Folded(NamedTuple):
     """Per-latent constants of the decoder (computed once, shared by all poses and points).
 

@@ -275,6 +275,26 @@ def test_ablation_runs_are_configured_and_labelled(tmp_path, capsys):
     assert "--query-scale must be > 0" in capsys.readouterr().err
 
 
+def test_energy_flag_reaches_the_policy_and_the_label(tmp_path):
+    """--energy selects the pose-energy implementation (issue 19's quality check on the dev
+    seed); such a run gets its own row label; the default run's label and policy are unchanged."""
+    from experiments import evaluate
+    from ndfjax import fused_energy
+
+    (cfg,) = evaluate.parse_args(["--task", "mug", "--pose", "upright", "--seeds", "0",
+                                  "--out-dir", str(tmp_path), "--energy", "fused-bf16",
+                                  "--tag", "bf16"])
+    assert cfg.energy == "fused-bf16"
+    assert "energy-fused-bf16" in evaluation.row_label(dataclasses.asdict(cfg)).split()
+    default = evaluation.EvalConfig(task="mug", pose="upright", seed=0)
+    assert "energy" not in evaluation.row_label(dataclasses.asdict(default))
+    _, _, pcfg = evaluation.load_policy(cfg)
+    assert pcfg.energy == fused_energy.VARIANTS["fused-bf16"]
+    assert evaluation.load_policy(default)[2].energy == fused_energy.EnergyConfig()
+    with pytest.raises(ValueError, match="EvalConfig.energy"):
+        evaluation.EvalConfig(energy="pallas")
+
+
 def test_evaluate_cli_seeds_and_flag_validation(capsys, tmp_path):
     from experiments import evaluate
 
