@@ -27,7 +27,9 @@ overhead, not work). Bytes are XLA's own estimate (`compiled.cost_analysis()["by
 operand and result bytes of every HLO op, cache-unaware) of one unchunked call: the energy call,
 or one value-and-gradient step of all starts times the iterations for a solve. The peak that
 applies is bf16 for "fused-bf16", TF32 for float32 at JAX's "default" matmul precision on a GPU
-and full float32 at "highest".
+and full float32 at "highest". Where both fractions exist, a row also says which resource bounds
+it at the peaks (`bound`: the larger of flops / peak FLOP/s and bytes / peak bytes/s, that time
+being `roofline_s`), a first profile of what limits it.
 
 The problem: an L-shaped cloud (no symmetry) P, query points at a pose T0 near it, target =
 pose_descriptor(P, T0); the cloud is then moved by a random rigid A and the optimiser must find
@@ -159,6 +161,11 @@ def roofline_fractions(row: dict, device_kind: str, platform: str) -> dict:
         roof = ROOFLINES.get(device_kind)
         if roof and platform == "gpu":
             out["bytes_frac"] = out["bytes_per_s"] / roof["hbm"]
+    if "flop_frac" in out and "bytes_frac" in out:
+        # Roofline time of each resource at its peak; the larger one bounds the row.
+        t_flop, t_mem = out["flop_frac"] * secs, out["bytes_frac"] * secs
+        out["roofline_s"] = max(t_flop, t_mem)
+        out["bound"] = "memory" if t_mem > t_flop else "compute"
     return out
 
 
@@ -446,9 +453,9 @@ def markdown_table(rows: list[dict], device_kind: str) -> str:
         f"Device: {device_kind}",
         "",
         "| variant | matmul precision | row | seconds | ms/iter | best E | rot err deg "
-        "| trans err mm | % peak FLOP/s | % HBM bytes/s (XLA est.) | target | PyTorch loop, "
-        "same run |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| trans err mm | % peak FLOP/s | % HBM bytes/s (XLA est.) | bound (roofline s) "
+        "| target | PyTorch loop, same run |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r["kind"] == "reference_pytorch":
@@ -457,11 +464,12 @@ def markdown_table(rows: list[dict], device_kind: str) -> str:
         if "seconds" not in r:
             why = r.get("skipped") or f"failed: {r.get('error', '')[:60]}"
             lines.append(f"| {r['variant']} | {r['precision']} | {label} | {why} "
-                         "| | | | | | | | |")
+                         "| | | | | | | | | |")
             continue
         target = ""
         if "target_s" in r:
             target = f"<= {r['target_s']:g} s ({'met' if r['target_met'] else 'missed'})"
+        bound = f"{r['bound']} ({r['roofline_s']:.3g})" if "bound" in r else ""
         flop_pct = _fmt(100 * r["flop_frac"] if "flop_frac" in r else None, ".1f")
         bytes_pct = _fmt(100 * r["bytes_frac"] if "bytes_frac" in r else None, ".1f")
         lines.append(
@@ -469,7 +477,7 @@ def markdown_table(rows: list[dict], device_kind: str) -> str:
             f"| {_fmt(r.get('ms_per_iter'), '.3f')} | {_fmt(r.get('best_energy'), '.4g')} "
             f"| {_fmt(r.get('best_rot_err_deg'), '.2f')} "
             f"| {_fmt(r.get('best_trans_err_mm'), '.2f')} "
-            f"| {flop_pct} | {bytes_pct} | {target} | {ref_cell(r)} |")
+            f"| {flop_pct} | {bytes_pct} | {bound} | {target} | {ref_cell(r)} |")
     return "\n".join(lines)
 
 

@@ -55,6 +55,7 @@ def test_flop_formula_and_roofline_fractions():
                xla_bytes=3.35e12 / 10)
     fr = bench.roofline_fractions(row, h100, "gpu")
     assert fr["flop_frac"] == pytest.approx(0.5) and fr["bytes_frac"] == pytest.approx(0.2)
+    assert fr["bound"] == "compute" and fr["roofline_s"] == pytest.approx(0.25)
     assert bench.peak_flops(h100, "fused", "default", "gpu") == 495e12  # TF32
     assert bench.peak_flops(h100, "fused", "highest", "gpu") == 67e12
     unknown = bench.roofline_fractions(row, "Some GPU", "gpu")
@@ -104,9 +105,9 @@ def test_tiny_bench_run_writes_its_files(tmp_path):
 
 
 def test_tiny_scaling_run_writes_its_files(tmp_path):
-    scfg = dataclasses.replace(bench_scaling.ScalingConfig.quick(), poses=(1, 8), queries=(10,),
+    scfg = dataclasses.replace(bench_scaling.ScalingConfig.quick(), poses=(1, 10), queries=(10,),
                                variants=("fused",), max_chunk_points=40)
     out = bench_scaling.main(scfg, str(tmp_path / "s.json"), str(tmp_path / "s.png"))
-    assert [r["pose_chunk"] for r in out["rows"]] == [None, 4]
+    assert [r["pose_chunk"] for r in out["rows"]] == [None, 4]  # 10 = 2 chunks + 2 left over
     assert all(r["seconds"] > 0 for r in out["rows"])
     assert (tmp_path / "s.png").stat().st_size > 1000
