@@ -14,15 +14,17 @@ number with less work and less memory, for the optimiser's forward and backward 
   The norm needs every piece of a point before any term can be summed, so one point's pieces are
   live together; chunking bounds how many points that is. (For l2 the expanded form
   s^2 |a|^2 - 2 s <a, t> + |t|^2 would need no pieces at all, but it cancels catastrophically
-  near the optimum, where the energy is 1e-4 of its terms, so it is not used.)
+  near the optimum, where the energy is orders of magnitude below its terms (|t|^2 ~ 1 a
+  point), so it is not used.)
 * Chunks: `point_chunk` query points of one pose at a time (a `jax.lax.scan`; under the
   optimiser's vmap over starts each step handles point_chunk points of every start), each chunk
   under `jax.checkpoint`, so the backward pass recomputes a chunk's activations instead of
   keeping those of all points. The last chunk is padded with zero-weight points.
 * Precision "bf16": the d x d block matmuls take bfloat16 inputs and accumulate in float32
   (`preferred_element_type`); the residual stream, the rank-3 products (z p, (W_z z) p), the norm
-  and the distance stay in float32. On GPUs with bf16 tensor cores this doubles matmul throughput
-  over TF32 and halves the matmul inputs' bytes.
+  and the distance stay in float32. The backward pass's products are bf16 too (a custom VJP).
+  On GPUs with bf16 tensor cores this doubles matmul throughput over TF32 and halves the matmul
+  inputs' bytes.
 
 No Pallas kernel: with the "l1" metric the 2c+1 + d (1 + n_blocks) activations of a point (2049
 floats) must all exist before the norm, and a point tile of them does not fit in a GPU's shared

@@ -139,6 +139,24 @@ def test_bf16_energy_close_to_float32(metric):
     assert cos > 0.99, cos
 
 
+def test_bf16_gradients_wrt_weights_under_vmap():
+    """The bf16 products' custom VJP also gives the weights' gradient (vmapped over poses, as in
+    training through the energy): close in direction to float32's (cosine 0.99, as above)."""
+    params, latent, query_q, target, T = _problem(jnp.float32, "all", n_query=30)
+    T_batch = jnp.stack([T, T.at[:3, 3].add(0.01), T.at[:3, 3].add(-0.01)])
+
+    def grads(precision):
+        def loss(p):
+            return jnp.sum(jax.vmap(lambda T: fused_energy.fused_pose_energy(
+                p, _CFG, latent, T, query_q, target, "l2", "all", precision))(T_batch))
+        g = jax.jit(jax.grad(loss))(params)
+        return np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+
+    g32, g16 = grads("float32"), grads("bf16")
+    assert g16.dtype == np.float32 and np.all(np.isfinite(g16))
+    assert float(g16 @ g32 / (np.linalg.norm(g16) * np.linalg.norm(g32))) > 0.99
+
+
 def test_shipped_weights_fused_matches_reference():
     """The trained reference-size network: fused float32 and bf16 against the reference."""
     net_cfg, params = pretrained.load_pretrained()
