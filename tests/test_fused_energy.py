@@ -115,13 +115,13 @@ def test_fused_float32_as_accurate_as_reference(layers, metric):
                                    layers)
     scale = np.max(np.abs(g64))
     ref_err = np.max(np.abs(g_ref - g64)) / scale
-    for kw in ({}, {"point_chunk": 4}):
-        e, g = _value_and_grad("fused", params, _CFG, latent, T, query_q, target, metric, layers,
-                               **kw)
-        assert e == pytest.approx(e64, rel=_TOL_F32)
-        assert e_ref == pytest.approx(e64, rel=_TOL_F32)
-        err = np.max(np.abs(g - g64)) / scale
-        assert err <= _F32_GRAD_FACTOR * ref_err + 1e-5, (kw, err, ref_err)
+    # Chunked (the float64 test shows chunks change nothing but rounding).
+    e, g = _value_and_grad("fused", params, _CFG, latent, T, query_q, target, metric, layers,
+                           point_chunk=4)
+    assert e == pytest.approx(e64, rel=_TOL_F32)
+    assert e_ref == pytest.approx(e64, rel=_TOL_F32)
+    err = np.max(np.abs(g - g64)) / scale
+    assert err <= _F32_GRAD_FACTOR * ref_err + 1e-5, (err, ref_err)
 
 
 @pytest.mark.parametrize("metric", fields.METRICS)
