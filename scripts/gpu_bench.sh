@@ -7,9 +7,10 @@
 #   3. python -m experiments.bench_scaling: the energy against poses and query points, PNG.
 # Usage (repo root on the GPU machine; carry [".whl", ".anchor"]):
 #   bash scripts/gpu_bench.sh BUDGET_S
-# The anchor (the PyTorch harness) does not travel by itself: before the call, here,
-#   mkdir -p .anchor && cp -r ../shared/anchor/. .anchor/ && echo /.anchor/ >> .git/info/exclude
-# (or set ANCHOR_DIR); without it step 1 is skipped and said so. Files back under $OUT (6 of
+# The anchor (the PyTorch harness, 132 kB) does not travel by itself: before the call, here,
+#   mkdir -p .anchor && cp -r ../shared/anchor/. .anchor/        (.anchor/ is git-ignored)
+# (or set ANCHOR_DIR); without it step 1 is skipped and said so. BUDGET_S <= 570 fits one
+# 600-s call with the copy back. Files back under $OUT (6 of
 # the 8 allowed): reference_pytorch.jsonl, bench_pose_opt.json, bench_pose_opt.md,
 # bench_scaling.json, bench_scaling.png, log.txt. GPU_BENCH_QUICK=1 runs the tiny CPU configs
 # instead (a test of this script, not a measurement).
