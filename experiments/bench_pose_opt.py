@@ -47,8 +47,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
+import gzip
 import json
 import os
+import re
 import statistics
 import time
 
@@ -90,6 +93,9 @@ class BenchConfig:
       lr: Adam learning rate.
       time_budget_s: rows not started within this many seconds are recorded as skipped.
       cost_analysis: also compile each row's unchunked step for XLA's byte (and FLOP) counts.
+      profile_dir: if set, one more call of each energy row and 10-start solve runs under
+        `jax.profiler.trace` into this folder, and the row gets a summary of its kernels
+        (`summarize_trace`: device time, the matmul kernels' share, the top kernels).
     """
 
     net: occnet.OccNetConfig = dataclasses.field(default_factory=occnet.OccNetConfig)
@@ -106,6 +112,7 @@ class BenchConfig:
     lr: float = 1e-2
     time_budget_s: float | None = None
     cost_analysis: bool = True
+    profile_dir: str | None = None
 
     def __post_init__(self):
         unknown = [v for v in self.variants if v not in VARIANTS]
@@ -267,6 +274,53 @@ def xla_cost(jitted, *args) -> dict:
     return out
 
 
+_MATMUL_KERNEL = re.compile(r"gemm|xmma|cutlass|cublas|wgmma|matmul|dot", re.IGNORECASE)
+
+
+def summarize_trace(log_dir: str, top: int = 8) -> dict:
+    """Kernel-time summary of the newest `jax.profiler.trace` under log_dir.
+
+    Reads the trace's Chrome-format events (`*.trace.json.gz`); takes the device processes'
+    events ("/device:..." process names; all non-Python events where there is none, as on the
+    CPU) and sums their durations by name.
+
+    Returns:
+      {"device_ms": total kernel time, "matmul_frac": share of matmul kernels (names matching
+      gemm/xmma/cutlass/cublas/wgmma/matmul/dot), "n_kernels": events, "top": [[name, ms]]},
+      or {"error": ...}.
+    """
+    files = sorted(glob.glob(os.path.join(log_dir, "plugins", "profile", "*", "*.trace.json.gz")))
+    if not files:
+        return {"error": f"no trace under {log_dir}"}
+    with gzip.open(files[-1]) as f:
+        events = json.load(f).get("traceEvents", [])
+    names = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    device_pids = {pid for pid, n in names.items() if "/device:" in n}
+    kernels = [e for e in events if e.get("ph") == "X" and "dur" in e
+               and (e["pid"] in device_pids if device_pids else not e["name"].startswith("$"))]
+    by_name: dict[str, float] = {}
+    for e in kernels:
+        by_name[e["name"]] = by_name.get(e["name"], 0.0) + e["dur"] / 1000.0
+    total = sum(by_name.values())
+    mm = sum(v for k, v in by_name.items() if _MATMUL_KERNEL.search(k))
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
+    return {"device_ms": total, "matmul_frac": mm / total if total else None,
+            "n_kernels": len(kernels), "device_processes": sorted(names[p] for p in device_pids),
+            "top": [[k[:120], v] for k, v in ranked]}
+
+
+def _profile(cfg, name: str, fn, args) -> dict:
+    """One more call of fn(*args) under the profiler; its summary (or why there is none)."""
+    log_dir = os.path.join(cfg.profile_dir, name)
+    try:
+        with jax.profiler.trace(log_dir):
+            jax.block_until_ready(fn(*args))
+        return summarize_trace(log_dir)
+    except Exception as e:  # noqa: BLE001 - a profile is extra; the timing stands without it
+        return {"error": f"{type(e).__name__}: {e}"[:300]}
+
+
 def _solve_fn(params, net, opt_cfg: pose_opt.PoseOptConfig, energy: EnergyConfig):
     @jax.jit
     def solve(cloud_world, query_pts_q, target, key):
@@ -304,6 +358,9 @@ def _energy_row(cfg, prob, latent, variant, precision) -> dict:
     secs, _ = median_time(energies, [(latent, T_batch)] * (cfg.repeats + 1))
     row = dict(kind="energy", n_poses=B, seconds=secs,
                flops=float(fused_energy.flops_per_point(cfg.net, energy.impl) * B * cfg.n_query))
+    if cfg.profile_dir:
+        row["profile"] = _profile(cfg, f"energy-{variant}-{precision}", energies,
+                                  (latent, T_batch))
     if cfg.cost_analysis:
         unchunked = dataclasses.replace(energy, point_chunk=None) if energy.impl == "fused" \
             else energy
@@ -330,6 +387,8 @@ def _solve_row(cfg, prob, latent, variant, m, prune_to, prune_after) -> dict:
         flops=solve_flops(cfg.net, energy.impl, cfg.n_query, cfg.n_iters, m, prune_to,
                           prune_after),
     )
+    if cfg.profile_dir and m == min(cfg.starts) and prune_to is None:
+        row["profile"] = _profile(cfg, f"solve{m}-{variant}", solve, args[0])
     if cfg.cost_analysis and prune_to is None:
         step = _step_cost(params, cfg.net, latent, query_pts_q, target, energy, m)
         row.update({k: v * cfg.n_iters for k, v in step.items()})
@@ -417,6 +476,12 @@ def main(cfg: BenchConfig, json_path: str | None = None, md_path: str | None = N
         frac = f"  {100 * r['flop_frac']:.1f} % of peak FLOP/s" if "flop_frac" in r else ""
         print(f"  [{precision:>7}] {variant:>10} {_row_label(r):>16}: {r['seconds']:9.4f} s"
               f"{quality}{frac}", flush=True)
+        prof = r.get("profile", {})
+        if "device_ms" in prof:
+            share = prof["matmul_frac"]
+            print(f"      profile: {prof['device_ms']:.2f} ms of kernels, matmuls "
+                  f"{'?' if share is None else f'{100 * share:.0f} %'}; top: "
+                  + "; ".join(f"{n[:40]} {ms:.2f} ms" for n, ms in prof["top"][:3]), flush=True)
         _write_json(json_path, payload)
     table = markdown_table(rows, device.device_kind)
     print("\n" + table)
@@ -501,6 +566,9 @@ if __name__ == "__main__":
                         help="poses of the batched energy row")
     parser.add_argument("--no-cost-analysis", action="store_true",
                         help="skip XLA's byte counts (one compilation less per row)")
+    parser.add_argument("--profile-dir", default=None,
+                        help="trace the energy and smallest-solve rows once more into this folder"
+                             " and summarise their kernels in the JSON")
     parser.add_argument("--reference-json", default=None,
                         help="JSON lines of the PyTorch loop (bench_ndf_robot.py), same run")
     parser.add_argument("--time-budget-s", type=float, default=None)
@@ -521,5 +589,6 @@ if __name__ == "__main__":
         if getattr(a, flag):
             over[field] = getattr(a, flag)
     over.update(point_chunk=a.point_chunk, time_budget_s=a.time_budget_s,
+                profile_dir=a.profile_dir,
                 cost_analysis=not a.no_cost_analysis)
     main(dataclasses.replace(config, **over), a.json, a.md, a.reference_json)

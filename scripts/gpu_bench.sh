@@ -3,7 +3,8 @@
 #   1. the original PyTorch loop (bench_ndf_robot.py from the shared anchor), fp32 then TF32;
 #   2. python -m experiments.bench_pose_opt: reference, fused and fused-bf16 energies side by
 #      side, the 4096-pose energy, 10 / 1000 / 100 starts and the pruned rows, roofline
-#      fractions, the PyTorch seconds of step 1 beside the matching rows;
+#      fractions, kernel profiles of the energy and 10-start rows (summaries in the JSON),
+#      the PyTorch seconds of step 1 beside the matching rows;
 #   3. python -m experiments.bench_scaling: the energy against poses and query points, PNG.
 # Usage (repo root on the GPU machine; carry [".whl", ".anchor"]):
 #   bash scripts/gpu_bench.sh BUDGET_S
@@ -64,6 +65,7 @@ t_bench=$(( $(left) * 3 / 5 ))
 echo "bench_pose_opt for at most ${t_bench} s" | tee -a "$log"
 timeout "$t_bench" python -m experiments.bench_pose_opt "${quick[@]}" --precision default \
   --repeats 2 --time-budget-s $(( t_bench - 30 )) --reference-json "$ref" \
+  --profile-dir /tmp/jax_profile \
   --json "$OUT/bench_pose_opt.json" --md "$OUT/bench_pose_opt.md" >> "$log" 2>&1
 echo "bench_pose_opt rc $?, $(( $(date +%s) - t0 )) s so far" | tee -a "$log"
 cat "$OUT/bench_pose_opt.md" 2>/dev/null

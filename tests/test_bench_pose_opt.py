@@ -83,6 +83,19 @@ def test_reference_rows_and_table(tmp_path):
     assert "time budget 5 s spent" in table
 
 
+def test_trace_summary(tmp_path):
+    """A profiled call's kernels are summed by name (on the CPU: the host's XLA events)."""
+    f = jax.jit(lambda x: jnp.sum(jnp.tanh(x @ x.T)))
+    x = jnp.ones((256, 256))
+    f(x).block_until_ready()
+    with jax.profiler.trace(str(tmp_path)):
+        f(x).block_until_ready()
+    summary = bench.summarize_trace(str(tmp_path))
+    assert summary["device_ms"] > 0 and summary["n_kernels"] > 0 and summary["top"]
+    assert all(not name.startswith("$") for name, _ in summary["top"])
+    assert "error" in bench.summarize_trace(str(tmp_path / "none"))
+
+
 def test_scaling_pose_chunks():
     assert bench_scaling.pose_chunk(16, 500, 2**21) is None
     assert bench_scaling.pose_chunk(65536, 500, 2**21) == 4194
@@ -93,13 +106,14 @@ def test_scaling_pose_chunks():
 def test_tiny_bench_run_writes_its_files(tmp_path):
     cfg = dataclasses.replace(bench.BenchConfig.quick(), n_iters=3, starts=(2,), pruned=(),
                               n_energy_poses=4, repeats=1, variants=("reference", "fused-bf16"),
-                              point_chunk=7)
+                              point_chunk=7, profile_dir=str(tmp_path / "prof"))
     rows = bench.main(cfg, str(tmp_path / "b.json"), str(tmp_path / "b.md"))
     payload = json.loads((tmp_path / "b.json").read_text())
     assert len(payload["rows"]) == len(rows) == 4
     assert all("seconds" in r and r["flops"] > 0 for r in rows)
     assert {r["variant"] for r in rows if r["kind"] == "solve"} == {"reference", "fused-bf16"}
     assert "fused-bf16" in (tmp_path / "b.md").read_text()
+    assert all(r["profile"]["device_ms"] > 0 for r in rows)
     skipped = bench.main(dataclasses.replace(cfg, time_budget_s=0.0))
     assert all("skipped" in r for r in skipped)
 
