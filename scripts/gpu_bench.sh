@@ -6,7 +6,8 @@
 #      fractions, kernel profiles of the energy and 10-start rows (summaries in the JSON),
 #      the PyTorch seconds of step 1 beside the matching rows;
 #   3. python -m experiments.bench_scaling: the energy against poses and query points, PNG.
-# Usage (repo root on the GPU machine; carry [".whl", ".anchor"]):
+# Usage (repo root on the GPU machine; carry [".anchor"]; ".whl" is not needed, the benchmarks
+# import only jax and numpy, but its wheels are installed when it is carried):
 #   bash scripts/gpu_bench.sh BUDGET_S
 # The anchor (the PyTorch harness, 132 kB) does not travel by itself: before the call, here,
 #   mkdir -p .anchor && cp -r ../shared/anchor/. .anchor/        (.anchor/ is git-ignored)
