@@ -281,8 +281,9 @@ def summarize_trace(log_dir: str, top: int = 8) -> dict:
     """Kernel-time summary of the newest `jax.profiler.trace` under log_dir.
 
     Reads the trace's Chrome-format events (`*.trace.json.gz`); takes the device processes'
-    events ("/device:..." process names; all non-Python events where there is none, as on the
-    CPU) and sums their durations by name.
+    events ("/device:..." process names, their "Stream" threads where there are any; all
+    non-Python events where there is no device process, as on the CPU, where nested host events
+    are counted more than once) and sums their durations by name.
 
     Returns:
       {"device_ms": total kernel time, "matmul_frac": share of matmul kernels (names matching
@@ -296,9 +297,22 @@ def summarize_trace(log_dir: str, top: int = 8) -> dict:
         events = json.load(f).get("traceEvents", [])
     names = {e["pid"]: e.get("args", {}).get("name", "") for e in events
              if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e.get("tid")): e.get("args", {}).get("name", "") for e in events
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
     device_pids = {pid for pid, n in names.items() if "/device:" in n}
-    kernels = [e for e in events if e.get("ph") == "X" and "dur" in e
-               and (e["pid"] in device_pids if device_pids else not e["name"].startswith("$"))]
+    # A GPU's kernels lie on its "Stream #n" rows; its "XLA Modules" / "XLA Ops" rows repeat
+    # the same time, so only the stream rows are counted where there are any.
+    streams = {key for key, n in threads.items() if key[0] in device_pids and
+               n.startswith("Stream")}
+
+    def counted(e):
+        if not device_pids:
+            return not e["name"].startswith("$")
+        if streams:
+            return (e["pid"], e.get("tid")) in streams
+        return e["pid"] in device_pids
+
+    kernels = [e for e in events if e.get("ph") == "X" and "dur" in e and counted(e)]
     by_name: dict[str, float] = {}
     for e in kernels:
         by_name[e["name"]] = by_name.get(e["name"], 0.0) + e["dur"] / 1000.0

@@ -3,6 +3,7 @@ fractions, the PyTorch loop's JSON lines, the pose chunks of the scaling curve, 
 of each program end to end (JSON, Markdown table, PNG)."""
 
 import dataclasses
+import gzip
 import json
 
 import jax
@@ -94,6 +95,27 @@ def test_trace_summary(tmp_path):
     assert summary["device_ms"] > 0 and summary["n_kernels"] > 0 and summary["top"]
     assert all(not name.startswith("$") for name, _ in summary["top"])
     assert "error" in bench.summarize_trace(str(tmp_path / "none"))
+
+
+def test_trace_summary_counts_gpu_stream_rows_once(tmp_path):
+    """A GPU trace's kernels are the "Stream" rows of its device process; the "XLA Ops" row
+    repeating them and the host's events are not counted (a synthetic trace in that layout)."""
+    meta = [dict(ph="M", name="process_name", pid=1, args=dict(name="/device:GPU:0")),
+            dict(ph="M", name="process_name", pid=2, args=dict(name="/host:CPU")),
+            dict(ph="M", name="thread_name", pid=1, tid=7, args=dict(name="Stream #7(Compute)")),
+            dict(ph="M", name="thread_name", pid=1, tid=9, args=dict(name="XLA Ops"))]
+    kern = [dict(ph="X", pid=1, tid=7, name="sm90_xmma_gemm_bf16", dur=3000.0),
+            dict(ph="X", pid=1, tid=7, name="loop_fusion_3", dur=1000.0),
+            dict(ph="X", pid=1, tid=9, name="dot.4", dur=3000.0),
+            dict(ph="X", pid=2, tid=1, name="PjitFunction(f)", dur=9000.0)]
+    folder = tmp_path / "plugins" / "profile" / "run"
+    folder.mkdir(parents=True)
+    with gzip.open(folder / "host.trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": meta + kern}, f)
+    summary = bench.summarize_trace(str(tmp_path))
+    assert summary["device_ms"] == pytest.approx(4.0) and summary["n_kernels"] == 2
+    assert summary["matmul_frac"] == pytest.approx(0.75)
+    assert summary["top"][0] == ["sm90_xmma_gemm_bf16", pytest.approx(3.0)]
 
 
 def test_scaling_pose_chunks():
