@@ -40,6 +40,8 @@ def row_label(cfg: dict) -> str:
     parts.extend(f"set-{item}" for item in cfg.get("policy_set") or ())
     if cfg.get("reobserve"):
         parts.append("reobserve")
+    if cfg.get("energy"):
+        parts.append(f"energy-{cfg['energy']}")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

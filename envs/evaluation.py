@@ -463,6 +463,8 @@ class EvalConfig:
       reobserve: after the lift, re-observe the object in the hand and correct the place for
         how it moved there (envs/reobserve.py; issue 16). Off by default, so that earlier
         result files stay comparable.
+      energy: how the solve computes pose energies, a key of `ndfjax.fused_energy.VARIANTS`
+        ("reference", "fused", "fused-bf16"; None: the preset's, the reference).
     """
 
     task: str = "mug"
@@ -494,10 +496,16 @@ class EvalConfig:
     random_weights: bool = False
     policy_set: tuple[str, ...] = ()
     reobserve: bool = False
+    energy: str | None = None
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"EvalConfig.method={self.method!r}; choose one of {METHODS}")
+        from ndfjax import fused_energy
+
+        if self.energy is not None and self.energy not in fused_energy.VARIANTS:
+            raise ValueError(f"EvalConfig.energy={self.energy!r}; choose one of "
+                             f"{sorted(fused_energy.VARIANTS)}")
         object.__setattr__(self, "policy_set", tuple(self.policy_set))
 
 
@@ -609,6 +617,10 @@ def load_policy(cfg: EvalConfig):
         over["solve_chunk"] = cfg.solve_chunk
     if cfg.place_frame is not None:
         over["place_frame"] = cfg.place_frame
+    if cfg.energy is not None:
+        from ndfjax import fused_energy
+
+        over["energy"] = fused_energy.VARIANTS[cfg.energy]
     policy_cfg = policy_overrides(policy.PolicyConfig.preset(cfg.preset, **over), cfg.policy_set)
     # With MCAP logs, record the energy of every start at every iteration (for the plots).
     return params, net_cfg, policy_cfg.with_trajectory(bool(cfg.log_mcap))
