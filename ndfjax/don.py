@@ -692,7 +692,7 @@ def load_checkpoint(ckpt_dir: str | os.PathLike, params_only: bool = False,
         raise ValueError(f"{path}: params_dtype {stored!r} is not one of {EXPORT_DTYPES}")
     opt_state = None
     if not params_only:
-        if "opt_state" not in record["files"]:
+        if not {"opt_state", "opt_mu"} & set(record["files"]):  # format 2 / format 1
             raise ValueError(f"{ckpt_dir} holds exported weights (no optimiser state): it can "
                              "be evaluated, not resumed; resume from the training run's ckpt/")
         optimizer = optimizer or default_optimizer(cfg)
