@@ -38,6 +38,8 @@ def row_label(cfg: dict) -> str:
     if cfg.get("random_weights"):
         parts.append("random-weights")
     parts.extend(f"set-{item}" for item in cfg.get("policy_set") or ())
+    if cfg.get("sim_check"):
+        parts.append("simcheck")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

@@ -268,6 +268,7 @@ class WorkerConfig:
       mcap_dir: write one MCAP per trial there ("" = none).
       views_downscale: also render the cameras' colour, depth and mask images at this downscale
         (envs.don_data.render_views; for methods that solve from images); 0 = none.
+      sim_check: fields of envs.sim_check.SimCheckConfig; {} = the check off.
     """
 
     n_cloud_points: int = 1500
@@ -278,6 +279,7 @@ class WorkerConfig:
     physical: bool = True
     mcap_dir: str = ""
     views_downscale: int = 0
+    sim_check: dict = dataclasses.field(default_factory=dict)
 
 
 def _render_cfg(wcfg: WorkerConfig):
@@ -357,6 +359,9 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
                                                   sol["T_rel"], sol["place_energy"])))
     if sol is not None:
         rec.timings["solve"] = float(sol["solve_s"])
+    sim_summary = _sim_check(spec, wcfg, scene, sol, rec)
+    if sim_summary is not None:
+        inputs = inputs._replace(place_rank=sim_summary.pop("rank"))
     writer = None
     if wcfg.mcap_dir:
         writer = policy_env.open_writer(
@@ -368,6 +373,8 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
             if sol is not None and targets is not None:
                 policy_env.log_stages(writer, _Obj(targets), _Obj(sol))
         policy_env.run_host_episode(scene, spec.task, inputs, rec, ecfg, T, writer)
+        if sim_summary is not None and rec.selection:
+            rec.selection["sim_check"] = sim_summary
         if writer is not None:
             writer.log_outcome(policy_env.outcome_dict(rec))
             writer.close()
@@ -376,6 +383,41 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
             writer.abort(err)
         raise
     return rec.to_dict()
+
+
+def _sim_check(spec: TrialSpec, wcfg: WorkerConfig, scene, sol, rec) -> dict | None:
+    """The simulated place check of a solved trial (envs/sim_check.py) when wcfg.sim_check is
+    on and the solve phase reconstructed the object: its summary with the candidates' "rank"."""
+    if not wcfg.sim_check or sol is None or sol.get("sim_object") is None:
+        return None
+    from envs import sim_check
+
+    watch = Stopwatch()
+    rank, summary = sim_check.check_candidates(
+        scene.cfg, spec.task, sol["sim_object"], np.asarray(sol["T_rel"]),
+        np.asarray(sol["place_energy"]), sim_check.SimCheckConfig(**wcfg.sim_check))
+    rec.timings["sim_check"] = watch.elapsed()
+    rec.timings["sim_reconstruct"] = float(sol["sim_reconstruct_s"])
+    return {**summary, "rank": rank}
+
+
+def sim_objects_phase(observations: list[dict], sols: list[dict | None], params, net_cfg,
+                      sim_cfg: dict) -> None:
+    """Phase 2b of the simulated place check: each solved trial's object reconstructed from its
+    observed cloud (`envs.sim_check.reconstruct_object`), added to its solution dict as
+    "sim_object" (None when nothing reaches the occupancy level) with "sim_reconstruct_s"."""
+    from envs import sim_check
+
+    scfg = sim_check.SimCheckConfig(**sim_cfg)
+    for o, sol in zip(observations, sols, strict=True):
+        if sol is None or o["cloud"] is None:
+            continue
+        watch = Stopwatch()
+        try:
+            sol["sim_object"] = sim_check.reconstruct_object(params, net_cfg, o["cloud"], scfg)
+        except ValueError:  # no occupancy at the level: the trial goes on unchecked
+            sol["sim_object"] = None
+        sol["sim_reconstruct_s"] = watch.elapsed()
 
 
 class _Obj:
@@ -452,6 +494,8 @@ class EvalConfig:
       policy_set: further PolicyConfig overrides as "field=value" or "grasp_opt.field=value" /
         "place_opt.field=value" strings (`policy_overrides`), e.g. for tuning a preset's starts
         and iterations on the development seed.
+      sim_check: the simulated place check on the reconstructed shape (envs/sim_check.py,
+        SimCheckConfig's defaults) orders the place starts in the selection (off: energy only).
     """
 
     task: str = "mug"
@@ -482,11 +526,15 @@ class EvalConfig:
     n_demos: int | None = None
     random_weights: bool = False
     policy_set: tuple[str, ...] = ()
+    sim_check: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"EvalConfig.method={self.method!r}; choose one of {METHODS}")
         object.__setattr__(self, "policy_set", tuple(self.policy_set))
+        if self.sim_check and self.method != "ndf":
+            raise ValueError("EvalConfig.sim_check reconstructs the object with the NDF "
+                             f"network; method {self.method!r} has none (use method='ndf')")
 
 
 def _parse_value(text: str, like, where: str):
@@ -654,7 +702,8 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                         select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks},
                         physical=cfg.physical,
                         mcap_dir=cfg.log_mcap,
-                        views_downscale=targets.downscale if cfg.method == "don" else 0)
+                        views_downscale=targets.downscale if cfg.method == "don" else 0,
+                        sim_check={"enabled": True} if cfg.sim_check else {})
     with timer("observe"):
         obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     with timer("solve"):
@@ -665,6 +714,9 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
         else:
             sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture,
                                cfg.seed)
+    if cfg.sim_check:
+        with timer("sim_reconstruct"):
+            sim_objects_phase(obs, sols, params, net_cfg, wcfg.sim_check)
     tgt = ({k: np.asarray(v) for k, v in targets._asdict().items()}
            if cfg.log_mcap and cfg.method == "ndf" else None)
     with timer("execute"):

@@ -106,6 +106,7 @@ class EpisodeInputs(NamedTuple):
       grasp_energy: (Mg,).
       T_rel: (Mp, 4, 4) all place starts' object motions.
       place_energy: (Mp,).
+      place_rank: (Mp,) the simulated place check's ranks (envs/sim_check.py), or None.
     """
 
     cloud_world: np.ndarray | None
@@ -113,6 +114,7 @@ class EpisodeInputs(NamedTuple):
     grasp_energy: np.ndarray | None
     T_rel: np.ndarray | None
     place_energy: np.ndarray | None
+    place_rank: np.ndarray | None = None
 
 
 def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = query_points.N_QUERY_POINTS,
@@ -234,7 +236,8 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
                                 np.asarray(inputs.T_rel), pe, np.asarray(inputs.cloud_world),
                                 T_world_obj_start, cfg.select, motion.ik,
                                 motion.pregrasp_offset_m, motion=motion,
-                                preplace_offset_world=preplace_offset(scene, task))
+                                preplace_offset_world=preplace_offset(scene, task),
+                                place_rank=inputs.place_rank)
     _record_selection(record, sel, ge, pe, cfg, T_world_obj_start)
     playback = None
     if writer is not None:

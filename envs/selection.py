@@ -13,7 +13,9 @@ T_rel stays above the table (no point below z = -`table_penetration_m`) and has 
 place motion is planned (pre-place from the lift's end, straight place line, retreat). If no
 place start passes for a grasp, the next grasp is tried. If no pair passes, the lowest-energy
 pair is used (`fallback` in the record), so selection never makes an episode fail by itself.
-With selection off, the lowest-energy start of each stage is used, as in the reference.
+With selection off, the lowest-energy start of each stage is used, as in the reference. With
+the simulated place check on (envs/sim_check.py, `place_rank`), place starts are ordered by its
+rank (passed, not simulated, failed) before energy.
 
 The geometric tests (a, b, d) are `grasp_rejection` and `place_rejection`; the IK and motion
 tests (c) run through `_Planner`, which counts them against `max_ik_checks`.
@@ -277,6 +279,7 @@ def select_candidates(
     pregrasp_offset_m: float = 0.10,
     motion: robot.MotionConfig | None = None,
     preplace_offset_world: np.ndarray | None = None,
+    place_rank: np.ndarray | None = None,
 ) -> Selection:
     """Chooses a grasp and a place start (the rule is in the module docstring).
 
@@ -295,6 +298,9 @@ def select_candidates(
       motion: the episode's motion settings; with cfg.check_motion, the checks plan the grasp
         and place motions with them (None: IK at the poses only).
       preplace_offset_world: (3,) pre-place offset of the place motion (None: motion's).
+      place_rank: (Mp,) ints sorted by before energy (None: energy only): the simulated place
+        check's ranks (envs/sim_check.py: passed, not simulated, failed), so that candidates
+        the simulation rejects are tried after the others.
 
     Returns:
       Selection.
@@ -302,6 +308,8 @@ def select_candidates(
     ge = np.where(np.isfinite(grasp_energy), grasp_energy, np.inf)
     pe = np.where(np.isfinite(place_energy), place_energy, np.inf)
     g_order, p_order = np.argsort(ge, kind="stable"), np.argsort(pe, kind="stable")
+    if place_rank is not None:
+        p_order = np.lexsort((pe, np.asarray(place_rank)))  # rank first, then energy
     rejected = {k: 0 for k in _REJECTION_REASONS}
 
     def result(gi, pi, fallback, n_ik):

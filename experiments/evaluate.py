@@ -147,6 +147,9 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
                    help="per episode, in the selection")
     p.add_argument("--place-frame", default=None, choices=("object", "query"),
                    help="origin of the place query frame (default: the policy's, object)")
+    p.add_argument("--sim-check", default="off", choices=("on", "off"),
+                   help="order place starts by a simulated place check on the reconstructed "
+                        "shape (envs/sim_check.py; default off)")
     p.add_argument("--method", default="ndf", choices=evaluation.METHODS,
                    help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
     p.add_argument("--don-weights", default="",
@@ -189,7 +192,7 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
         query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
-        policy_set=tuple(a.policy_set))
+        policy_set=tuple(a.policy_set), sim_check=a.sim_check == "on")
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

@@ -181,9 +181,33 @@ def _tilt_deg(T_world_obj: np.ndarray) -> float:
     return float(np.rad2deg(np.arccos(np.clip(T_world_obj[2, 2], -1.0, 1.0))))
 
 
-def _min_com_height(scene: scene_lib.Scene, task: str | Task) -> float:
+def place_reason(touches_fixture: bool, height_ok: bool, touches_table: bool,
+                 touches_floor: bool, touches_robot: bool, upright: bool, require_upright: bool,
+                 require_free: bool) -> str:
+    """The place criterion on its facts: "" when it holds, else the first failed condition
+    ("not_on_fixture", "fell_below_fixture", "touches_table", "touches_floor", "touches_robot",
+    "not_upright"). Shared by `evaluate_place` and the simulated candidate check
+    (envs/sim_check.py)."""
+    if not touches_fixture:
+        return "not_on_fixture"
+    if not height_ok:
+        return "fell_below_fixture"
+    if require_free and touches_table:
+        return "touches_table"
+    if require_free and touches_floor:
+        return "touches_floor"
+    if require_free and touches_robot:
+        return "touches_robot"
+    if require_upright and not upright:
+        return "not_upright"
+    return ""
+
+
+def min_com_height(scene_cfg, task: str | Task) -> float:
+    """The lowest world height (m) of a placed object's centre of mass that still counts as
+    near the fixture: the fixture's reference height minus the task's margin."""
     spec = get(task)
-    return spec.fixture.reference_height_m(scene.cfg) - spec.min_height_margin_m
+    return spec.fixture.reference_height_m(scene_cfg) - spec.min_height_margin_m
 
 
 def evaluate_place(scene: scene_lib.Scene, task: str | Task, require_upright: bool,
@@ -205,22 +229,11 @@ def evaluate_place(scene: scene_lib.Scene, task: str | Task, require_upright: bo
     touches_robot = scene_lib.contacting_geoms(scene, obj, scene.robot_geoms)
     T = scene_lib.get_object_pose(scene)
     com_z = float(scene.data.xipos[scene.object_body][2])
-    height_ok = com_z >= _min_com_height(scene, task)
+    height_ok = com_z >= min_com_height(scene.cfg, task)
     tilt = _tilt_deg(T)
     upright = tilt <= UPRIGHT_MAX_TILT_DEG
-    reason = ""
-    if not touches_fixture:
-        reason = "not_on_fixture"
-    elif not height_ok:
-        reason = "fell_below_fixture"
-    elif require_free and touches_table:
-        reason = "touches_table"
-    elif require_free and touches_floor:
-        reason = "touches_floor"
-    elif require_free and touches_robot:
-        reason = "touches_robot"
-    elif require_upright and not upright:
-        reason = "not_upright"
+    reason = place_reason(touches_fixture, height_ok, touches_table, touches_floor,
+                          touches_robot, upright, require_upright, require_free)
     return PlaceCheck(reason == "", touches_fixture, touches_table, touches_floor, touches_robot,
                       height_ok, com_z, tilt, upright, T, reason,
                       success_lax=reason in ("", "not_upright"))

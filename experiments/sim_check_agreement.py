@@ -1,0 +1,100 @@
+"""How often does the simulated place check agree with the physical outcome? (recorded trials)
+
+    python -m experiments.sim_check_agreement results/eval_v3_seed0/eval_mug_upright.json \
+        [--first 0 --n 20] [--level 0.3] [--approach-m 0.04] [--backend c|mjx] [--out F.json]
+
+For each recorded trial (development seed only) whose place was executed and physically checked,
+the trial's scene is rebuilt from the file's config, the cloud rendered again as in the
+evaluation (same render seed and point count), the object reconstructed from that cloud alone
+(`envs.sim_check.reconstruct_object`, shipped weights) and the recorded chosen place
+(T_rel = T_world_obj_place @ inv(T_world_obj_start)) checked in simulation
+(`envs.sim_check.check_candidates`). Prints and writes the confusion matrix against the
+recorded physical place outcome, and the wall time of the reconstruction and of the simulation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from envs import evaluation, policy_env, sim_check
+
+
+def _trials(path: pathlib.Path):
+    payload = evaluation.read_results(path)
+    cfg = evaluation.EvalConfig(**{k: v for k, v in payload["config"].items()
+                                   if k in evaluation.EvalConfig.__dataclass_fields__})
+    if cfg.seed != evaluation.DEV_SEED:
+        raise SystemExit(f"{path} is seed {cfg.seed}: measure on the development seed "
+                         f"{evaluation.DEV_SEED} only")
+    recs = [r for r in payload["records"] if r.get("grasp_success")
+            and (r.get("place_success_physical") or r.get("failure_stage") == "place_miss")
+            and "T_world_obj_place" in r.get("poses", {})]
+    return cfg, recs
+
+
+def main(argv=None) -> dict:
+    import ndfjax
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("results")
+    p.add_argument("--first", type=int, default=0, help="skip this many eligible trials")
+    p.add_argument("--n", type=int, default=20, help="eligible trials to check")
+    p.add_argument("--level", type=float, default=sim_check.SimCheckConfig.level)
+    p.add_argument("--approach-m", type=float, default=sim_check.SimCheckConfig.approach_m)
+    p.add_argument("--backend", default="c", choices=("c", "mjx"))
+    p.add_argument("--out", default="")
+    a = p.parse_args(argv)
+    cfg, recs = _trials(pathlib.Path(a.results))
+    scfg = sim_check.SimCheckConfig(enabled=True, level=a.level, approach_m=a.approach_m,
+                                    backend=a.backend)
+    net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
+    specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
+                                   cfg.up_axis)
+    wcfg = evaluation.WorkerConfig(n_cloud_points=1500, render_backend=cfg.render_backend)
+    rows, t_rec, t_sim = [], 0.0, 0.0
+    for rec in recs[a.first:a.first + a.n]:
+        spec = specs[rec["trial"]]
+        scene, T0, _ = evaluation.build_trial_scene(spec)
+        if not np.allclose(T0, rec["poses"]["T_world_obj_start"], atol=1e-9):
+            rows.append({"trial": rec["trial"], "error": "start pose differs"})
+            continue
+        obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg),
+                                      evaluation._render_seed(spec))
+        if obs is None:
+            rows.append({"trial": rec["trial"], "error": why})
+            continue
+        t = time.perf_counter()
+        obj = sim_check.reconstruct_object(params, net_cfg, np.asarray(obs.points_world), scfg)
+        t_rec += time.perf_counter() - t
+        T_rel = np.asarray(rec["poses"]["T_world_obj_place"]) @ np.linalg.inv(T0)
+        t = time.perf_counter()
+        rank, summ = sim_check.check_candidates(scene.cfg, cfg.task, obj, T_rel[None],
+                                                np.zeros(1), scfg)
+        t_sim += time.perf_counter() - t
+        rows.append({"trial": rec["trial"], "physical": bool(rec["place_success_physical"]),
+                     "sim": bool(rank[0] == sim_check.RANK_PASSED),
+                     "sim_reason": summ["reasons"]["0"], "n_boxes": summ["n_boxes"],
+                     "detail": rec.get("detail", "")})
+        print(json.dumps(rows[-1]), flush=True)
+    ok = [r for r in rows if "error" not in r]
+    cm = {f"phys_{ph}_sim_{sm}": sum(r["physical"] == ph and r["sim"] == sm for r in ok)
+          for ph in (True, False) for sm in (True, False)}
+    out = {"results": a.results, "config": vars(a), "confusion": cm, "n": len(ok),
+           "errors": len(rows) - len(ok), "reconstruct_s": t_rec, "simulate_s": t_sim,
+           "rows": rows}
+    print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
+    if a.out:
+        path = pathlib.Path(a.out)
+        tmp = path.with_name(f".{path.name}.partial")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(path)
+    return out
+
+
+if __name__ == "__main__":
+    main()
