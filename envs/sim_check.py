@@ -4,8 +4,10 @@ Before the robot executes a place, each candidate (the solve's `T_rel` of every 
 tried in a small MuJoCo model: the task's fixture, the table and floor (the known static scene,
 built by the same `Fixture.build` as the scene), and the object as the robot knows it: a free
 body of box geoms from the occupancy field of the OBSERVED cloud (`ndfjax.reconstruct`:
-`occupancy_grid` and `box_pieces`), mass from the task's nominal material density
-(`Task.density_kg_m3`; MuJoCo computes mass and inertia from the boxes). Nothing of the true
+`occupancy_grid` and `box_pieces`), with the cells that hold observed points added
+(`with_cloud`: the network loses most of a mug's handle, the cloud shows it), mass from the
+task's nominal material density (`Task.density_kg_m3`; MuJoCo computes mass and inertia from
+the boxes). Nothing of the true
 object (mesh, parameters, pose) goes in.
 
 Frames: the body frame of the reconstruction is world-aligned with its origin at the centre of
@@ -62,6 +64,9 @@ class SimCheckConfig:
       enabled: run the check in the selection (off by default, so earlier results compare).
       level: occupancy probability of "inside" for the boxes, in (0, 1); below 0.5 keeps more of
         a mug's thin handle (docs/SIM_CHECK.md).
+      cloud_min_points: grid cells holding at least this many observed cloud points count as
+        occupied whatever the network says (the observed surface is there; the network loses
+        most of a mug's handle, which the cloud shows); 0 = the network's occupancy only.
       voxel_m: starting voxel side of the boxes, metres.
       resolution: occupancy grid cells along the cloud box's longest side.
       max_boxes: at most this many boxes (the voxel grows until they fit).
@@ -75,7 +80,8 @@ class SimCheckConfig:
     """
 
     enabled: bool = False
-    level: float = 0.3
+    level: float = 0.2
+    cloud_min_points: int = 1
     voxel_m: float = 0.006
     resolution: int = 48
     max_boxes: int = 300
@@ -94,6 +100,9 @@ class SimCheckConfig:
                 raise ValueError(f"SimCheckConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.approach_m < 0:
             raise ValueError(f"SimCheckConfig.approach_m must be >= 0, got {self.approach_m}")
+        if self.cloud_min_points < 0:
+            raise ValueError("SimCheckConfig.cloud_min_points must be >= 0, got "
+                             f"{self.cloud_min_points}")
         if self.max_boxes < 1 or self.max_candidates < 1 or self.resolution < 8:
             raise ValueError("SimCheckConfig: max_boxes and max_candidates must be >= 1 and "
                              f"resolution >= 8, got {self.max_boxes}, {self.max_candidates}, "
@@ -172,10 +181,10 @@ def object_from_pieces(boxes_world: Sequence[shapes.CollisionPiece], voxel_m: fl
     return SimObject(pieces, T, float(voxel_m))
 
 
-def reconstruct_object(params: dict, net_cfg, cloud_world: np.ndarray,
-                       cfg: SimCheckConfig) -> SimObject:
-    """The SimObject of an observed cloud: the network's occupancy on a grid around it
-    (`ndfjax.reconstruct.occupancy_grid`), then `object_from_grid`."""
+def network_grid(params: dict, net_cfg, cloud_world: np.ndarray,
+                 cfg: SimCheckConfig) -> reconstruct.Grid:
+    """The network's occupancy on a grid around an observed cloud
+    (`ndfjax.reconstruct.occupancy_grid`, cfg.resolution cells along the longest side)."""
     import jax.numpy as jnp
 
     from ndfjax import occnet
@@ -184,8 +193,27 @@ def reconstruct_object(params: dict, net_cfg, cloud_world: np.ndarray,
                                    piece_voxel_m=cfg.voxel_m)
     latent = occnet.encode(params, net_cfg, jnp.asarray(cloud_world, jnp.float32))
     lo, spacing, shape = reconstruct.grid_box(cloud_world, rcfg)
-    grid = reconstruct.occupancy_grid(params, net_cfg, latent, lo, spacing, shape, rcfg.chunk)
-    return object_from_grid(grid, cfg)
+    return reconstruct.occupancy_grid(params, net_cfg, latent, lo, spacing, shape, rcfg.chunk)
+
+
+def with_cloud(grid: reconstruct.Grid, cloud_world: np.ndarray, min_points: int
+               ) -> reconstruct.Grid:
+    """The grid with every cell that holds at least `min_points` cloud points set to occupancy
+    1 (min_points 0: unchanged). Points outside the grid are ignored."""
+    if min_points <= 0:
+        return grid
+    idx = np.rint((np.asarray(cloud_world, np.float64) - grid.lo) / grid.spacing).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.array(grid.occ.shape)), axis=1)
+    counts = np.zeros(grid.occ.shape, np.int64)
+    np.add.at(counts, tuple(idx[inside].T), 1)
+    return grid._replace(occ=np.where(counts >= min_points, np.float32(1.0), grid.occ))
+
+
+def reconstruct_object(params: dict, net_cfg, cloud_world: np.ndarray,
+                       cfg: SimCheckConfig) -> SimObject:
+    """The SimObject of an observed cloud: `network_grid`, `with_cloud`, `object_from_grid`."""
+    grid = network_grid(params, net_cfg, cloud_world, cfg)
+    return object_from_grid(with_cloud(grid, cloud_world, cfg.cloud_min_points), cfg)
 
 
 def pad_pieces(pieces: Sequence[shapes.CollisionPiece], n: int) -> tuple:

@@ -1,15 +1,16 @@
 """How often does the simulated place check agree with the physical outcome? (recorded trials)
 
     python -m experiments.sim_check_agreement results/eval_v3_seed0/eval_mug_upright.json \
-        [--first 0 --n 20] [--level 0.3] [--approach-m 0.04] [--backend c|mjx] [--out F.json]
+        [--first 0 --n 20] [--level 0.2] [--approach-m 0.04 0.12] [--backend c|mjx] [--out F.json]
 
 For each recorded trial (development seed only) whose place was executed and physically checked,
 the trial's scene is rebuilt from the file's config, the cloud rendered again as in the
 evaluation (same render seed and point count), the object reconstructed from that cloud alone
 (`envs.sim_check.reconstruct_object`, shipped weights) and the recorded chosen place
 (T_rel = T_world_obj_place @ inv(T_world_obj_start)) checked in simulation
-(`envs.sim_check.check_candidates`). Prints and writes the confusion matrix against the
-recorded physical place outcome, and the wall time of the reconstruction and of the simulation.
+(`envs.sim_check.check_candidates`), once per `--approach-m` (one reconstruction for all).
+Prints and writes the confusion matrix of each against the recorded physical place outcome,
+and the wall time of the reconstruction and of the simulation.
 """
 
 from __future__ import annotations
@@ -37,6 +38,10 @@ def _trials(path: pathlib.Path):
     return cfg, recs
 
 
+def _key(c: sim_check.SimCheckConfig) -> str:
+    return f"sim_cloud{c.cloud_min_points}_approach{c.approach_m:g}"
+
+
 def main(argv=None) -> dict:
     import ndfjax
 
@@ -45,13 +50,18 @@ def main(argv=None) -> dict:
     p.add_argument("--first", type=int, default=0, help="skip this many eligible trials")
     p.add_argument("--n", type=int, default=20, help="eligible trials to check")
     p.add_argument("--level", type=float, default=sim_check.SimCheckConfig.level)
-    p.add_argument("--approach-m", type=float, default=sim_check.SimCheckConfig.approach_m)
+    p.add_argument("--approach-m", type=float, nargs="+",
+                   default=[sim_check.SimCheckConfig.approach_m])
+    p.add_argument("--cloud-min-points", type=int, nargs="+",
+                   default=[sim_check.SimCheckConfig.cloud_min_points],
+                   help="variants: cells with this many cloud points are occupied (0: network)")
     p.add_argument("--backend", default="c", choices=("c", "mjx"))
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     cfg, recs = _trials(pathlib.Path(a.results))
-    scfg = sim_check.SimCheckConfig(enabled=True, level=a.level, approach_m=a.approach_m,
-                                    backend=a.backend)
+    scfgs = [sim_check.SimCheckConfig(enabled=True, level=a.level, approach_m=m,
+                                      cloud_min_points=c, backend=a.backend)
+             for c in a.cloud_min_points for m in a.approach_m]
     net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
     specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                    cfg.up_axis)
@@ -69,23 +79,31 @@ def main(argv=None) -> dict:
             rows.append({"trial": rec["trial"], "error": why})
             continue
         t = time.perf_counter()
-        obj = sim_check.reconstruct_object(params, net_cfg, np.asarray(obs.points_world), scfg)
+        cloud = np.asarray(obs.points_world)
+        grid = sim_check.network_grid(params, net_cfg, cloud, scfgs[0])
+        objs = {c: sim_check.object_from_grid(sim_check.with_cloud(grid, cloud, c), scfgs[0])
+                for c in a.cloud_min_points}
         t_rec += time.perf_counter() - t
         T_rel = np.asarray(rec["poses"]["T_world_obj_place"]) @ np.linalg.inv(T0)
-        t = time.perf_counter()
-        rank, summ = sim_check.check_candidates(scene.cfg, cfg.task, obj, T_rel[None],
-                                                np.zeros(1), scfg)
-        t_sim += time.perf_counter() - t
-        rows.append({"trial": rec["trial"], "physical": bool(rec["place_success_physical"]),
-                     "sim": bool(rank[0] == sim_check.RANK_PASSED),
-                     "sim_reason": summ["reasons"]["0"], "n_boxes": summ["n_boxes"],
-                     "detail": rec.get("detail", "")})
+        row = {"trial": rec["trial"], "physical": bool(rec["place_success_physical"]),
+               "n_boxes": {c: len(o.pieces) for c, o in objs.items()},
+               "detail": rec.get("detail", "")}
+        for c in scfgs:
+            t = time.perf_counter()
+            rank, summ = sim_check.check_candidates(scene.cfg, cfg.task, objs[c.cloud_min_points],
+                                                    T_rel[None], np.zeros(1), c)
+            t_sim += time.perf_counter() - t
+            row[_key(c)] = bool(rank[0] == sim_check.RANK_PASSED)
+            row["reason_" + _key(c)] = summ["reasons"]["0"]
+        rows.append(row)
         print(json.dumps(rows[-1]), flush=True)
     ok = [r for r in rows if "error" not in r]
-    cm = {f"phys_{ph}_sim_{sm}": sum(r["physical"] == ph and r["sim"] == sm for r in ok)
-          for ph in (True, False) for sm in (True, False)}
+    cm = {_key(c): {f"phys_{ph}_sim_{sm}": sum(r["physical"] == ph and r[_key(c)] == sm
+                                               for r in ok)
+                    for ph in (True, False) for sm in (True, False)} for c in scfgs}
     out = {"results": a.results, "config": vars(a), "confusion": cm, "n": len(ok),
            "errors": len(rows) - len(ok), "reconstruct_s": t_rec, "simulate_s": t_sim,
+           "candidates_simulated": len(ok) * len(scfgs),
            "rows": rows}
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
     if a.out:

@@ -165,3 +165,18 @@ def test_mjx_and_c_mujoco_agree_on_the_cubes():
     for a, b in zip(out_c, out_x, strict=True):
         np.testing.assert_allclose(a.T_world_body_final[:3, 3], b.T_world_body_final[:3, 3],
                                    atol=5e-3)
+
+
+def test_cloud_cells_are_added_to_the_network_occupancy():
+    """with_cloud sets cells holding >= min_points observed points to 1 (a thin handle the
+    network misses), leaves the others, ignores points outside the grid; 0 changes nothing."""
+    from ndfjax import reconstruct
+
+    occ = np.full((4, 4, 4), 0.1, np.float32)
+    grid = reconstruct.Grid(occ, np.zeros(3), 0.01)
+    cloud = np.array([[0.0, 0.0, 0.0], [0.001, 0.0, 0.0], [0.02, 0.01, 0.03], [0.5, 0.5, 0.5]])
+    one = sim_check.with_cloud(grid, cloud, 1).occ
+    assert one[0, 0, 0] == 1.0 and one[2, 1, 3] == 1.0 and np.sum(one == 1.0) == 2
+    two = sim_check.with_cloud(grid, cloud, 2).occ
+    assert two[0, 0, 0] == 1.0 and np.sum(two == 1.0) == 1
+    np.testing.assert_array_equal(sim_check.with_cloud(grid, cloud, 0).occ, occ)
