@@ -75,6 +75,8 @@ class SimCheckConfig:
         direction, metres (0: released at the place pose).
       approach_s: duration of that approach, seconds.
       max_candidates: simulate at most this many finite candidates, lowest energy first.
+      robust_m: with > 0, each candidate is also simulated moved by +-robust_m along each world
+        axis (the hand's and the in-hand pose's error), and passes only if all 7 runs pass.
       timestep: physics timestep, seconds (the scene's).
       backend: "c" (C MuJoCo, one MjData per candidate) or "mjx" (vmapped MJX).
     """
@@ -89,6 +91,7 @@ class SimCheckConfig:
     approach_m: float = 0.04
     approach_s: float = 0.2
     max_candidates: int = 8
+    robust_m: float = 0.0
     timestep: float = 0.002
     backend: str = "c"
 
@@ -98,8 +101,9 @@ class SimCheckConfig:
         for name in ("voxel_m", "settle_s", "approach_s", "timestep"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SimCheckConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.approach_m < 0:
-            raise ValueError(f"SimCheckConfig.approach_m must be >= 0, got {self.approach_m}")
+        if self.approach_m < 0 or self.robust_m < 0:
+            raise ValueError("SimCheckConfig.approach_m and robust_m must be >= 0, got "
+                             f"{self.approach_m}, {self.robust_m}")
         if self.cloud_min_points < 0:
             raise ValueError("SimCheckConfig.cloud_min_points must be >= 0, got "
                              f"{self.cloud_min_points}")
@@ -463,9 +467,21 @@ def check_candidates(scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task, o
     T_place = np.stack([np.asarray(T_rel_all[i], np.float64) @ obj.T_world_body
                         for i in chosen])
     approach = tasks.get(task).preplace_offset_world(scene_cfg)
-    for i, out in zip(chosen, simulate(cm, T_place, approach, scene_cfg, task, cfg),
-                      strict=True):
-        rank[i] = RANK_PASSED if out.success else RANK_FAILED
-        summary["reasons"][str(i)] = out.reason
-        summary["passed"] += int(out.success)
+    shifts = robust_shifts(cfg.robust_m)  # (S, 3)
+    T_runs = np.repeat(T_place, len(shifts), axis=0)
+    T_runs[:, :3, 3] += np.tile(shifts, (len(chosen), 1))
+    outs = simulate(cm, T_runs, approach, scene_cfg, task, cfg)
+    for j, i in enumerate(chosen):
+        runs = outs[j * len(shifts):(j + 1) * len(shifts)]
+        failed = [o.reason for o in runs if not o.success]
+        rank[i] = RANK_FAILED if failed else RANK_PASSED
+        summary["reasons"][str(i)] = failed[0] if failed else ""
+        summary["passed"] += int(not failed)
     return rank, summary
+
+
+def robust_shifts(robust_m: float) -> np.ndarray:
+    """(1, 3) zero, or (7, 3): zero and +-robust_m along each world axis, metres."""
+    if robust_m <= 0:
+        return np.zeros((1, 3))
+    return np.concatenate([np.zeros((1, 3)), robust_m * np.eye(3), -robust_m * np.eye(3)])

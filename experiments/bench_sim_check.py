@@ -22,6 +22,7 @@ import numpy as np
 
 from envs import evaluation, policy_env, sim_check
 from experiments import sim_check_agreement
+from experiments.sim_check_agreement import _cloud_points
 
 
 def main(argv=None) -> list[dict]:
@@ -40,7 +41,8 @@ def main(argv=None) -> list[dict]:
     spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                   cfg.up_axis)[a.trial]
     scene, T0, _ = evaluation.build_trial_scene(spec)
-    wcfg = evaluation.WorkerConfig(n_cloud_points=1500, render_backend=cfg.render_backend)
+    wcfg = evaluation.WorkerConfig(n_cloud_points=_cloud_points(cfg),
+                                   render_backend=cfg.render_backend)
     obs, _ = policy_env.observe(scene, evaluation._render_cfg(wcfg), evaluation._render_seed(spec))
     net_cfg, params = ndfjax.load_pretrained()
     base = sim_check.SimCheckConfig(max_boxes=a.max_boxes, settle_s=a.settle_s)

@@ -5,8 +5,8 @@
 
 For each recorded trial (development seed only) whose place was executed and physically checked,
 the trial's scene is rebuilt from the file's config, the cloud rendered again as in the
-evaluation (same render seed and point count), the object reconstructed from that cloud alone
-(`envs.sim_check.reconstruct_object`, shipped weights) and the recorded chosen place
+evaluation (same render seed, the preset's point count), the object reconstructed from that
+cloud alone (`envs.sim_check.reconstruct_object`, shipped weights) and the recorded chosen place
 (T_rel = T_world_obj_place @ inv(T_world_obj_start)) checked in simulation
 (`envs.sim_check.check_candidates`), once per `--approach-m` (one reconstruction for all).
 Prints and writes the confusion matrix of each against the recorded physical place outcome,
@@ -38,8 +38,39 @@ def _trials(path: pathlib.Path):
     return cfg, recs
 
 
+def _cloud_points(cfg: evaluation.EvalConfig) -> int:
+    """The cloud size the trial was solved from (its preset's)."""
+    from ndfjax import policy
+
+    return policy.PolicyConfig.preset(cfg.preset).n_cloud_points
+
+
 def _key(c: sim_check.SimCheckConfig) -> str:
-    return f"sim_cloud{c.cloud_min_points}_approach{c.approach_m:g}"
+    return f"sim_cloud{c.cloud_min_points}_approach{c.approach_m:g}_robust{c.robust_m:g}"
+
+
+def _cloud_and_grid(a, spec, scene, wcfg, params, net_cfg, scfg):
+    """(cloud, network grid, "") of a trial, from --cache when there; (None, None, why) when
+    the object is not seen."""
+    from ndfjax import reconstruct
+
+    path = pathlib.Path(a.cache) / f"trial{spec.index:04d}_level{scfg.level:g}.npz" \
+        if a.cache else None
+    if path is not None and path.is_file():
+        z = np.load(path)
+        return z["cloud"], reconstruct.Grid(z["occ"], z["lo"], float(z["spacing"])), ""
+    obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg),
+                                  evaluation._render_seed(spec))
+    if obs is None:
+        return None, None, why
+    cloud = np.asarray(obs.points_world)
+    grid = sim_check.network_grid(params, net_cfg, cloud, scfg)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.partial.npz")
+        np.savez(tmp, cloud=cloud, occ=grid.occ, lo=grid.lo, spacing=grid.spacing)
+        tmp.replace(path)
+    return cloud, grid, ""
 
 
 def main(argv=None) -> dict:
@@ -55,17 +86,25 @@ def main(argv=None) -> dict:
     p.add_argument("--cloud-min-points", type=int, nargs="+",
                    default=[sim_check.SimCheckConfig.cloud_min_points],
                    help="variants: cells with this many cloud points are occupied (0: network)")
+    p.add_argument("--robust-m", type=float, nargs="+",
+                   default=[sim_check.SimCheckConfig.robust_m],
+                   help="variants: also simulate each place moved by +- this (m) per axis")
+    p.add_argument("--settle-s", type=float, default=sim_check.SimCheckConfig.settle_s)
+    p.add_argument("--cache", default="", help="folder for the trials' clouds and grids "
+                   "(reused by later runs with the same level)")
     p.add_argument("--backend", default="c", choices=("c", "mjx"))
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     cfg, recs = _trials(pathlib.Path(a.results))
     scfgs = [sim_check.SimCheckConfig(enabled=True, level=a.level, approach_m=m,
-                                      cloud_min_points=c, backend=a.backend)
-             for c in a.cloud_min_points for m in a.approach_m]
+                                      cloud_min_points=c, robust_m=r, settle_s=a.settle_s,
+                                      backend=a.backend)
+             for c in a.cloud_min_points for m in a.approach_m for r in a.robust_m]
     net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
     specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                    cfg.up_axis)
-    wcfg = evaluation.WorkerConfig(n_cloud_points=1500, render_backend=cfg.render_backend)
+    wcfg = evaluation.WorkerConfig(n_cloud_points=_cloud_points(cfg),
+                                   render_backend=cfg.render_backend)
     rows, t_rec, t_sim = [], 0.0, 0.0
     for rec in recs[a.first:a.first + a.n]:
         spec = specs[rec["trial"]]
@@ -73,14 +112,11 @@ def main(argv=None) -> dict:
         if not np.allclose(T0, rec["poses"]["T_world_obj_start"], atol=1e-9):
             rows.append({"trial": rec["trial"], "error": "start pose differs"})
             continue
-        obs, why = policy_env.observe(scene, evaluation._render_cfg(wcfg),
-                                      evaluation._render_seed(spec))
-        if obs is None:
+        t = time.perf_counter()
+        cloud, grid, why = _cloud_and_grid(a, spec, scene, wcfg, params, net_cfg, scfgs[0])
+        if cloud is None:
             rows.append({"trial": rec["trial"], "error": why})
             continue
-        t = time.perf_counter()
-        cloud = np.asarray(obs.points_world)
-        grid = sim_check.network_grid(params, net_cfg, cloud, scfgs[0])
         objs = {c: sim_check.object_from_grid(sim_check.with_cloud(grid, cloud, c), scfgs[0])
                 for c in a.cloud_min_points}
         t_rec += time.perf_counter() - t
@@ -102,7 +138,7 @@ def main(argv=None) -> dict:
                                                for r in ok)
                     for ph in (True, False) for sm in (True, False)} for c in scfgs}
     out = {"results": a.results, "config": vars(a), "confusion": cm, "n": len(ok),
-           "errors": len(rows) - len(ok), "reconstruct_s": t_rec, "simulate_s": t_sim,
+           "errors": len(rows) - len(ok), "render_and_network_s": t_rec, "simulate_s": t_sim,
            "candidates_simulated": len(ok) * len(scfgs),
            "rows": rows}
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}))

@@ -180,3 +180,18 @@ def test_cloud_cells_are_added_to_the_network_occupancy():
     two = sim_check.with_cloud(grid, cloud, 2).occ
     assert two[0, 0, 0] == 1.0 and np.sum(two == 1.0) == 1
     np.testing.assert_array_equal(sim_check.with_cloud(grid, cloud, 0).occ, occ)
+
+
+def test_robust_check_rejects_a_place_at_the_shelf_edge():
+    """A cube whose centre is 2 cm inside the plate's front edge stands; moved 2.5 cm forward
+    (one of the robust runs) its centre is past the edge and it tips off: robust_m = 0.025
+    rejects the place, robust_m = 0 accepts it."""
+    obj = _cube()
+    x, y, top = _SHELF.shelf_pos_world
+    T = np.eye(4)
+    T[:3, 3] = [x, y + scene_lib.SHELF_PLATE_HALF[1] - 0.02, top + _HALF + 0.001]
+    T_rel = (T @ np.linalg.inv(obj.T_world_body))[None]
+    for robust_m, want in ((0.0, sim_check.RANK_PASSED), (0.025, sim_check.RANK_FAILED)):
+        cfg = sim_check.SimCheckConfig(approach_m=0.0, robust_m=robust_m)
+        rank, _ = sim_check.check_candidates(_SHELF, "bowl", obj, T_rel, np.zeros(1), cfg)
+        assert rank[0] == want, robust_m
