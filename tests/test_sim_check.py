@@ -195,3 +195,31 @@ def test_robust_check_rejects_a_place_at_the_shelf_edge():
         cfg = sim_check.SimCheckConfig(approach_m=0.0, robust_m=robust_m)
         rank, _ = sim_check.check_candidates(_SHELF, "bowl", obj, T_rel, np.zeros(1), cfg)
         assert rank[0] == want, robust_m
+
+
+def test_evaluation_trial_runs_the_check_and_records_it():
+    """evaluation.execute_trial with WorkerConfig.sim_check on: the place start the simulation
+    passes is executed although the failing one has lower energy, and the record holds the
+    check's summary and time. (A cube stands in for the reconstruction, as a stand-in solution
+    for the solve: phase 2 runs in the main process.)"""
+    spec = evaluation.make_trials("bowl", "upright", 1, seed=evaluation.DEV_SEED)[0]
+    wcfg = evaluation.WorkerConfig(n_cloud_points=64, render_backend="raycast",
+                                   render_downscale=8, select={"enabled": False},
+                                   physical=False, sim_check={"enabled": True,
+                                                              "approach_m": 0.0})
+    obs = evaluation.observe_trial((spec, wcfg))
+    assert obs["cloud"] is not None
+    c = obs["cloud"].mean(axis=0)
+    obj = sim_check.object_from_pieces([shapes.CollisionPiece("box", c, _ID, np.full(3, _HALF))])
+    T_rel = _cube_poses() @ np.linalg.inv(obj.T_world_body)  # [on the shelf, in mid-air]
+    Tg = np.eye(4)
+    Tg[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    Tg[:3, 3] = c + [0.0, 0.0, 0.05]
+    sol = {"T_world_tcp_grasp": Tg[None], "grasp_energy": np.zeros(1), "T_rel": T_rel,
+           "place_energy": np.array([0.2, 0.1]), "solve_s": 0.0, "sim_object": obj,
+           "sim_reconstruct_s": 0.0}
+    rec = evaluation.execute_trial((spec, wcfg, obs, sol, None))
+    assert rec["failure_stage"] != "error", rec["detail"]
+    assert rec["place_index"] == 0  # energy alone would take 1
+    assert rec["selection"]["sim_check"]["reasons"] == {"1": "not_on_fixture", "0": ""}
+    assert "sim_check" in rec["timings"]
