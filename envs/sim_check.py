@@ -278,6 +278,8 @@ def build_model(scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task, obj: S
                       friction=list(scene_lib.OBJECT_FRICTION))
     carrier = wb.add_body(name="carrier", mocap=True)
     carrier.add_site(name="carrier_site", size=[0.005, 0, 0])
+    # Weld data: anchor (3), relative pose (position 3, quaternion 4), torque scale, and one
+    # spare slot; the identity relative pose makes the body follow the carrier's pose exactly.
     spec.add_equality(name="carry", type=mujoco.mjtEq.mjEQ_WELD, name1="object",
                       name2="carrier", objtype=mujoco.mjtObj.mjOBJ_BODY, active=False,
                       data=[0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1, 0],
