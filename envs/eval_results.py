@@ -42,6 +42,8 @@ def row_label(cfg: dict) -> str:
         parts.append("reobserve")
     if cfg.get("energy"):
         parts.append(f"energy-{cfg['energy']}")
+    if cfg.get("sim_check"):
+        parts.append("simcheck")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

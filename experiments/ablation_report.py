@@ -45,7 +45,7 @@ def _setting(cfg: dict) -> tuple[str, str] | None:
     if len(set_) > 1 or cfg.get("meshes") or cfg.get("method", "ndf") != "ndf":
         return None
     if (cfg.get("policy_set") or cfg.get("place_frame") or cfg.get("reobserve")
-            or cfg.get("energy") or not cfg.get("select", True)):
+            or cfg.get("energy") or cfg.get("sim_check") or not cfg.get("select", True)):
         return None
     if not set_:
         return ("default", "default") if not cfg.get("tag") else None
