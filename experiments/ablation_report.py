@@ -35,13 +35,12 @@ PAPER = {
     "query scale": {"0.1": 0.39, "0.5": 0.63, "1": 0.88, "2": 0.42, "10": 0.27},
     "demos": {"1": 0.46, "5": 0.70, "10": 0.88},
 }
-_ABLATION_KEYS = ("layers", "query_scale", "n_demos", "random_weights")
 
 
 def _setting(cfg: dict) -> tuple[str, str] | None:
     """(table, row) of a run's config, None for a run that is not a one-setting ablation or
     the default run (other options, other preset, selection off, meshes, another method)."""
-    set_ = [k for k in _ABLATION_KEYS if cfg.get(k) not in (None, False, 0)]
+    set_ = [k for k in eval_report.ABLATION_FIELDS if cfg.get(k) not in (None, False, 0)]
     if len(set_) > 1 or cfg.get("meshes") or cfg.get("method", "ndf") != "ndf":
         return None
     if (cfg.get("policy_set") or cfg.get("place_frame") or cfg.get("reobserve")
@@ -90,7 +89,7 @@ def collect(runs: Sequence[dict], task: str, pose: str, preset: str) -> dict:
             d["default_all_seeds"] = _row(default_row[table], default, None)
             rows.insert(0, d)
         rows.sort(key=lambda r: _order(table, r["setting"]))
-    return tables
+    return {t: tables[t] for t in PAPER if t in tables}  # the paper's order
 
 
 def _order(table: str, setting: str) -> float:
@@ -163,9 +162,10 @@ def plot(tables: dict, path: pathlib.Path, title: str) -> None:
         ax.set_title(table, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("overall success (95% Wilson)")
-    axes[0][0].legend(fontsize=7, loc="upper left")
+    handles, labels = axes[0][0].get_legend_handles_labels()
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
     eval_report.save_figure(fig, path)
 
 

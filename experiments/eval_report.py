@@ -10,7 +10,7 @@ one for the development seed, so the two are never mixed (docs/EVALUATION.md). W
                        spread of overall physical success, the largest failure stages, and
                        for runs on external meshes a row per mesh;
   eval_summary.png     grasp / overall teleport / overall physical per cell, with intervals
-                       (test seeds);
+                       (test seeds; the paper's ablations are left to experiments.ablation_report);
   eval_failures.png    first failing stage counts per cell (test seeds).
 (all written to a temporary file and renamed).
 """
@@ -214,6 +214,15 @@ def save_figure(fig, path: pathlib.Path) -> None:
     os.replace(tmp, path)
 
 
+ABLATION_FIELDS = ("layers", "query_scale", "n_demos", "random_weights")
+
+
+def is_ablation(cfg: dict) -> bool:
+    """A run of one of the paper's ablations (`--layers/--query-scale/--n-demos/--random-weights`):
+    a row of the table, but shown in experiments.ablation_report's figure, not in the summary."""
+    return any(cfg.get(k) not in (None, False, 0) for k in ABLATION_FIELDS)
+
+
 def write_report(folder: str | os.PathLike) -> list[pathlib.Path]:
     """Writes RESULTS_TABLE.md, eval_summary.png and eval_failures.png into `folder`.
 
@@ -228,6 +237,7 @@ def write_report(folder: str | os.PathLike) -> list[pathlib.Path]:
     evaluation.write_atomic(table, table_markdown(groups))
     out = [table]
     test = [g for g in groups if g.kind == "test"] or groups
+    test = [g for g in test if not is_ablation(g.config)] or test  # ablations: ablation_report
     for name, plot in (("eval_summary.png", _plot_summary), ("eval_failures.png",
                                                               _plot_failures)):
         plot(test, folder / name)

@@ -474,7 +474,7 @@ def test_ablation_report_tables_beside_the_papers(tmp_path):
     run(1, [ok], query_scale=2.0, n_demos=5, tag="two")   # two settings: not a row
     paths = ablation_report.write(tmp_path)
     tables = json.loads(paths[0].read_text())["tables"]
-    assert set(tables) == {"layers", "query scale"}
+    assert list(tables) == ["layers", "query scale"]
     layers = {r["setting"]: r for r in tables["layers"]}
     assert list(layers) == ["random weights", "first layer", "all layers"]
     assert layers["first layer"]["overall_teleport"]["k"] == 1 and layers["first layer"]["n"] == 2
