@@ -174,11 +174,10 @@ def demo_keypoints(demo, params, net_cfg, downscale: int, task: str):
 def task_targets(task: str, demos_dir: str, weights: str):
     """(DonTargets, T_world_fixture) of a task's demo folder (default demos/<task>) with the
     category's DON weights; the second mirrors envs.evaluation.task_targets."""
-    from envs import demo_file, tasks
+    from envs import demo_file, evaluation, tasks
 
     params, cfg = load_weights(weights, tasks.get(task).category)
-    folder = demos_dir or str(pathlib.Path(__file__).resolve().parent.parent / "demos" / task)
-    demos = demo_file.load_demos(folder, task)
+    demos = demo_file.load_demos(evaluation.demos_folder(task, demos_dir), task)
     per = [demo_keypoints(d, params, cfg.net, cfg.downscale, task) for d in demos]
     targets = DonTargets(
         params=params, net_cfg=cfg.net, downscale=cfg.downscale, names=per[0][0],

@@ -674,13 +674,17 @@ def load_policy(cfg: EvalConfig):
     return params, net_cfg, policy_cfg.with_trajectory(bool(cfg.log_mcap))
 
 
+def demos_folder(task: str, demos_dir: str = "") -> str:
+    """The demo folder of a task: `demos_dir`, or the shipped demos/<task>/."""
+    return demos_dir or str(pathlib.Path(__file__).resolve().parent.parent / "demos" / task)
+
+
 def task_targets(task: str, demos_dir: str, params, net_cfg, policy_cfg):
     """(targets, T_world_fixture) from a demo folder, with an object-free scene of the task."""
     from envs import policy_env, tasks
     from envs import scene as scene_lib
 
-    folder = demos_dir or str(pathlib.Path(__file__).resolve().parent.parent / "demos" / task)
-    demos = policy_env.load_demo_set(folder, task)
+    demos = policy_env.load_demo_set(demos_folder(task, demos_dir), task)
     scene = scene_lib.build_scene(scene_lib.SceneConfig(task=task))
     import mujoco
 

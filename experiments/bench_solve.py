@@ -33,8 +33,7 @@ def bench(tasks, preset: str, policy_set, repeats: int) -> list[dict]:
     cfg = evaluation.policy_overrides(policy.PolicyConfig.preset(preset), policy_set)
     rows = []
     for task in tasks:
-        folder = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                              "demos", task)
+        folder = evaluation.demos_folder(task)
         targets, T_fix = evaluation.task_targets(task, folder, params, net_cfg, cfg)
         cloud = policy_env.load_demo_set(folder, task).clouds_world[0]
         times = []

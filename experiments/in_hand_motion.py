@@ -133,13 +133,17 @@ def reobserve_markdown(summary: list[dict], seed: int, per_cell: int, results: s
             continue
 
         def f(k, s=s):
-            v = s[k]
-            return "-" if not v.get("n") else f"{v['mean']:.1f} ({v['p90']:.1f})"
+            return _mean_p90(s[k])
         lines.append(f"| {s['task']} | {s['n']} | {f('reobs_before_mm')} | "
                      f"{f('reobs_before_deg')} | {f('reobs_after_mm')} | {f('reobs_after_deg')} | "
                      f"{s['reobs_used']} | {s['place_physical_off']} | "
                      f"{s['place_physical_on']} |")
     return "\n".join(lines) + "\n"
+
+
+def _mean_p90(v: dict) -> str:
+    """A table cell "mean (90th percentile)" of one summary entry, "-" when it has no values."""
+    return "-" if not v.get("n") else f"{v['mean']:.1f} ({v['p90']:.1f})"
 
 
 def results_file(folder: str, task: str, pose: str, seed: int) -> pathlib.Path:
@@ -148,9 +152,8 @@ def results_file(folder: str, task: str, pose: str, seed: int) -> pathlib.Path:
     base = pathlib.Path(folder)
     for js in (base / f"eval_{task}_{pose}_s{seed}.json", base / f"eval_{task}_{pose}.json"):
         for f in (js, evaluation.gz_path(js)):
-            if f.is_file() and (f.name.endswith(f"_s{seed}.json") or f.name.endswith(
-                    f"_s{seed}.json.gz")
-                    or evaluation.read_results(f)["config"].get("seed") == seed):
+            if f.is_file() and (f.name.endswith((f"_s{seed}.json", f"_s{seed}.json.gz"))
+                                or evaluation.read_results(f)["config"].get("seed") == seed):
                 return f
     raise SystemExit(f"no results of seed {seed} for {task} {pose} in {base}: run the "
                      "evaluation of that seed first")
@@ -166,8 +169,7 @@ def table_markdown(summary: list[dict], seed: int, per_cell: int) -> str:
              "succeeded | lift mm, place failed |", "|---|---|---|---|---|---|---|---|"]
     for s in summary:
         def f(k, s=s):
-            v = s[k]
-            return "-" if not v.get("n") else f"{v['mean']:.1f} ({v['p90']:.1f})"
+            return _mean_p90(s[k])
         lines.append(f"| {s['task']} | {s['n']} | {f('grasp_mm')} | {f('grasp_deg')} | "
                      f"{f('lift_mm')} | {f('lift_deg')} | {f('lift_mm_place_ok')} "
                      f"(n={s['lift_mm_place_ok']['n']}) | {f('lift_mm_place_failed')} "

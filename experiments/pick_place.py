@@ -22,6 +22,12 @@ import numpy as np
 from envs.timing import Stopwatch
 
 
+def _paper_tasks() -> tuple[str, ...]:
+    from envs import tasks
+
+    return tasks.PAPER_TASKS
+
+
 @dataclasses.dataclass(frozen=True)
 class PickPlaceConfig:
     """The main job's settings.
@@ -40,7 +46,7 @@ class PickPlaceConfig:
         shelf, bowl seed 0, so no second grasp was ever tried).
     """
 
-    tasks: tuple[str, ...] = ("mug", "bowl", "bottle")
+    tasks: tuple[str, ...] = dataclasses.field(default_factory=lambda: _paper_tasks())
     preset: str = "cpu"
     seed: int = 0
     pose: str = "upright"
