@@ -204,8 +204,8 @@ class Scene:
       robot_geoms, finger_pad_geoms, finger_geoms, table_geoms, object_geoms: frozensets of geom
         ids (object_geoms = the collision pieces).
       fixture_geoms: geom ids of every fixture placed (whatever the fixtures are); with
-        `table_geoms`, what the hand keeps away from (`env_geoms`). `rack_geoms` and
-        `shelf_geoms` are the reference fixtures' share of it (`envs.tasks.RACK/SHELF.geoms`).
+        `table_geoms`, what the hand keeps away from (`env_geoms`). One fixture's share of it:
+        `fixture.geoms(scene)` of an `envs.tasks.Fixture` (e.g. `tasks.get(task).fixture`).
       floor_geom, object_visual_geom: geom ids.
       default_contype, default_conaffinity: (ngeom,) contact bits as built, for set_contacts.
     """
@@ -236,17 +236,6 @@ class Scene:
         """The static environment the hand avoids: the table and every placed fixture."""
         return self.table_geoms | self.fixture_geoms
 
-    @property
-    def rack_geoms(self) -> frozenset[int]:
-        from envs import tasks
-
-        return tasks.RACK.geoms(self)
-
-    @property
-    def shelf_geoms(self) -> frozenset[int]:
-        from envs import tasks
-
-        return tasks.SHELF.geoms(self)
 
 
 # ----------------------------------------------------------------------------------------------

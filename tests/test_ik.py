@@ -137,6 +137,8 @@ def test_scene_env_geoms_come_from_the_caller(box_scene):
     only_table = ik.ik_config_for_scene(box_scene, env_geoms=box_scene.table_geoms)
     assert only_table.env_collision_geoms == tuple(sorted(box_scene.table_geoms))
     default = ik.ik_config_for_scene(box_scene)
-    every = box_scene.table_geoms | box_scene.rack_geoms | box_scene.shelf_geoms
+    from envs import tasks
+
+    every = box_scene.table_geoms | tasks.RACK.geoms(box_scene) | tasks.SHELF.geoms(box_scene)
     assert default.env_collision_geoms == tuple(sorted(every))
     assert set(default.robot_collision_geoms) == set(rm.hand_geom_ids(box_scene.model))

@@ -47,7 +47,7 @@ def test_compiles_per_task_with_fixtures_and_names(task):
     sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task))
     for fixture in tasks.FIXTURES:
         assert bool(fixture.geoms(sc)) == (fixture is tasks.get(task).fixture), fixture.name
-    assert sc.rack_geoms == tasks.RACK.geoms(sc) and sc.shelf_geoms == tasks.SHELF.geoms(sc)
+    assert sc.fixture_geoms == frozenset().union(*(f.geoms(sc) for f in tasks.FIXTURES))
     assert len(sc.robot_geoms) > 10 and sc.finger_pad_geoms <= sc.finger_geoms <= sc.robot_geoms
     assert len(sc.table_geoms) == 5 and sc.floor_geom >= 0
     assert not sc.has_object and sc.model.nmat >= 1
@@ -57,7 +57,7 @@ def test_compiles_per_task_with_fixtures_and_names(task):
     # The robot at home does not touch anything.
     assert sc.data.ncon == 0
     both = scene_lib.build_scene(scene_lib.SceneConfig(task=task, include_rack_and_shelf=True))
-    assert both.rack_geoms and both.shelf_geoms
+    assert tasks.RACK.geoms(both) and tasks.SHELF.geoms(both)
 
 
 def test_cameras_match_shared_definition(box_scene):
@@ -163,9 +163,10 @@ def test_contacts_switch_and_restore(box_scene):
     for _ in range(250):
         mujoco.mj_step(sc.model, sc.data)
     assert scene_lib.get_object_pose(sc)[2, 3] < -0.05
-    scene_lib.contacts_only(sc, sc.object_geoms | sc.rack_geoms)
+    rack = tasks.RACK.geoms(sc)
+    scene_lib.contacts_only(sc, sc.object_geoms | rack)
     assert sc.model.geom_contype[next(iter(sc.table_geoms))] == 0
-    assert all(sc.model.geom_conaffinity[g] == 1 for g in sc.rack_geoms)
+    assert all(sc.model.geom_conaffinity[g] == 1 for g in rack)
     scene_lib.restore_contacts(sc)
     np.testing.assert_array_equal(sc.model.geom_contype, sc.default_contype)
     np.testing.assert_array_equal(sc.model.geom_conaffinity, sc.default_conaffinity)

@@ -85,7 +85,7 @@ def test_a_task_with_a_new_fixture_needs_nothing_else():
         assert set(plate) <= set(ik.env_collision_geoms)
         every = scene_lib.build_scene(scene_lib.SceneConfig(task="mug",
                                                             include_rack_and_shelf=True))
-        assert every.fixture_geoms == (every.rack_geoms | every.shelf_geoms
+        assert every.fixture_geoms == (tasks.RACK.geoms(every) | tasks.SHELF.geoms(every)
                                        | scene_lib.geoms_with_prefix(every.model, "ledge_"))
         assert scene_lib.geoms_with_prefix(every.model, "ledge_")
         q = policy_env.fixture_query_points(sc, new, n=50)
@@ -130,8 +130,9 @@ def test_every_task_has_expert_plans_that_its_teleport_check_accepts(name):
 _BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["'](?!all["'])"""
                      r"""|\bin\s*\(\s*["'](mug|bowl|bottle)["']"""
                      r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*(==|!=)"""
-                     # naming one fixture's geoms: use Scene.env_geoms or the task's fixture
-                     r"""|\.(rack|shelf)_geoms\b""")
+                     # naming one fixture's geoms or the fixture itself: use Scene.env_geoms,
+                     # Scene.fixture_geoms or the task's fixture
+                     r"""|\.(rack|shelf)_geoms\b|\b(tasks|fixtures)\.(RACK|SHELF)\b""")
 
 
 def test_no_code_outside_the_task_modules_branches_on_a_task_name():
