@@ -40,7 +40,7 @@ PAPER = {
 def _setting(cfg: dict) -> tuple[str, str] | None:
     """(table, row) of a run's config, None for a run that is not a one-setting ablation or
     the default run (other options, other preset, selection off, meshes, another method)."""
-    set_ = [k for k in eval_report.ABLATION_FIELDS if cfg.get(k) not in (None, False, 0)]
+    set_ = eval_report.ablation_settings(cfg)
     if len(set_) > 1 or cfg.get("meshes") or cfg.get("method", "ndf") != "ndf":
         return None
     if (cfg.get("policy_set") or cfg.get("place_frame") or cfg.get("reobserve")

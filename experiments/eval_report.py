@@ -217,10 +217,15 @@ def save_figure(fig, path: pathlib.Path) -> None:
 ABLATION_FIELDS = ("layers", "query_scale", "n_demos", "random_weights")
 
 
+def ablation_settings(cfg: dict) -> list[str]:
+    """The paper's ablation settings a run's config sets (ABLATION_FIELDS not at their default)."""
+    return [k for k in ABLATION_FIELDS if cfg.get(k) not in (None, False, 0)]
+
+
 def is_ablation(cfg: dict) -> bool:
     """A run of one of the paper's ablations (`--layers/--query-scale/--n-demos/--random-weights`):
     a row of the table, but shown in experiments.ablation_report's figure, not in the summary."""
-    return any(cfg.get(k) not in (None, False, 0) for k in ABLATION_FIELDS)
+    return bool(ablation_settings(cfg))
 
 
 def write_report(folder: str | os.PathLike) -> list[pathlib.Path]:
