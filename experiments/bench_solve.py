@@ -55,7 +55,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_solve",
                                 description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="cpu", choices=("cpu", "gpu", "reference"))
-    p.add_argument("--tasks", nargs="+", default=["mug", "bowl", "bottle"])
+    from envs import tasks as tasks_lib
+
+    p.add_argument("--tasks", nargs="+", default=list(tasks_lib.PAPER_TASKS),
+                   choices=tasks_lib.names())
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--policy-set", nargs="+", default=[], metavar="FIELD=VALUE")
     p.add_argument("--json", default=None)
