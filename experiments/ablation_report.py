@@ -194,7 +194,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.ablation_report",
                                 description=__doc__.splitlines()[0])
     p.add_argument("--dir", default="results")
-    p.add_argument("--task", default="mug")
+    from envs import tasks
+
+    p.add_argument("--task", default="mug", choices=tasks.names(),
+                   help="the cell's task (the paper's ablations are on mugs)")
     p.add_argument("--pose", default="upright")
     p.add_argument("--preset", default="gpu")
     a = p.parse_args(argv)

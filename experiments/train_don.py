@@ -37,7 +37,9 @@ _OVERRIDES = {  # flag -> (DonTrainConfig field or "net.<field>", type)
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train_don", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--category", default="mug", choices=("mug", "bowl", "bottle"))
+    from ndfjax import shapes
+
+    p.add_argument("--category", default=shapes.CATEGORIES[0], choices=shapes.CATEGORIES)
     p.add_argument("--out", required=True, help="run folder (ckpt/, train_log.jsonl)")
     p.add_argument("--preset", default="default", choices=("default", "tiny"))
     p.add_argument("--steps", type=int, default=None, help="the run's target step count")
