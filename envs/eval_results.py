@@ -44,6 +44,8 @@ def row_label(cfg: dict) -> str:
         parts.append(f"energy-{cfg['energy']}")
     if cfg.get("sim_check"):
         parts.append("simcheck")
+    if cfg.get("approach_search"):
+        parts.append("approach")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)

@@ -285,6 +285,13 @@ class WorkerConfig:
     sim_check: dict = dataclasses.field(default_factory=dict)
 
 
+def _sim_check_fields(cfg) -> dict:
+    """WorkerConfig.sim_check of an EvalConfig: {} (off), or the SimCheckConfig fields set."""
+    if not cfg.sim_check:
+        return {}
+    return {"enabled": True, **({"approach_search": True} if cfg.approach_search else {})}
+
+
 def _render_cfg(wcfg: WorkerConfig):
     from envs import render
 
@@ -367,8 +374,13 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
     if sol is not None:
         rec.timings["solve"] = float(sol["solve_s"])
     sim_summary = _sim_check(spec, wcfg, scene, sol, rec)
+    approach = None
     if sim_summary is not None:
         inputs = inputs._replace(place_rank=sim_summary.pop("rank"))
+        approach = sim_summary.pop("approach", None)
+    if approach is not None:  # each place start with its chosen approach and release
+        inputs = inputs._replace(T_rel=approach.T_rel,
+                                 preplace_offsets_world=approach.preplace_offsets_world)
     writer = None
     if wcfg.mcap_dir:
         writer = policy_env.open_writer(
@@ -383,6 +395,8 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
                                     _render_cfg(wcfg))
         if sim_summary is not None and rec.selection:
             rec.selection["sim_check"] = sim_summary
+        if approach is not None and rec.selection:
+            rec.selection["approach_variant"] = approach.name(rec.place_index)
         if writer is not None:
             writer.log_outcome(policy_env.outcome_dict(rec))
             writer.close()
@@ -395,18 +409,24 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
 
 def _sim_check(spec: TrialSpec, wcfg: WorkerConfig, scene, sol, rec) -> dict | None:
     """The simulated place check of a solved trial (envs/sim_check.py) when wcfg.sim_check is
-    on and the solve phase reconstructed the object: its summary with the candidates' "rank"."""
+    on and the solve phase reconstructed the object: its summary with the candidates' "rank"
+    (and, with the approach search, envs/approach_search.py, its ApproachChoice "approach")."""
     if not wcfg.sim_check or sol is None or sol.get("sim_object") is None:
         return None
-    from envs import sim_check
+    from envs import approach_search, sim_check
 
     watch = Stopwatch()
-    rank, summary = sim_check.check_candidates(
-        scene.cfg, spec.task, sol["sim_object"], np.asarray(sol["T_rel"]),
-        np.asarray(sol["place_energy"]), sim_check.SimCheckConfig(**wcfg.sim_check))
+    scfg = sim_check.SimCheckConfig(**wcfg.sim_check)
+    args = (scene.cfg, spec.task, sol["sim_object"], np.asarray(sol["T_rel"]),
+            np.asarray(sol["place_energy"]), scfg)
+    extra = {}
+    if scfg.approach_search:
+        rank, summary, extra["approach"] = approach_search.check_candidates(*args)
+    else:
+        rank, summary = sim_check.check_candidates(*args)
     rec.timings["sim_check"] = watch.elapsed()
     rec.timings["sim_reconstruct"] = float(sol["sim_reconstruct_s"])
-    return {**summary, "rank": rank}
+    return {**summary, "rank": rank, **extra}
 
 
 def sim_objects_phase(observations: list[dict], sols: list[dict | None], params, net_cfg,
@@ -509,6 +529,9 @@ class EvalConfig:
         ("reference", "fused", "fused-bf16"; None: the preset's, the reference).
       sim_check: the simulated place check on the reconstructed shape (envs/sim_check.py,
         SimCheckConfig's defaults) orders the place starts in the selection (off: energy only).
+      approach_search: with sim_check, every place start is also simulated with each of the
+        task's approach variants and executed with the chosen one's pre-place offset and
+        release (envs/approach_search.py); off by default (the nominal approach).
     """
 
     task: str = "mug"
@@ -542,6 +565,7 @@ class EvalConfig:
     reobserve: bool = False
     energy: str | None = None
     sim_check: bool = False
+    approach_search: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -555,6 +579,10 @@ class EvalConfig:
         if self.sim_check and self.method != "ndf":
             raise ValueError("EvalConfig.sim_check reconstructs the object with the NDF "
                              f"network; method {self.method!r} has none (use method='ndf')")
+        if self.approach_search and not self.sim_check:
+            raise ValueError("EvalConfig.approach_search chooses among the candidates that the "
+                             "simulated place check confirms: it needs sim_check=True "
+                             "(experiments.evaluate --sim-check on)")
 
 
 def _parse_value(text: str, like, where: str):
@@ -732,7 +760,7 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                         mcap_dir=cfg.log_mcap,
                         views_downscale=targets.downscale if cfg.method == "don" else 0,
                         reobserve=cfg.reobserve,
-                        sim_check={"enabled": True} if cfg.sim_check else {})
+                        sim_check=_sim_check_fields(cfg))
     with timer("observe"):
         obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     with timer("solve"):

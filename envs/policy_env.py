@@ -113,6 +113,8 @@ class EpisodeInputs(NamedTuple):
       T_rel: (Mp, 4, 4) all place starts' object motions.
       place_energy: (Mp,).
       place_rank: (Mp,) the simulated place check's ranks (envs/sim_check.py), or None.
+      preplace_offsets_world: (Mp, 3) each place start's own pre-place offset (the approach
+        search's, envs/approach_search.py), or None (the task's for all).
     """
 
     cloud_world: np.ndarray | None
@@ -121,6 +123,7 @@ class EpisodeInputs(NamedTuple):
     T_rel: np.ndarray | None
     place_energy: np.ndarray | None
     place_rank: np.ndarray | None = None
+    preplace_offsets_world: np.ndarray | None = None
 
 
 def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = query_points.N_QUERY_POINTS,
@@ -168,7 +171,7 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
                     if preclose_m is None else float(preclose_m))
         record.selection["preclose_m"] = preclose
         choice = pipeline.Choice(sel.T_world_tcp_grasp, sel.T_world_tcp_place,
-                                 sel.T_world_obj_place, preclose, preplace_offset(scene, task))
+                                 sel.T_world_obj_place, preclose, _preplace(scene, task, sel))
         stage, truth = None, {}
         if cfg.reobserve is not None and cfg.physical:
             stage = reobserve.stage(cfg.reobserve, cloud_world,
@@ -186,6 +189,14 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
     record.timings["physics"] = run.executor.physics_s
     record.timings["sim"] = float(scene.data.time)
     return run
+
+
+def _preplace(scene: scene_lib.Scene, task: str, sel: Selection) -> np.ndarray:
+    """The executed pre-place offset: the chosen start's own (approach search), else the
+    task's."""
+    if sel.preplace_offset_world is not None:
+        return np.asarray(sel.preplace_offset_world, np.float64)
+    return preplace_offset(scene, task)
 
 
 def _in_hand_observer(record: EpisodeRecord, cloud_world: np.ndarray, render_cfg):
@@ -298,7 +309,8 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
                                 T_world_obj_start, cfg.select, motion.ik,
                                 motion.pregrasp_offset_m, motion=motion,
                                 preplace_offset_world=preplace_offset(scene, task),
-                                place_rank=inputs.place_rank)
+                                place_rank=inputs.place_rank,
+                                preplace_offsets_world=inputs.preplace_offsets_world)
     _record_selection(record, sel, ge, pe, cfg, T_world_obj_start)
     playback = None
     if writer is not None:
@@ -353,6 +365,9 @@ def _record_selection(record: EpisodeRecord, sel: Selection, ge: np.ndarray, pe:
                          "T_world_tcp_grasp": sel.T_world_tcp_grasp.tolist(),
                          "T_world_tcp_place": sel.T_world_tcp_place.tolist(),
                          "T_world_obj_place": sel.T_world_obj_place.tolist()})
+    if sel.preplace_offset_world is not None:
+        record.selection["preplace_offset_world"] = np.asarray(sel.preplace_offset_world
+                                                               ).tolist()
 
 
 def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, targets,

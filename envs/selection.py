@@ -15,7 +15,10 @@ place start passes for a grasp, the next grasp is tried. If no pair passes, the 
 pair is used (`fallback` in the record), so selection never makes an episode fail by itself.
 With selection off, the lowest-energy start of each stage is used, as in the reference. With
 the simulated place check on (envs/sim_check.py, `place_rank`), place starts are ordered by its
-rank (passed, not simulated, failed) before energy.
+rank (passed, not simulated, failed) before energy; with its approach search
+(envs/approach_search.py) each place start also has its own pre-place offset
+(`preplace_offsets_world`), which the motion check plans with and the Selection carries to the
+execution.
 
 The geometric tests (a, b, d) are `grasp_rejection` and `place_rejection`; the IK and motion
 tests (c) run through `_Planner`, which counts them against `max_ik_checks`.
@@ -88,6 +91,8 @@ class Selection(NamedTuple):
       rejected: counts by reason ("hand_env", "hand_cloud", "hand_empty", "ik_grasp", "place_table",
         "place_fixture", "ik_place", "nonfinite").
       ik_checks: IK checks run.
+      preplace_offset_world: (3,) the chosen place start's own pre-place offset (world, m) when
+        the place starts have their own (`preplace_offsets_world`), else None (the task's).
     """
 
     grasp_index: int
@@ -99,6 +104,7 @@ class Selection(NamedTuple):
     fallback: bool
     rejected: dict
     ik_checks: int
+    preplace_offset_world: np.ndarray | None = None
 
 
 def pregrasp_pose(T_world_tcp_grasp: np.ndarray, offset_m: float) -> np.ndarray:
@@ -218,12 +224,16 @@ class _Planner:
             T_grasp, cloud_world, boxes) if ok else 0.0)
         return ok, (paths[-1].q_knots[-1] if n_ok == 2 else None), finger_m
 
-    def place(self, T_place: np.ndarray, q_lifted, finger_m) -> bool:
-        """Whether the place pose is reachable (its motion planned from the lift's end)."""
+    def place(self, T_place: np.ndarray, q_lifted, finger_m,
+              preplace_offset_world: np.ndarray | None = None) -> bool:
+        """Whether the place pose is reachable (its motion planned from the lift's end, with
+        this pre-place offset; None: the selection's)."""
         if self.motion is None:
             return self._reachable(T_place)
         self.n += 1
-        T_start, lines = robot.place_waypoints(T_place, self.motion, self.preplace_offset_world)
+        off = self.preplace_offset_world if preplace_offset_world is None \
+            else preplace_offset_world
+        T_start, lines = robot.place_waypoints(T_place, self.motion, off)
         q, _, n_ok, _ = robot.entry_plan(self.plan_ik, T_start, lines, q_lifted, finger_m,
                                          self.motion.n_entry_candidates)
         return q is not None and n_ok == 2
@@ -231,7 +241,7 @@ class _Planner:
 
 def _first_feasible_pair(g_order, ge, T_world_tcp_grasp_all, T_rel_all, places, cloud_world,
                          boxes, env, cfg: SelectConfig, planner: _Planner | None,
-                         pregrasp_offset_m: float, rejected: dict):
+                         pregrasp_offset_m: float, rejected: dict, preplace_offsets=None):
     """(grasp index, place index) of the first pair passing every test, or None (counts the
     rejections in `rejected`)."""
     for gi in g_order:
@@ -257,7 +267,8 @@ def _first_feasible_pair(g_order, ge, T_world_tcp_grasp_all, T_rel_all, places, 
                 return gi, pi
             if planner.exhausted(1):
                 break
-            if planner.place(_orthonormal(_orthonormal(T_rel_all[pi]) @ Tg), q_lifted, finger_m):
+            if planner.place(_orthonormal(_orthonormal(T_rel_all[pi]) @ Tg), q_lifted, finger_m,
+                             None if preplace_offsets is None else preplace_offsets[pi]):
                 return gi, pi
             rejected["ik_place"] += 1
         if cfg.check_ik and planner.n >= cfg.max_ik_checks:
@@ -280,6 +291,7 @@ def select_candidates(
     motion: robot.MotionConfig | None = None,
     preplace_offset_world: np.ndarray | None = None,
     place_rank: np.ndarray | None = None,
+    preplace_offsets_world: np.ndarray | None = None,
 ) -> Selection:
     """Chooses a grasp and a place start (the rule is in the module docstring).
 
@@ -301,6 +313,9 @@ def select_candidates(
       place_rank: (Mp,) ints sorted by before energy (None: energy only): the simulated place
         check's ranks (envs/sim_check.py: passed, not simulated, failed), so that candidates
         the simulation rejects are tried after the others.
+      preplace_offsets_world: (Mp, 3) each place start's own pre-place offset (the approach
+        search's, envs/approach_search.py), used by the motion check and returned with the
+        chosen start (None: `preplace_offset_world` for all).
 
     Returns:
       Selection.
@@ -315,8 +330,10 @@ def select_candidates(
     def result(gi, pi, fallback, n_ik):
         Tg = _orthonormal(T_world_tcp_grasp_all[gi])
         Tr = _orthonormal(T_rel_all[pi])
+        off = (None if preplace_offsets_world is None
+               else np.asarray(preplace_offsets_world[pi], np.float64))
         return Selection(int(gi), int(pi), Tg, _orthonormal(Tr @ Tg), Tr,
-                         _orthonormal(Tr @ T_world_obj_now), fallback, rejected, n_ik)
+                         _orthonormal(Tr @ T_world_obj_now), fallback, rejected, n_ik, off)
 
     if not cfg.enabled:
         return result(g_order[0], p_order[0], False, 0)
@@ -334,7 +351,7 @@ def select_candidates(
             places.append(pi)
     pair = _first_feasible_pair(g_order, ge, T_world_tcp_grasp_all, T_rel_all, places,
                                 cloud_world, boxes, env, cfg, planner, pregrasp_offset_m,
-                                rejected)
+                                rejected, preplace_offsets_world)
     if pair is not None:
         return result(*pair, False, planner.n)
     return result(g_order[0], p_order[0], True, planner.n)

@@ -79,6 +79,13 @@ class SimCheckConfig:
         axis (the hand's and the in-hand pose's error), and passes only if all 7 runs pass.
       timestep: physics timestep, seconds (the scene's).
       backend: "c" (C MuJoCo, one MjData per candidate) or "mjx" (vmapped MJX).
+      approach_search: simulate every candidate with each of the task's approach variants
+        (`Task.variants`: pre-place offset and release shift; envs/approach_search.py) and
+        execute the chosen one; each variant's carried line is its whole pre-place offset at
+        the speed approach_m / approach_s. Off: the nominal approach only (as before).
+      search_robust_m: with approach_search, each (candidate, variant) is also simulated moved by
+        +-search_robust_m along each world axis; the variant that passes most of these runs is
+        chosen (0: the first that passes). robust_m must then be 0.
     """
 
     enabled: bool = False
@@ -94,6 +101,8 @@ class SimCheckConfig:
     robust_m: float = 0.0
     timestep: float = 0.002
     backend: str = "c"
+    approach_search: bool = False
+    search_robust_m: float = 0.005
 
     def __post_init__(self):
         if not 0.0 < self.level < 1.0:
@@ -111,6 +120,13 @@ class SimCheckConfig:
             raise ValueError("SimCheckConfig: max_boxes and max_candidates must be >= 1 and "
                              f"resolution >= 8, got {self.max_boxes}, {self.max_candidates}, "
                              f"{self.resolution}")
+        if self.search_robust_m < 0:
+            raise ValueError("SimCheckConfig.search_robust_m must be >= 0, got "
+                             f"{self.search_robust_m}")
+        if self.approach_search and (self.approach_m <= 0 or self.robust_m > 0):
+            raise ValueError("SimCheckConfig.approach_search needs approach_m > 0 (its speed "
+                             "reference) and robust_m == 0 (search_robust_m replaces it), got "
+                             f"approach_m={self.approach_m}, robust_m={self.robust_m}")
         if self.backend not in _BACKENDS:
             raise ValueError(f"SimCheckConfig.backend={self.backend!r}; choose one of "
                              f"{_BACKENDS}")
@@ -316,16 +332,25 @@ def _qpos_pose(qpos7: np.ndarray) -> np.ndarray:
     return T
 
 
-def _steps(cfg: SimCheckConfig) -> tuple[int, int]:
-    """(approach steps, total steps)."""
-    n_app = int(round(cfg.approach_s / cfg.timestep)) if cfg.approach_m > 0 else 0
+def _steps(cfg: SimCheckConfig, offsets_world: np.ndarray | None = None) -> tuple[int, int]:
+    """(approach steps, total steps). With per-run offsets, the longest is carried at the speed
+    approach_m / approach_s (every run in the same number of steps)."""
+    if offsets_world is None:
+        n_app = int(round(cfg.approach_s / cfg.timestep)) if cfg.approach_m > 0 else 0
+    else:
+        longest = float(np.max(np.linalg.norm(offsets_world, axis=-1)))
+        n_app = int(round(cfg.approach_s * longest / cfg.approach_m / cfg.timestep))
     return n_app, n_app + int(round(cfg.settle_s / cfg.timestep))
 
 
-def _start_poses(T_world_body_place: np.ndarray, approach_dir_world, cfg: SimCheckConfig):
-    """(K, 4, 4) start poses: back by approach_m along the unit approach direction."""
+def _start_poses(T_world_body_place: np.ndarray, approach_dir_world, cfg: SimCheckConfig,
+                 offsets_world: np.ndarray | None = None):
+    """(K, 4, 4) start poses: back by approach_m along the unit approach direction, or by each
+    run's own (K, 3) offset."""
     T0 = np.array(T_world_body_place, np.float64)
-    if cfg.approach_m > 0:
+    if offsets_world is not None:
+        T0[:, :3, 3] += np.asarray(offsets_world, np.float64)
+    elif cfg.approach_m > 0:
         d = np.asarray(approach_dir_world, np.float64)
         T0[:, :3, 3] += cfg.approach_m * d / np.linalg.norm(d)
     return T0
@@ -336,11 +361,13 @@ def _start_poses(T_world_body_place: np.ndarray, approach_dir_world, cfg: SimChe
 
 
 def simulate_c(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_world,
-               cfg: SimCheckConfig) -> np.ndarray:
-    """C MuJoCo, one MjData per candidate (module docstring). Returns (K, 7) final qpos."""
+               cfg: SimCheckConfig, offsets_world: np.ndarray | None = None) -> np.ndarray:
+    """C MuJoCo, one MjData per candidate (module docstring). Returns (K, 7) final qpos.
+    offsets_world: (K, 3) each run's own carried approach (None: approach_m along the
+    direction)."""
     m = cm.model
-    n_app, n_total = _steps(cfg)
-    starts = _start_poses(T_world_body_place, approach_dir_world, cfg)
+    n_app, n_total = _steps(cfg, offsets_world)
+    starts = _start_poses(T_world_body_place, approach_dir_world, cfg, offsets_world)
     out = np.zeros((len(starts), 7))
     for k, (T_start, T_place) in enumerate(zip(starts, T_world_body_place, strict=True)):
         d = mujoco.MjData(m)
@@ -360,14 +387,15 @@ def simulate_c(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_worl
 
 
 def simulate_mjx(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_world,
-                 cfg: SimCheckConfig) -> np.ndarray:
-    """The same physics in MJX, jitted and vmapped over the candidates. Returns (K, 7)."""
+                 cfg: SimCheckConfig, offsets_world: np.ndarray | None = None) -> np.ndarray:
+    """The same physics in MJX, jitted and vmapped over the candidates (and, with offsets_world,
+    their variants: more rows). Returns (K, 7)."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
-    n_app, n_total = _steps(cfg)
-    starts = _start_poses(T_world_body_place, approach_dir_world, cfg)
+    n_app, n_total = _steps(cfg, offsets_world)
+    starts = _start_poses(T_world_body_place, approach_dir_world, cfg, offsets_world)
     q_start = np.stack([_pose_qpos(T) for T in starts])
     q_place = np.stack([_pose_qpos(T) for T in T_world_body_place])
     mx = mjx.put_model(cm.model)
@@ -430,10 +458,16 @@ def outcome(cm: CheckModel, qpos7: np.ndarray, T_world_body_place: np.ndarray,
 
 def simulate(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_world,
              scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task,
-             cfg: SimCheckConfig) -> list[Outcome]:
-    """Every candidate's Outcome with cfg.backend (the final poses judged by `outcome`)."""
+             cfg: SimCheckConfig, offsets_world: np.ndarray | None = None) -> list[Outcome]:
+    """Every candidate's Outcome with cfg.backend (the final poses judged by `outcome`);
+    offsets_world: (K, 3) each run's own carried approach (None: approach_m along
+    approach_dir_world)."""
     sim = simulate_mjx if cfg.backend == "mjx" else simulate_c
-    q = sim(cm, np.asarray(T_world_body_place, np.float64), approach_dir_world, cfg)
+    if offsets_world is None:  # the earlier call, kept so its results stay bitwise
+        q = sim(cm, np.asarray(T_world_body_place, np.float64), approach_dir_world, cfg)
+    else:
+        q = sim(cm, np.asarray(T_world_body_place, np.float64), approach_dir_world, cfg,
+                offsets_world)
     return [outcome(cm, qk, Tk, scene_cfg, task) for qk, Tk in zip(q, T_world_body_place,
                                                                    strict=True)]
 
@@ -455,11 +489,8 @@ def check_candidates(scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task, o
       (rank (Mp,) int: RANK_PASSED / RANK_UNCHECKED / RANK_FAILED, a JSON-ready summary:
        {"simulated", "passed", "reasons": {candidate index: reason}, "n_boxes", "voxel_m"}).
     """
-    pe = np.where(np.isfinite(place_energy), place_energy, np.inf)
-    finite = [int(i) for i in np.argsort(pe, kind="stable")
-              if np.isfinite(pe[i]) and np.all(np.isfinite(T_rel_all[i]))]
-    chosen = finite[:cfg.max_candidates]
-    rank = np.full(len(pe), RANK_UNCHECKED, np.int64)
+    chosen = simulated_candidates(T_rel_all, place_energy, cfg.max_candidates)
+    rank = np.full(len(place_energy), RANK_UNCHECKED, np.int64)
     summary = {"simulated": len(chosen), "passed": 0, "reasons": {},
                "n_boxes": len(obj.pieces), "voxel_m": obj.voxel_m}
     if not chosen:
@@ -480,6 +511,14 @@ def check_candidates(scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task, o
         summary["reasons"][str(i)] = failed[0] if failed else ""
         summary["passed"] += int(not failed)
     return rank, summary
+
+
+def simulated_candidates(T_rel_all: np.ndarray, place_energy: np.ndarray, n: int) -> list[int]:
+    """Indices of the at most n lowest-energy candidates with finite energy and pose."""
+    pe = np.where(np.isfinite(place_energy), place_energy, np.inf)
+    finite = [int(i) for i in np.argsort(pe, kind="stable")
+              if np.isfinite(pe[i]) and np.all(np.isfinite(T_rel_all[i]))]
+    return finite[:n]
 
 
 def robust_shifts(robust_m: float) -> np.ndarray:

@@ -152,6 +152,10 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p.add_argument("--sim-check", default="off", choices=("on", "off"),
                    help="order place starts by a simulated place check on the reconstructed "
                         "shape (envs/sim_check.py; default off)")
+    p.add_argument("--approach-search", default="off", choices=("on", "off"),
+                   help="with --sim-check on: also simulate each place start with the task's "
+                        "approach variants and execute the confirmed one "
+                        "(envs/approach_search.py; default off)")
     p.add_argument("--method", default="ndf", choices=evaluation.METHODS,
                    help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
     p.add_argument("--don-weights", default="",
@@ -184,6 +188,9 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         if not don_policy.SHIPPED_DIR.is_dir():
             p.error(f"--method don needs --don-weights DIR (python -m experiments.train_don): "
                     f"no shipped DON weights in {don_policy.SHIPPED_DIR}")
+    if a.approach_search == "on" and a.sim_check != "on":
+        p.error("--approach-search on chooses among the places the simulated check confirms: "
+                "add --sim-check on")
     if a.mesh and a.task == "all":
         p.error("--mesh needs one --task (the category of the meshes)")
     try:
@@ -201,7 +208,7 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
         query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
         policy_set=tuple(a.policy_set), reobserve=a.reobserve == "on", energy=a.energy,
-        sim_check=a.sim_check == "on")
+        sim_check=a.sim_check == "on", approach_search=a.approach_search == "on")
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

@@ -5,10 +5,11 @@
 
 The trial's scene is rebuilt from the file's config (task, pose, seed, trial index: the same
 instance and start pose), and the chosen grasp and place poses stored in the record (`poses`,
-with the recorded first closing stage `selection.preclose_m`) are executed and checked as in the
-evaluation; the physics is deterministic, so the outcome repeats. The cloud is rendered again
-(1000 points) only for the MCAP log, or, for a run with `--reobserve on`, as the evaluation did,
-for the in-hand re-observation, which is run again.
+with the recorded first closing stage `selection.preclose_m` and, for a run with the approach
+search, the recorded pre-place offset `selection.preplace_offset_world`) are executed and checked
+as in the evaluation; the physics is deterministic, so the outcome repeats. The cloud is rendered
+again (1000 points) only for the MCAP log, or, for a run with `--reobserve on`, as the evaluation
+did, for the in-hand re-observation, which is run again.
 Prints the original and the replayed outcome, and writes a PNG with one frame per phase (grasp,
 lift, place, settled) and optionally an MCAP log. Headless machines: MUJOCO_GL=egl.
 """
@@ -74,9 +75,11 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
     cloud = np.asarray(obs.points_world)
     P = {k: np.asarray(v, np.float64) for k, v in rec["poses"].items()}
     T_rel = P["T_world_obj_place"] @ np.linalg.inv(T0)
+    # A run with the approach search recorded the executed pre-place offset (None: the task's).
+    off = rec.get("selection", {}).get("preplace_offset_world")
     sel = policy_env.Selection(rec["grasp_index"], rec["place_index"], P["T_world_tcp_grasp"],
                                P["T_world_tcp_place"], T_rel, P["T_world_obj_place"], False, {},
-                               0)
+                               0, None if off is None else np.asarray(off, np.float64))
     new = policy_env.EpisodeRecord(trial=rec["trial"], seed=cfg.seed, task=cfg.task,
                                    pose_mode=cfg.pose, object_name=name,
                                    instance_seed=spec.instance_seed, mesh_path=spec.mesh_path)

@@ -6,7 +6,10 @@ mass hangs straight below the hole (the equilibrium, so the mug barely swings wh
 Pre-place: back out along the peg beyond its tip, so that the straight place motion threads the
 handle onto the peg. Expert: rim grasps from above at the rim point that is straight above the
 mug's axis once it hangs (see `expert_plans`). Success: touching the rack, the centre of mass
-not below the peg base by more than 0.15 m; no upright condition.
+not below the peg base by more than 0.15 m; no upright condition. Approach variants for the
+simulated approach search (`approach_variants`, envs/approach_search.py): shorter and longer
+offsets along the peg, the line tilted up, down and sideways, from slightly above, and the
+release moved deeper along the peg or lower.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from envs import scene as scene_lib
 from envs.tasks import fixtures, grasps, keypoints
-from envs.tasks.protocol import CameraView, Task
+from envs.tasks.protocol import ApproachVariant, CameraView, Task
 from ndfjax import shapes
 
 # Where the mug's hole centre sits on the peg: distance along the peg axis from the pole axis (m).
@@ -27,6 +30,15 @@ MUG_HOLE_ALONG_PEG_M = 0.11
 # Pre-place offset of the mug: back out along the peg, beyond the tip, so that the straight
 # place motion threads the handle onto the peg.
 MUG_PREPLACE_ALONG_PEG_M = 0.12
+# Approach variants (`approach_variants`): other offset lengths along the peg (9 cm still starts
+# the hole ~2.5 cm beyond the tip), the line tilted by this angle, a start this much higher, and
+# the release this much deeper along the peg or lower (the handle's top then rests nearer the peg
+# top, so the mug drops less when released).
+MUG_VARIANT_LENGTHS_M = (0.09, 0.15)
+MUG_VARIANT_TILT_DEG = 20.0
+MUG_VARIANT_ABOVE_M = 0.02
+MUG_VARIANT_DEEPER_M = 0.008
+MUG_VARIANT_LOWER_M = 0.004
 
 
 def mug_place_pose(params: shapes.ShapeParams, com_obj: np.ndarray | None = None,
@@ -77,6 +89,38 @@ def preplace_offset_world(scene_cfg: scene_lib.SceneConfig) -> np.ndarray:
     return MUG_PREPLACE_ALONG_PEG_M * d
 
 
+def peg_frame(scene_cfg: scene_lib.SceneConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(d, u, s): unit vectors, world: out along the peg, world up made perpendicular to the peg,
+    and sideways (d x u)."""
+    _, d = fixtures.peg_axis_world(scene_cfg.rack_pos_world)
+    u = np.array([0.0, 0.0, 1.0]) - d[2] * d
+    u /= np.linalg.norm(u)
+    return d, u, np.cross(d, u)
+
+
+def approach_variants(scene_cfg: scene_lib.SceneConfig) -> tuple[ApproachVariant, ...]:
+    """The mug's approach variants, the nominal first (constants above): the pre-place offset
+    along the peg at MUG_VARIANT_LENGTHS_M; at MUG_PREPLACE_ALONG_PEG_M with the line turned by
+    MUG_VARIANT_TILT_DEG up (towards u), down, and to either side (towards +-s); the nominal offset
+    plus MUG_VARIANT_ABOVE_M of world z; and the nominal approach with the release moved
+    MUG_VARIANT_DEEPER_M along the peg towards the pole, or MUG_VARIANT_LOWER_M down (world z)."""
+    d, u, s = peg_frame(scene_cfg)
+    L, zero = MUG_PREPLACE_ALONG_PEG_M, np.zeros(3)
+    c, si = np.cos(np.deg2rad(MUG_VARIANT_TILT_DEG)), np.sin(np.deg2rad(MUG_VARIANT_TILT_DEG))
+    t = f"{MUG_VARIANT_TILT_DEG:g}deg"
+    out = [ApproachVariant("nominal", preplace_offset_world(scene_cfg), zero)]
+    out += [ApproachVariant(f"along_{1e2 * m:g}cm", m * d, zero) for m in MUG_VARIANT_LENGTHS_M]
+    out += [ApproachVariant(f"tilt_{name}_{t}", L * (c * d + si * v), zero)
+            for name, v in (("up", u), ("down", -u), ("left", s), ("right", -s))]
+    out.append(ApproachVariant(f"above_{1e2 * MUG_VARIANT_ABOVE_M:g}cm",
+                               L * d + [0.0, 0.0, MUG_VARIANT_ABOVE_M], zero))
+    out.append(ApproachVariant(f"release_deeper_{1e3 * MUG_VARIANT_DEEPER_M:g}mm", L * d,
+                               -MUG_VARIANT_DEEPER_M * d))
+    out.append(ApproachVariant(f"release_lower_{1e3 * MUG_VARIANT_LOWER_M:g}mm", L * d,
+                               np.array([0.0, 0.0, -MUG_VARIANT_LOWER_M])))
+    return tuple(out)
+
+
 def expert_plans(params: shapes.ShapeParams, T_world_obj_start: np.ndarray,
                  scene_cfg: scene_lib.SceneConfig, com_obj: np.ndarray | None = None
                  ) -> list[grasps.Plan]:
@@ -112,4 +156,5 @@ TASK = Task(
     density_kg_m3=2000.0,
     expert_plans=expert_plans, preplace_offset_world=preplace_offset_world,
     view=CameraView(lookat_above_fixture_m=0.2, azimuth_deg=200.0),
-    start_spin_in_arbitrary=True, keypoints=keypoints.mug_keypoints)
+    start_spin_in_arbitrary=True, keypoints=keypoints.mug_keypoints,
+    approach_variants=approach_variants)

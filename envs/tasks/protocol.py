@@ -14,6 +14,8 @@ What each part is used for:
   * the scripted expert (envs/demonstrator.py): `expert_plans`, `view` (render_rgb);
   * the policy (envs/policy_env.py): `preplace_offset_world`, `Fixture.query_geoms` and
     `Fixture.query_box` (its query points);
+  * the approach search of the simulated place check (envs/approach_search.py):
+    `approach_variants` (`Task.variants`);
   * the evaluation (envs/evaluation.py): `category` (test instances), `start_spin_in_arbitrary`;
   * the DON baseline (envs/don_policy.py): `keypoints`.
 """
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -71,6 +73,22 @@ class CameraView:
     distance_m: float = 0.9
 
 
+class ApproachVariant(NamedTuple):
+    """One way of doing a place's last straight move and release (envs/approach_search.py).
+
+    Attributes:
+      name: short name for the records ("nominal" for the task's own approach).
+      preplace_offset_world: (3,) pre-place pose minus place pose, world metres: the straight
+        place line comes from there.
+      release_shift_world: (3,) where the object is released relative to the planned place pose,
+        world metres (the whole place pose, hand and object, moved by it).
+    """
+
+    name: str
+    preplace_offset_world: np.ndarray
+    release_shift_world: np.ndarray
+
+
 @dataclasses.dataclass(frozen=True)
 class Task:
     """One task: which objects go where, how the expert does it and how success is judged.
@@ -93,6 +111,9 @@ class Task:
       start_spin_in_arbitrary: the evaluation's "arbitrary" start turns the object about its own
         axis by U[-pi/3, pi/3] before tilting it (objects that are not revolved: the mug's handle).
       keypoints: keypoints(params) -> (names, (P, 3) object-frame points) of the DON baseline.
+      approach_variants: approach_variants(scene_cfg) -> tuple of ApproachVariant, the first the
+        nominal one (`preplace_offset_world`, no release shift): the approaches and releases that
+        the simulated approach search tries (None: the nominal one only; `variants`).
     """
 
     name: str
@@ -106,3 +127,22 @@ class Task:
     view: CameraView
     start_spin_in_arbitrary: bool
     keypoints: Callable[[Any], tuple[tuple[str, ...], np.ndarray]]
+    approach_variants: Callable[[Any], tuple[ApproachVariant, ...]] | None = None
+
+    def variants(self, scene_cfg) -> tuple[ApproachVariant, ...]:
+        """The approach variants of a scene: `approach_variants`, or only the nominal one.
+
+        Raises:
+          ValueError: the task's first variant is not its nominal approach.
+        """
+        nominal = ApproachVariant("nominal", np.asarray(self.preplace_offset_world(scene_cfg),
+                                                        np.float64), np.zeros(3))
+        if self.approach_variants is None:
+            return (nominal,)
+        out = tuple(self.approach_variants(scene_cfg))
+        if (not out or not np.allclose(out[0].preplace_offset_world, nominal.preplace_offset_world)
+                or np.any(out[0].release_shift_world)):
+            raise ValueError(f"task {self.name!r}: approach_variants must start with the nominal "
+                             "approach (preplace_offset_world, no release shift); fix its module "
+                             "in envs/tasks/")
+        return out

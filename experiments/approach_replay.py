@@ -1,0 +1,124 @@
+"""Does choosing the approach by simulation help? Recorded trials replayed physically (seed 0).
+
+    python -m experiments.approach_replay results/eval_v3_seed0/eval_mug_upright.json \
+        [--first 0 --n 25] [--only all|failed] [--search-robust-m 0.005] [--cache DIR] \
+        [--out F.json]
+
+For each recorded development-seed trial whose grasp held and whose place was executed and
+physically checked (`sim_check_agreement._trials`), the cloud is rendered again as in the
+evaluation (or read from `--cache`, the folder `experiments.sim_check_agreement --cache`
+writes), the object reconstructed from it (`envs.sim_check`), and the recorded chosen place
+searched over the task's approach variants (`envs.approach_search.check_candidates`, C MuJoCo).
+The trial is then replayed physically (`experiments.replay_trial.replay`: same scene, grasp and
+place) twice: with the recorded (nominal) approach, and with the chosen variant's pre-place
+offset and release (the recorded place poses moved by its release shift). Where the chosen
+variant is the nominal one the two executions are the same and the second is not run.
+
+Only the recorded candidate is searched (the file holds no other), so the simulated check's
+ordering of candidates plays no part: this measures the approach choice alone. Prints and writes
+the physical places off and on, how often a non-nominal variant was chosen, and the search's
+wall time per trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from envs import approach_search, evaluation, sim_check
+from experiments import replay_trial, sim_check_agreement
+
+
+def variant_record(rec: dict, choice: approach_search.ApproachChoice) -> dict:
+    """The record with candidate 0's chosen variant: the place poses moved by its release
+    shift, its pre-place offset recorded for the replay."""
+    v = choice.variants[int(choice.variant_index[0])]
+    out = copy.deepcopy(rec)
+    for k in ("T_world_tcp_place", "T_world_obj_place"):
+        T = np.asarray(out["poses"][k], np.float64)
+        T[:3, 3] += v.release_shift_world
+        out["poses"][k] = T.tolist()
+    out["selection"]["preplace_offset_world"] = np.asarray(v.preplace_offset_world).tolist()
+    return out
+
+
+def main(argv=None) -> dict:
+    import ndfjax
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("results")
+    p.add_argument("--first", type=int, default=0, help="skip this many eligible trials")
+    p.add_argument("--n", type=int, default=25, help="eligible trials to replay")
+    p.add_argument("--only", default="all", choices=("all", "failed"),
+                   help="all eligible trials, or only those whose recorded place did not hang")
+    p.add_argument("--search-robust-m", type=float,
+                   default=sim_check.SimCheckConfig.search_robust_m)
+    p.add_argument("--cache", default="", help="clouds and grids of sim_check_agreement --cache")
+    p.add_argument("--out", default="")
+    a = p.parse_args(argv)
+    cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results))
+    if a.only == "failed":
+        recs = [r for r in recs if not r["place_success_physical"]]
+    scfg = sim_check.SimCheckConfig(enabled=True, approach_search=True,
+                                    search_robust_m=a.search_robust_m)
+    net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
+    specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
+                                   cfg.up_axis)
+    wcfg = evaluation.WorkerConfig(n_cloud_points=sim_check_agreement._cloud_points(cfg),
+                                   render_backend=cfg.render_backend)
+    rows = []
+    for rec in recs[a.first:a.first + a.n]:
+        spec = specs[rec["trial"]]
+        scene, T0, _ = evaluation.build_trial_scene(spec)
+        t = time.perf_counter()
+        cloud, grid, why = sim_check_agreement._cloud_and_grid(a, spec, scene, wcfg, params,
+                                                               net_cfg, scfg)
+        if cloud is None:
+            rows.append({"trial": rec["trial"], "error": why})
+            continue
+        obj = sim_check.object_from_grid(sim_check.with_cloud(grid, cloud, scfg.cloud_min_points),
+                                         scfg)
+        t_rec = time.perf_counter() - t
+        T_rel = np.asarray(rec["poses"]["T_world_obj_place"]) @ np.linalg.inv(T0)
+        t = time.perf_counter()
+        rank, summ, choice = approach_search.check_candidates(scene.cfg, cfg.task, obj,
+                                                              T_rel[None], np.zeros(1), scfg)
+        t_search = time.perf_counter() - t
+        t = time.perf_counter()
+        off, _ = replay_trial.replay(cfg, rec, render_frames=False)
+        name = choice.name(0)
+        on = off
+        if name != "nominal":
+            on, _ = replay_trial.replay(cfg, variant_record(rec, choice), render_frames=False)
+        rows.append({"trial": rec["trial"], "recorded": bool(rec["place_success_physical"]),
+                     "off": bool(off.place_success_physical),
+                     "on": bool(on.place_success_physical), "variant": name,
+                     "passed": bool(rank[0] == sim_check.RANK_PASSED),
+                     "confirmed": summ["confirmed"]["0"], "score": summ["score"]["0"],
+                     "runs": summ["n_runs"], "detail_off": off.detail, "detail_on": on.detail,
+                     "reconstruct_s": t_rec, "search_s": t_search,
+                     "replay_s": time.perf_counter() - t})
+        print(json.dumps(rows[-1]), flush=True)
+    ok = [r for r in rows if "error" not in r]
+    out = {"results": a.results, "config": vars(a), "n": len(ok), "errors": len(rows) - len(ok),
+           "recorded": sum(r["recorded"] for r in ok), "off": sum(r["off"] for r in ok),
+           "on": sum(r["on"] for r in ok),
+           "non_nominal": sum(r["variant"] != "nominal" for r in ok),
+           "search_s_mean": float(np.mean([r["search_s"] for r in ok])) if ok else 0.0,
+           "runs_per_trial": ok[0]["runs"] if ok else 0, "rows": rows}
+    print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
+    if a.out:
+        path = pathlib.Path(a.out)
+        tmp = path.with_name(f".{path.name}.partial")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(path)
+    return out
+
+
+if __name__ == "__main__":
+    main()
