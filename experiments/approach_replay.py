@@ -1,8 +1,8 @@
 """Does choosing the approach by simulation help? Recorded trials replayed physically (seed 0).
 
     python -m experiments.approach_replay results/eval_v3_seed0/eval_mug_upright.json \
-        [--first 0 --n 25] [--only all|failed] [--search-robust-m 0.005] [--cache DIR] \
-        [--out F.json]
+        [--first 0 --n 25] [--only all|failed|hung] [--all-variants] [--search-robust-m 0.005] \
+        [--cache DIR] [--out F.json]
 
 For each recorded development-seed trial whose grasp held and whose place was executed and
 physically checked (`sim_check_agreement._trials`), the cloud is rendered again as in the
@@ -13,6 +13,9 @@ The trial is then replayed physically (`experiments.replay_trial.replay`: same s
 place) twice: with the recorded (nominal) approach, and with the chosen variant's pre-place
 offset and release (the recorded place poses moved by its release shift). Where the chosen
 variant is the nominal one the two executions are the same and the second is not run.
+
+With `--all-variants`, every variant is also replayed physically (a diagnostic of what the
+variant set could give, measured with the true outcome; not something the policy can do).
 
 Only the recorded candidate is searched (the file holds no other), so the simulated check's
 ordering of candidates plays no part: this measures the approach choice alone. Prints and writes
@@ -34,10 +37,9 @@ from envs import approach_search, evaluation, sim_check
 from experiments import replay_trial, sim_check_agreement
 
 
-def variant_record(rec: dict, choice: approach_search.ApproachChoice) -> dict:
-    """The record with candidate 0's chosen variant: the place poses moved by its release
-    shift, its pre-place offset recorded for the replay."""
-    v = choice.variants[int(choice.variant_index[0])]
+def variant_record(rec: dict, v) -> dict:
+    """The record with an approach variant: the place poses moved by its release shift, its
+    pre-place offset recorded for the replay."""
     out = copy.deepcopy(rec)
     for k in ("T_world_tcp_place", "T_world_obj_place"):
         T = np.asarray(out["poses"][k], np.float64)
@@ -54,16 +56,19 @@ def main(argv=None) -> dict:
     p.add_argument("results")
     p.add_argument("--first", type=int, default=0, help="skip this many eligible trials")
     p.add_argument("--n", type=int, default=25, help="eligible trials to replay")
-    p.add_argument("--only", default="all", choices=("all", "failed"),
-                   help="all eligible trials, or only those whose recorded place did not hang")
+    p.add_argument("--only", default="all", choices=("all", "failed", "hung"),
+                   help="all eligible trials, or only those whose recorded place did not hang "
+                        "(or did)")
     p.add_argument("--search-robust-m", type=float,
                    default=sim_check.SimCheckConfig.search_robust_m)
     p.add_argument("--cache", default="", help="clouds and grids of sim_check_agreement --cache")
+    p.add_argument("--all-variants", action="store_true",
+                   help="also replay every variant physically (diagnostic)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results))
-    if a.only == "failed":
-        recs = [r for r in recs if not r["place_success_physical"]]
+    if a.only != "all":
+        recs = [r for r in recs if bool(r["place_success_physical"]) == (a.only == "hung")]
     scfg = sim_check.SimCheckConfig(enabled=True, approach_search=True,
                                     search_robust_m=a.search_robust_m)
     net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
@@ -94,7 +99,8 @@ def main(argv=None) -> dict:
         name = choice.name(0)
         on = off
         if name != "nominal":
-            on, _ = replay_trial.replay(cfg, variant_record(rec, choice), render_frames=False)
+            v = choice.variants[int(choice.variant_index[0])]
+            on, _ = replay_trial.replay(cfg, variant_record(rec, v), render_frames=False)
         rows.append({"trial": rec["trial"], "recorded": bool(rec["place_success_physical"]),
                      "off": bool(off.place_success_physical),
                      "on": bool(on.place_success_physical), "variant": name,
@@ -103,6 +109,11 @@ def main(argv=None) -> dict:
                      "runs": summ["n_runs"], "detail_off": off.detail, "detail_on": on.detail,
                      "reconstruct_s": t_rec, "search_s": t_search,
                      "replay_s": time.perf_counter() - t})
+        if a.all_variants:
+            rows[-1]["physical_by_variant"] = {
+                v.name: bool(replay_trial.replay(cfg, variant_record(rec, v),
+                                                 render_frames=False)[0].place_success_physical)
+                for v in choice.variants}
         print(json.dumps(rows[-1]), flush=True)
     ok = [r for r in rows if "error" not in r]
     out = {"results": a.results, "config": vars(a), "n": len(ok), "errors": len(rows) - len(ok),
@@ -111,6 +122,11 @@ def main(argv=None) -> dict:
            "non_nominal": sum(r["variant"] != "nominal" for r in ok),
            "search_s_mean": float(np.mean([r["search_s"] for r in ok])) if ok else 0.0,
            "runs_per_trial": ok[0]["runs"] if ok else 0, "rows": rows}
+    if a.all_variants and ok:
+        names = list(ok[0]["physical_by_variant"])
+        out["physical_by_variant"] = {n: sum(r["physical_by_variant"][n] for r in ok)
+                                      for n in names}
+        out["any_variant"] = sum(any(r["physical_by_variant"].values()) for r in ok)
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
     if a.out:
         path = pathlib.Path(a.out)

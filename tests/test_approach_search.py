@@ -274,3 +274,21 @@ def test_option_is_off_by_default_and_needs_the_sim_check(tmp_path):
         evaluate.parse_args(["--approach-search", "on", *out])
     with pytest.raises(ValueError, match="robust_m"):
         sim_check.SimCheckConfig(approach_search=True, robust_m=0.01)
+
+
+@pytest.mark.slow
+def test_mjx_runs_the_variants_as_more_rows():
+    """The search's runs (candidates x variants, own offsets) in MJX give the same pass/fail as
+    in C MuJoCo (the compile is most of the time on a CPU)."""
+    pytest.importorskip("mujoco.mjx")
+    task = _bowl_with_onto_shelf_variant()
+    obj = _cube()
+    T_rel = _on_and_air() @ np.linalg.inv(obj.T_world_body)
+    cfg = sim_check.SimCheckConfig(enabled=True, approach_search=True, search_robust_m=0.0,
+                                   max_boxes=2, settle_s=1.0)
+    outs = [approach_search.check_candidates(_SHELF, task, obj, T_rel, np.array([0.2, 0.1]),
+                                             dataclasses.replace(cfg, backend=b))
+            for b in ("c", "mjx")]
+    (rank_c, summ_c, _), (rank_x, summ_x, _) = outs
+    assert rank_c.tolist() == rank_x.tolist() == [sim_check.RANK_PASSED] * 2
+    assert summ_c["variant"] == summ_x["variant"] == {"0": "nominal", "1": "onto_shelf"}
