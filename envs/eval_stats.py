@@ -32,7 +32,11 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     den = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # At k = 0 and k = n the limits are exactly 0 and 1 in closed form; rounding would otherwise
+    # put them a few ulps inside, so that the interval missed its own rate (25/25: 0.99999...).
+    lo = 0.0 if k == 0 else max(0.0, min(p, centre - half))
+    hi = 1.0 if k == n else min(1.0, max(p, centre + half))
+    return lo, hi
 
 
 _FLAG_OF_METRIC = {

@@ -31,6 +31,18 @@ def test_wilson_interval_edges_and_errors():
         evaluation.wilson_interval(3, 2)
 
 
+def test_wilson_interval_contains_its_rate_exactly():
+    # The summary plot draws rate - low and high - rate as error bars, which must not be
+    # negative: at k = n (25/25 gave 0.9999999999999999) and k = 0 the limits are exactly 1 and
+    # 0 (closed form), and every interval holds k/n (compared exactly, no tolerance).
+    for n in range(1, 301):
+        assert evaluation.wilson_interval(n, n)[1] == 1.0
+        assert evaluation.wilson_interval(0, n)[0] == 0.0
+        for k in range(n + 1):
+            lo, hi = evaluation.wilson_interval(k, n)
+            assert lo <= k / n <= hi
+
+
 def _rec(g, pt, pp, stage="", tele_reason=""):
     return {"grasp_success": g, "place_success_teleport": pt, "place_success_physical": pp,
             "success_teleport": bool(g and pt), "success_physical": bool(g and pp),
