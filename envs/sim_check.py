@@ -53,6 +53,7 @@ from envs.tasks import checks
 from ndfjax import reconstruct, shapes
 
 _BACKENDS = ("c", "mjx")
+_CARRIES = ("weld", "rigid")
 RANK_PASSED, RANK_UNCHECKED, RANK_FAILED = 0, 1, 2
 
 
@@ -86,6 +87,15 @@ class SimCheckConfig:
       search_robust_m: with approach_search, each (candidate, variant) is also simulated moved by
         +-search_robust_m along each world axis; the variant that passes most of these runs is
         chosen (0: the first that passes). robust_m must then be 0.
+      carry: how the carried approach moves the object: "weld" (a compliant weld to a mocap
+        carrier: the object gives way to the fixture and may slide around or through it) or
+        "rigid" (the free body's pose is set on the line at every step, as an object held
+        rigidly by the hand, then released at rest; C backend only). docs/SIM_CHECK.md "Carry
+        models".
+      block_depth_m: with carry "rigid" and > 0, the carry stops at the last step before the
+        object penetrates the static scene (fixture, table, floor) deeper than this and releases
+        the object there, as the policy's hand does when its place line is blocked
+        (`motions.place`, release_when_blocked); 0: never blocked.
     """
 
     enabled: bool = False
@@ -103,6 +113,8 @@ class SimCheckConfig:
     backend: str = "c"
     approach_search: bool = False
     search_robust_m: float = 0.005
+    carry: str = "weld"
+    block_depth_m: float = 0.0
 
     def __post_init__(self):
         if not 0.0 < self.level < 1.0:
@@ -127,6 +139,15 @@ class SimCheckConfig:
             raise ValueError("SimCheckConfig.approach_search needs approach_m > 0 (its speed "
                              "reference) and robust_m == 0 (search_robust_m replaces it), got "
                              f"approach_m={self.approach_m}, robust_m={self.robust_m}")
+        if self.carry not in _CARRIES or self.block_depth_m < 0:
+            raise ValueError(f"SimCheckConfig.carry={self.carry!r} (choose one of {_CARRIES}) "
+                             f"and block_depth_m={self.block_depth_m} (must be >= 0)")
+        if self.block_depth_m > 0 and self.carry != "rigid":
+            raise ValueError("SimCheckConfig.block_depth_m needs carry='rigid' (the weld carry "
+                             "gives way to the fixture instead of being blocked)")
+        if self.carry == "rigid" and self.backend != "c":
+            raise ValueError("SimCheckConfig.carry='rigid' runs on the C backend only; use "
+                             "backend='c'")
         if self.backend not in _BACKENDS:
             raise ValueError(f"SimCheckConfig.backend={self.backend!r}; choose one of "
                              f"{_BACKENDS}")
@@ -372,6 +393,12 @@ def simulate_c(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_worl
     for k, (T_start, T_place) in enumerate(zip(starts, T_world_body_place, strict=True)):
         d = mujoco.MjData(m)
         q_start, q_place = _pose_qpos(T_start), _pose_qpos(T_place)
+        if cfg.carry == "rigid":
+            carry_rigid(cm, d, q_start, q_place, n_app, cfg.block_depth_m)
+            for _ in range(n_total - n_app):
+                mujoco.mj_step(m, d)
+            out[k] = d.qpos[cm.qpos_adr:cm.qpos_adr + 7]
+            continue
         d.qpos[cm.qpos_adr:cm.qpos_adr + 7] = q_start
         d.mocap_pos[cm.mocap], d.mocap_quat[cm.mocap] = q_start[:3], q_start[3:]
         d.eq_active[cm.weld] = n_app > 0
@@ -384,6 +411,41 @@ def simulate_c(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_worl
             mujoco.mj_step(m, d)
         out[k] = d.qpos[cm.qpos_adr:cm.qpos_adr + 7]
     return out
+
+
+def static_depth(cm: CheckModel, d: mujoco.MjData) -> float:
+    """The object's deepest penetration into the static scene (fixture, table, floor) among the
+    contacts of d (after mj_forward), metres; 0 when it touches nothing. The object is the only
+    moving body with geoms, so each of its contacts is with the static scene."""
+    n = d.ncon
+    if n == 0:
+        return 0.0
+    mine = np.isin(d.contact.geom1[:n], cm.object_geoms) | np.isin(d.contact.geom2[:n],
+                                                                   cm.object_geoms)
+    return float(max(0.0, np.max(-d.contact.dist[:n][mine], initial=0.0)))
+
+
+def carry_rigid(cm: CheckModel, d: mujoco.MjData, q_start: np.ndarray, q_place: np.ndarray,
+                n_app: int, block_depth_m: float = 0.0) -> int:
+    """The rigid carry (`SimCheckConfig.carry` "rigid"): the body's pose set on the straight line
+    from q_start to q_place (qpos 7, the orientation q_place's) in n_app steps, with zero
+    velocity (released at rest, as the hand stops before it opens). With block_depth_m > 0 it
+    stops at the last pose before the object would penetrate the static scene deeper than that
+    (`static_depth`). Returns the steps carried (n_app when not blocked); d holds the release
+    pose."""
+    a = cm.qpos_adr
+    d.qpos[a:a + 7] = q_place
+    d.qvel[:] = 0.0
+    if block_depth_m <= 0 or n_app == 0:
+        return n_app
+    for i in range(n_app):
+        s = (i + 1) / n_app
+        d.qpos[a:a + 3] = (1 - s) * q_start[:3] + s * q_place[:3]
+        mujoco.mj_forward(cm.model, d)
+        if static_depth(cm, d) > block_depth_m:
+            d.qpos[a:a + 3] = (1 - i / n_app) * q_start[:3] + i / n_app * q_place[:3]
+            return i
+    return n_app
 
 
 def simulate_mjx(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_world,

@@ -2,7 +2,7 @@
 
     python -m experiments.approach_replay results/eval_v3_seed0/eval_mug_upright.json \
         [--first 0 --n 25] [--only all|failed|hung] [--all-variants] [--search-robust-m 0.005] \
-        [--cache DIR] [--out F.json]
+        [--carry weld|rigid] [--block-mm 0] [--cache DIR] [--out F.json]
 
 For each recorded development-seed trial whose grasp held and whose place was executed and
 physically checked (`sim_check_agreement._trials`), the cloud is rendered again as in the
@@ -61,6 +61,10 @@ def main(argv=None) -> dict:
                         "(or did)")
     p.add_argument("--search-robust-m", type=float,
                    default=sim_check.SimCheckConfig.search_robust_m)
+    p.add_argument("--carry", default=sim_check.SimCheckConfig.carry,
+                   choices=("weld", "rigid"), help="SimCheckConfig.carry of the search")
+    p.add_argument("--block-mm", type=float, default=0.0,
+                   help="SimCheckConfig.block_depth_m of the search, mm (carry rigid)")
     p.add_argument("--cache", default="", help="clouds and grids of sim_check_agreement --cache")
     p.add_argument("--all-variants", action="store_true",
                    help="also replay every variant physically (diagnostic)")
@@ -70,7 +74,8 @@ def main(argv=None) -> dict:
     if a.only != "all":
         recs = [r for r in recs if bool(r["place_success_physical"]) == (a.only == "hung")]
     scfg = sim_check.SimCheckConfig(enabled=True, approach_search=True,
-                                    search_robust_m=a.search_robust_m)
+                                    search_robust_m=a.search_robust_m, carry=a.carry,
+                                    block_depth_m=1e-3 * a.block_mm)
     net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
     specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                    cfg.up_axis)

@@ -223,3 +223,67 @@ def test_evaluation_trial_runs_the_check_and_records_it():
     assert rec["place_index"] == 0  # energy alone would take 1
     assert rec["selection"]["sim_check"]["reasons"] == {"1": "not_on_fixture", "0": ""}
     assert "sim_check" in rec["timings"]
+
+
+def _peg_frame_pose(offset_across_m: float) -> np.ndarray:
+    """A pose whose axes are (u: up across the peg, d x u, d: along the peg), 11 cm out on the
+    peg and offset_across_m above its axis along u."""
+    T = _ring_on_peg_pose(0.0)
+    T[:3, 3] += offset_across_m * T[:3, 0]
+    return T
+
+
+def test_rigid_carry_stops_where_the_box_meets_the_peg():
+    """A cube (1 cm half side, faces across the peg) carried rigidly from 6 cm above the peg
+    straight down onto its axis is blocked: released at the last pose whose penetration is
+    within block_depth_m, i.e. its centre R + h - block_depth_m from the peg axis, to one step
+    of the line (closed form: a box face against the capsule's side). Without blocking it is
+    set at the goal (inside the peg)."""
+    h, depth, n = 0.01, 0.002, 300
+    obj = sim_check.object_from_pieces([shapes.CollisionPiece("box", np.zeros(3), _ID,
+                                                              np.full(3, h))])
+    cfg = sim_check.SimCheckConfig(carry="rigid", block_depth_m=depth)
+    cm = sim_check.build_model(_RACK, "mug", obj, cfg)
+    T_goal = _peg_frame_pose(0.0)
+    T_start = _peg_frame_pose(0.06)
+    q0, q1 = sim_check._pose_qpos(T_start), sim_check._pose_qpos(T_goal)
+    d = sim_check.mujoco.MjData(cm.model)
+    steps = sim_check.carry_rigid(cm, d, q0, q1, n, depth)
+    assert 0 < steps < n
+    across = float(np.dot(d.qpos[cm.qpos_adr:cm.qpos_adr + 3] - T_goal[:3, 3], T_goal[:3, 0]))
+    want, step = scene_lib.RACK_PEG_RADIUS + h - depth, 0.06 / n
+    assert want - 1e-6 <= across <= want + step + 1e-6, (across, want)
+    assert not d.qvel.any()  # released at rest
+    d2 = sim_check.mujoco.MjData(cm.model)
+    assert sim_check.carry_rigid(cm, d2, q0, q1, n, 0.0) == n
+    np.testing.assert_allclose(d2.qpos[cm.qpos_adr:cm.qpos_adr + 7], q1)
+
+
+def test_rigid_carry_threads_a_ring_along_the_peg_and_is_blocked_across_it():
+    """The ring carried along the peg (its hole clear of the peg all the way) is not blocked
+    and hangs; carried sideways across the peg (in its own plane), its side bar meets the peg:
+    blocked beside it, released there, and the ring falls past the peg; not blocked, the same
+    line sets it at its place through the peg, where it hangs (docs/SIM_CHECK.md "Carry
+    models")."""
+    cfg = sim_check.SimCheckConfig(carry="rigid", block_depth_m=0.003, approach_m=0.04)
+    obj = sim_check.object_from_pieces(_ring_pieces())
+    cm = sim_check.build_model(_RACK, "mug", obj, cfg)
+    T = np.stack([_ring_on_peg_pose(0.0)] * 2)
+    _, d = fixtures.peg_axis_world(_RACK.rack_pos_world)
+    offsets = np.stack([0.12 * d, 0.08 * T[1, :3, 1]])  # along the peg; from 8 cm beside it
+    along, across = sim_check.simulate(cm, T, None, _RACK, "mug", cfg, offsets)
+    assert along.success, along.reason
+    assert not across.success
+    # Not blocked, the rigid ring is set at its place through the peg, and hangs there.
+    rigid_unblocked = dataclasses.replace(cfg, block_depth_m=0.0)
+    assert sim_check.simulate(cm, T[1:], None, _RACK, "mug", rigid_unblocked,
+                              offsets[1:])[0].success
+
+
+def test_carry_options_are_checked():
+    with pytest.raises(ValueError, match="carry"):
+        sim_check.SimCheckConfig(carry="stiff")
+    with pytest.raises(ValueError, match="block_depth_m needs carry='rigid'"):
+        sim_check.SimCheckConfig(block_depth_m=0.003)
+    with pytest.raises(ValueError, match="C backend only"):
+        sim_check.SimCheckConfig(carry="rigid", backend="mjx")
