@@ -19,7 +19,11 @@ the same physics vmapped in MJX): with `approach_m` > 0 the body starts `approac
 the task's pre-place direction and is carried in a straight line to the place pose in
 `approach_s` by a weld to a mocap body (the hand's last straight move: a mug's handle threading
 the peg), then released; with 0 it is released at the place pose at rest. Then `settle_s` of
-physics. The candidate passes when the task's place criterion holds at the end
+physics. Optional (`SimCheckConfig.carry` "rigid", C backend; off by default: measured not to
+predict the physical outcome better, docs/SIM_CHECK.md "Carry models"): the body's pose is set
+on the line every step instead (`carry_rigid`), stopped and released at rest where the object
+would penetrate the static scene deeper than `block_depth_m` (the hand blocked).
+The candidate passes when the task's place criterion holds at the end
 (`envs.tasks.checks.place_reason`, the physical check's: touching the fixture, the centre of mass
 above `checks.min_com_height`, touching neither table nor floor, and, where the task requires
 it, upright). Upright is judged against the candidate's own orientation (the world z carried by
@@ -54,6 +58,10 @@ from ndfjax import reconstruct, shapes
 
 _BACKENDS = ("c", "mjx")
 _CARRIES = ("weld", "rigid")
+# Piece kinds build_model takes: the reconstruction's boxes; the others for diagnostics on a
+# known shape (experiments/carry_agreement.py --true-shape; MJX pads boxes only).
+_KINDS = {"box": mujoco.mjtGeom.mjGEOM_BOX, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+          "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "mesh": mujoco.mjtGeom.mjGEOM_MESH}
 RANK_PASSED, RANK_UNCHECKED, RANK_FAILED = 0, 1, 2
 
 
@@ -306,13 +314,19 @@ def build_model(scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task, obj: S
     body = wb.add_body(name="object")
     body.add_freejoint(name="object_free")
     for i, p in enumerate(pieces):
-        if p.kind != "box":
-            raise ValueError(f"sim_check simulates box pieces; piece {i} is a {p.kind!r}")
+        if p.kind not in _KINDS or (p.kind != "box" and n_pieces is not None):
+            raise ValueError(f"sim_check simulates box pieces (capsule, sphere and mesh pieces "
+                             f"only unpadded, C backend); piece {i} is a {p.kind!r}")
         real = i < len(obj.pieces)
-        body.add_geom(name=f"object_piece{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+        kw = {}
+        if p.kind == "mesh":
+            spec.add_mesh(name=f"object_piece{i}_mesh",
+                          uservert=np.asarray(p.vertices, float).reshape(-1).tolist())
+            kw["meshname"] = f"object_piece{i}_mesh"
+        body.add_geom(name=f"object_piece{i}", type=_KINDS[p.kind],
                       pos=np.asarray(p.pos, float).tolist(), quat=np.asarray(p.quat).tolist(),
                       size=np.asarray(p.size, float).tolist(), density=density if real else 0.0,
-                      friction=list(scene_lib.OBJECT_FRICTION))
+                      friction=list(scene_lib.OBJECT_FRICTION), **kw)
     carrier = wb.add_body(name="carrier", mocap=True)
     carrier.add_site(name="carrier_site", size=[0.005, 0, 0])
     # Weld data: anchor (3), relative pose (position 3, quaternion 4), torque scale, and one

@@ -3,7 +3,8 @@
     python -m experiments.carry_agreement results/eval_v3_seed0/eval_mug_upright.json \
         --phys results/approach_search_dev/replay_failed_all.json \
                results/approach_search_dev/replay_hung_all.json \
-        --cache /tmp/hang/cache [--block-mm 3 6 10] [--inhand F.json] [--out F.json]
+        --cache /tmp/hang/cache [--block-mm 3 6 10] [--inhand F.json] [--true-shape] \
+        [--out F.json]
 
 `experiments.approach_replay --all-variants` replayed every approach variant of the mug
 physically on the development seed's recorded upright places (the true outcome of each
@@ -21,6 +22,10 @@ counts how often the simulated verdict agrees with the physical one:
   after the lift, read in a physical replay: a stand-in for the in-hand re-observation, whose
   error on mugs is 1.1 mm / 1.2 deg, results/in_hand_motion_reobserve_s0.md). "lift" uses the
   true pose, so it is a diagnostic of what a re-observed check could see, not a policy.
+
+With `--true-shape` the simulated object is the TRUE object's collision pieces (the scene's, at
+its true start pose) instead of the reconstruction: privileged, a diagnostic of whether the
+disagreement comes from the reconstructed shape or from the simulated motion.
 
 Per model and pose: confusion counts (hung / not, passed / failed) per variant and over all,
 and what choosing "the first variant the simulation passes, in the task's order" (the nominal
@@ -72,6 +77,28 @@ def lift_pose(cfg: evaluation.EvalConfig, rec: dict) -> list | None:
     return seen["T"].tolist() if "T" in seen else None
 
 
+def true_object(asset, T_world_obj: np.ndarray) -> sim_check.SimObject:
+    """The true object's collision pieces as a SimObject (body frame world-aligned at the
+    object's origin; mesh pieces' vertices moved into it). Privileged: diagnostics only."""
+    R0, t0 = T_world_obj[:3, :3], T_world_obj[:3, 3]
+    pieces = []
+    for p in asset.pieces:
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, np.asarray(p.quat, np.float64))
+        R = R0 @ R.reshape(3, 3)
+        if p.kind == "mesh":
+            v = np.asarray(p.vertices, np.float64) @ R.T + R0 @ np.asarray(p.pos, np.float64)
+            pieces.append(dataclasses.replace(p, pos=np.zeros(3), quat=np.array([1.0, 0, 0, 0]),
+                                              vertices=v))
+            continue
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).reshape(9))
+        pieces.append(dataclasses.replace(p, pos=R0 @ np.asarray(p.pos, np.float64), quat=q))
+    T = np.eye(4)
+    T[:3, 3] = t0
+    return sim_check.SimObject(tuple(pieces), T, 0.0)
+
+
 def line_depth(cm: sim_check.CheckModel, q_start: np.ndarray, q_place: np.ndarray,
                n: int) -> float:
     """The deepest penetration (m) of the object set on the line at n poses (rigid carry)."""
@@ -87,9 +114,12 @@ def line_depth(cm: sim_check.CheckModel, q_start: np.ndarray, q_place: np.ndarra
     return deepest
 
 
-def models(block_mm) -> dict[str, tuple[sim_check.SimCheckConfig, bool]]:
+def models(block_mm, voxel_m: float = sim_check.SimCheckConfig.voxel_m,
+           max_boxes: int = sim_check.SimCheckConfig.max_boxes
+           ) -> dict[str, tuple[sim_check.SimCheckConfig, bool]]:
     """name -> (config, stiff weld)."""
-    base = sim_check.SimCheckConfig(enabled=True, approach_search=True, search_robust_m=0.0)
+    base = sim_check.SimCheckConfig(enabled=True, approach_search=True, search_robust_m=0.0,
+                                    voxel_m=voxel_m, max_boxes=max_boxes)
     out = {"weld": (base, False), "weld_stiff": (base, True),
            "rigid": (dataclasses.replace(base, carry="rigid"), False)}
     for mm in block_mm:
@@ -135,6 +165,11 @@ def main(argv=None) -> dict:
     p.add_argument("--poses", nargs="+", default=["planned", "lift"],
                    choices=("planned", "lift"))
     p.add_argument("--inhand", default="", help="json cache of the true in-hand lift poses")
+    p.add_argument("--true-shape", action="store_true",
+                   help="simulate the true object's pieces (privileged diagnostic)")
+    p.add_argument("--voxel-mm", type=float, default=1e3 * sim_check.SimCheckConfig.voxel_m,
+                   help="box voxel of the reconstruction, mm")
+    p.add_argument("--max-boxes", type=int, default=sim_check.SimCheckConfig.max_boxes)
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--out", default="")
@@ -149,7 +184,8 @@ def main(argv=None) -> dict:
     inhand_path = pathlib.Path(a.inhand) if a.inhand else None
     inhand = (json.loads(inhand_path.read_text()) if inhand_path and inhand_path.is_file()
               else {})
-    mods = models(a.block_mm)
+    n_cached = len(inhand)
+    mods = models(a.block_mm, 1e-3 * a.voxel_mm, a.max_boxes)
     rows, t0 = [], time.perf_counter()
     for rec in recs:
         spec = specs[rec["trial"]]
@@ -159,7 +195,8 @@ def main(argv=None) -> dict:
 
         grid = reconstruct.Grid(z["occ"], z["lo"], float(z["spacing"]))
         base = next(iter(mods.values()))[0]
-        obj = sim_check.object_from_grid(sim_check.with_cloud(grid, z["cloud"], 1), base)
+        obj = (true_object(evaluation.trial_asset(spec)[0], T0) if a.true_shape else
+               sim_check.object_from_grid(sim_check.with_cloud(grid, z["cloud"], 1), base))
         variants = tasks.get(cfg.task).variants(scene.cfg)
         P = {k: np.asarray(v, np.float64) for k, v in rec["poses"].items()}
         T_rel = {"planned": P["T_world_obj_place"] @ np.linalg.inv(T0)}
@@ -187,8 +224,10 @@ def main(argv=None) -> dict:
                 for v, s, t in zip(variants, starts, T_runs, strict=True)}
         rows.append(row)
         print(f"trial {rec['trial']}: {time.perf_counter() - t0:.0f} s", flush=True)
-    if inhand_path:
-        inhand_path.write_text(json.dumps(inhand))
+    if inhand_path and len(inhand) > n_cached:  # new lift poses were read: keep them
+        tmp = inhand_path.with_name(f".{inhand_path.name}.partial")
+        tmp.write_text(json.dumps(inhand))
+        tmp.replace(inhand_path)
     names = [v.name for v in variants]
     out = {"results": a.results, "config": vars(a), "n": len(rows),
            "summary": summarise(rows, list(mods), names), "rows": rows}

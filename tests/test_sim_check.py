@@ -287,3 +287,23 @@ def test_carry_options_are_checked():
         sim_check.SimCheckConfig(block_depth_m=0.003)
     with pytest.raises(ValueError, match="C backend only"):
         sim_check.SimCheckConfig(carry="rigid", backend="mjx")
+
+
+def test_mesh_pieces_simulate_as_the_box_and_are_refused_padded():
+    """build_model takes a convex mesh piece (the true-shape diagnostic): a cube given as its 8
+    vertices stands on the shelf and falls in mid-air as the box cube does, and comes to rest
+    where the box does (2 mm: contact settling); padding (MJX) refuses non-box pieces."""
+    corners = _HALF * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)],
+                               np.float64)
+    mesh = sim_check.SimObject((shapes.CollisionPiece("mesh", np.zeros(3), _ID, np.zeros(3),
+                                                      corners),), np.eye(4), 0.0)
+    cfg = sim_check.SimCheckConfig(approach_m=0.0)
+    out_mesh = sim_check.simulate(sim_check.build_model(_SHELF, "bowl", mesh, cfg),
+                                  _cube_poses(), [0.0, 0.0, 1.0], _SHELF, "bowl", cfg)
+    out_box = sim_check.simulate(sim_check.build_model(_SHELF, "bowl", _cube(), cfg),
+                                 _cube_poses(), [0.0, 0.0, 1.0], _SHELF, "bowl", cfg)
+    assert [o.success for o in out_mesh] == [o.success for o in out_box] == [True, False]
+    np.testing.assert_allclose(out_mesh[0].T_world_body_final[:3, 3],
+                               out_box[0].T_world_body_final[:3, 3], atol=2e-3)
+    with pytest.raises(ValueError, match="mesh"):
+        sim_check.build_model(_SHELF, "bowl", mesh, cfg, n_pieces=4)
