@@ -2,7 +2,7 @@
 
     python -m experiments.approach_replay results/eval_v3_seed0/eval_mug_upright.json \
         [--first 0 --n 25] [--only all|failed|hung] [--all-variants] [--search-robust-m 0.005] \
-        [--carry weld|rigid] [--block-mm 0] [--cache DIR] [--out F.json]
+        [--carry weld|rigid] [--block-mm 0] [--reobserve] [--cache DIR] [--out F.json]
 
 For each recorded development-seed trial whose grasp held and whose place was executed and
 physically checked (`sim_check_agreement._trials`), the cloud is rendered again as in the
@@ -12,7 +12,10 @@ searched over the task's approach variants (`envs.approach_search.check_candidat
 The trial is then replayed physically (`experiments.replay_trial.replay`: same scene, grasp and
 place) twice: with the recorded (nominal) approach, and with the chosen variant's pre-place
 offset and release (the recorded place poses moved by its release shift). Where the chosen
-variant is the nominal one the two executions are the same and the second is not run.
+variant is the nominal one the two executions are the same and the second is not run. With
+`--reobserve`, both executions run with the in-hand re-observation on (envs/reobserve.py: the
+place re-aimed for the object as it sits in the hand after the lift, the variant's pre-place
+offset kept).
 
 With `--all-variants`, every variant is also replayed physically (a diagnostic of what the
 variant set could give, measured with the true outcome; not something the policy can do).
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import pathlib
 import time
@@ -65,12 +69,16 @@ def main(argv=None) -> dict:
                    choices=("weld", "rigid"), help="SimCheckConfig.carry of the search")
     p.add_argument("--block-mm", type=float, default=0.0,
                    help="SimCheckConfig.block_depth_m of the search, mm (carry rigid)")
+    p.add_argument("--reobserve", action="store_true",
+                   help="replay with the in-hand re-observation on (both executions)")
     p.add_argument("--cache", default="", help="clouds and grids of sim_check_agreement --cache")
     p.add_argument("--all-variants", action="store_true",
                    help="also replay every variant physically (diagnostic)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results))
+    if a.reobserve:
+        cfg = dataclasses.replace(cfg, reobserve=True)
     if a.only != "all":
         recs = [r for r in recs if bool(r["place_success_physical"]) == (a.only == "hung")]
     scfg = sim_check.SimCheckConfig(enabled=True, approach_search=True,
@@ -112,6 +120,9 @@ def main(argv=None) -> dict:
                      "passed": bool(rank[0] == sim_check.RANK_PASSED),
                      "confirmed": summ["confirmed"]["0"], "score": summ["score"]["0"],
                      "runs": summ["n_runs"], "detail_off": off.detail, "detail_on": on.detail,
+                     "reobserve_used_off": bool(off.selection.get("reobserve", {}).get("used")),
+                     "reobserve_used_on": bool(on.selection.get("reobserve", {}).get("used")),
+                     "reobserve_reason": off.selection.get("reobserve", {}).get("reason"),
                      "reconstruct_s": t_rec, "search_s": t_search,
                      "replay_s": time.perf_counter() - t})
         if a.all_variants:
