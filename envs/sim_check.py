@@ -19,7 +19,11 @@ the same physics vmapped in MJX): with `approach_m` > 0 the body starts `approac
 the task's pre-place direction and is carried in a straight line to the place pose in
 `approach_s` by a weld to a mocap body (the hand's last straight move: a mug's handle threading
 the peg), then released; with 0 it is released at the place pose at rest. Then `settle_s` of
-physics. The candidate passes when the task's place criterion holds at the end
+physics. Optional (`SimCheckConfig.carry` "rigid", C backend; off by default: measured not to
+predict the physical outcome better, docs/SIM_CHECK.md "Carry models"): the body's pose is set
+on the line every step instead (`carry_rigid`), stopped and released at rest where the object
+would penetrate the static scene deeper than `block_depth_m` (the hand blocked).
+The candidate passes when the task's place criterion holds at the end
 (`envs.tasks.checks.place_reason`, the physical check's: touching the fixture, the centre of mass
 above `checks.min_com_height`, touching neither table nor floor, and, where the task requires
 it, upright). Upright is judged against the candidate's own orientation (the world z carried by
@@ -53,6 +57,11 @@ from envs.tasks import checks
 from ndfjax import reconstruct, shapes
 
 _BACKENDS = ("c", "mjx")
+_CARRIES = ("weld", "rigid")
+# Piece kinds build_model takes: the reconstruction's boxes; the others for diagnostics on a
+# known shape (experiments/carry_agreement.py --true-shape; MJX pads boxes only).
+_KINDS = {"box": mujoco.mjtGeom.mjGEOM_BOX, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+          "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "mesh": mujoco.mjtGeom.mjGEOM_MESH}
 RANK_PASSED, RANK_UNCHECKED, RANK_FAILED = 0, 1, 2
 
 
@@ -86,6 +95,15 @@ class SimCheckConfig:
       search_robust_m: with approach_search, each (candidate, variant) is also simulated moved by
         +-search_robust_m along each world axis; the variant that passes most of these runs is
         chosen (0: the first that passes). robust_m must then be 0.
+      carry: how the carried approach moves the object: "weld" (a compliant weld to a mocap
+        carrier: the object gives way to the fixture and may slide around or through it) or
+        "rigid" (the free body's pose is set on the line at every step, as an object held
+        rigidly by the hand, then released at rest; C backend only). docs/SIM_CHECK.md "Carry
+        models".
+      block_depth_m: with carry "rigid" and > 0, the carry stops at the last step before the
+        object penetrates the static scene (fixture, table, floor) deeper than this and releases
+        the object there, as the policy's hand does when its place line is blocked
+        (`motions.place`, release_when_blocked); 0: never blocked.
     """
 
     enabled: bool = False
@@ -103,6 +121,8 @@ class SimCheckConfig:
     backend: str = "c"
     approach_search: bool = False
     search_robust_m: float = 0.005
+    carry: str = "weld"
+    block_depth_m: float = 0.0
 
     def __post_init__(self):
         if not 0.0 < self.level < 1.0:
@@ -127,6 +147,15 @@ class SimCheckConfig:
             raise ValueError("SimCheckConfig.approach_search needs approach_m > 0 (its speed "
                              "reference) and robust_m == 0 (search_robust_m replaces it), got "
                              f"approach_m={self.approach_m}, robust_m={self.robust_m}")
+        if self.carry not in _CARRIES or self.block_depth_m < 0:
+            raise ValueError(f"SimCheckConfig.carry={self.carry!r} (choose one of {_CARRIES}) "
+                             f"and block_depth_m={self.block_depth_m} (must be >= 0)")
+        if self.block_depth_m > 0 and self.carry != "rigid":
+            raise ValueError("SimCheckConfig.block_depth_m needs carry='rigid' (the weld carry "
+                             "gives way to the fixture instead of being blocked)")
+        if self.carry == "rigid" and self.backend != "c":
+            raise ValueError("SimCheckConfig.carry='rigid' runs on the C backend only; use "
+                             "backend='c'")
         if self.backend not in _BACKENDS:
             raise ValueError(f"SimCheckConfig.backend={self.backend!r}; choose one of "
                              f"{_BACKENDS}")
@@ -285,13 +314,19 @@ def build_model(scene_cfg: scene_lib.SceneConfig, task: str | tasks.Task, obj: S
     body = wb.add_body(name="object")
     body.add_freejoint(name="object_free")
     for i, p in enumerate(pieces):
-        if p.kind != "box":
-            raise ValueError(f"sim_check simulates box pieces; piece {i} is a {p.kind!r}")
+        if p.kind not in _KINDS or (p.kind != "box" and n_pieces is not None):
+            raise ValueError(f"sim_check simulates box pieces (capsule, sphere and mesh pieces "
+                             f"only unpadded, C backend); piece {i} is a {p.kind!r}")
         real = i < len(obj.pieces)
-        body.add_geom(name=f"object_piece{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+        kw = {}
+        if p.kind == "mesh":
+            spec.add_mesh(name=f"object_piece{i}_mesh",
+                          uservert=np.asarray(p.vertices, float).reshape(-1).tolist())
+            kw["meshname"] = f"object_piece{i}_mesh"
+        body.add_geom(name=f"object_piece{i}", type=_KINDS[p.kind],
                       pos=np.asarray(p.pos, float).tolist(), quat=np.asarray(p.quat).tolist(),
                       size=np.asarray(p.size, float).tolist(), density=density if real else 0.0,
-                      friction=list(scene_lib.OBJECT_FRICTION))
+                      friction=list(scene_lib.OBJECT_FRICTION), **kw)
     carrier = wb.add_body(name="carrier", mocap=True)
     carrier.add_site(name="carrier_site", size=[0.005, 0, 0])
     # Weld data: anchor (3), relative pose (position 3, quaternion 4), torque scale, and one
@@ -372,6 +407,12 @@ def simulate_c(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_worl
     for k, (T_start, T_place) in enumerate(zip(starts, T_world_body_place, strict=True)):
         d = mujoco.MjData(m)
         q_start, q_place = _pose_qpos(T_start), _pose_qpos(T_place)
+        if cfg.carry == "rigid":
+            carry_rigid(cm, d, q_start, q_place, n_app, cfg.block_depth_m)
+            for _ in range(n_total - n_app):
+                mujoco.mj_step(m, d)
+            out[k] = d.qpos[cm.qpos_adr:cm.qpos_adr + 7]
+            continue
         d.qpos[cm.qpos_adr:cm.qpos_adr + 7] = q_start
         d.mocap_pos[cm.mocap], d.mocap_quat[cm.mocap] = q_start[:3], q_start[3:]
         d.eq_active[cm.weld] = n_app > 0
@@ -384,6 +425,41 @@ def simulate_c(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_worl
             mujoco.mj_step(m, d)
         out[k] = d.qpos[cm.qpos_adr:cm.qpos_adr + 7]
     return out
+
+
+def static_depth(cm: CheckModel, d: mujoco.MjData) -> float:
+    """The object's deepest penetration into the static scene (fixture, table, floor) among the
+    contacts of d (after mj_forward), metres; 0 when it touches nothing. The object is the only
+    moving body with geoms, so each of its contacts is with the static scene."""
+    n = d.ncon
+    if n == 0:
+        return 0.0
+    mine = np.isin(d.contact.geom1[:n], cm.object_geoms) | np.isin(d.contact.geom2[:n],
+                                                                   cm.object_geoms)
+    return float(max(0.0, np.max(-d.contact.dist[:n][mine], initial=0.0)))
+
+
+def carry_rigid(cm: CheckModel, d: mujoco.MjData, q_start: np.ndarray, q_place: np.ndarray,
+                n_app: int, block_depth_m: float = 0.0) -> int:
+    """The rigid carry (`SimCheckConfig.carry` "rigid"): the body's pose set on the straight line
+    from q_start to q_place (qpos 7, the orientation q_place's) in n_app steps, with zero
+    velocity (released at rest, as the hand stops before it opens). With block_depth_m > 0 it
+    stops at the last pose before the object would penetrate the static scene deeper than that
+    (`static_depth`). Returns the steps carried (n_app when not blocked); d holds the release
+    pose."""
+    a = cm.qpos_adr
+    d.qpos[a:a + 7] = q_place
+    d.qvel[:] = 0.0
+    if block_depth_m <= 0 or n_app == 0:
+        return n_app
+    for i in range(n_app):
+        s = (i + 1) / n_app
+        d.qpos[a:a + 3] = (1 - s) * q_start[:3] + s * q_place[:3]
+        mujoco.mj_forward(cm.model, d)
+        if static_depth(cm, d) > block_depth_m:
+            d.qpos[a:a + 3] = (1 - i / n_app) * q_start[:3] + i / n_app * q_place[:3]
+            return i
+    return n_app
 
 
 def simulate_mjx(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_world,
