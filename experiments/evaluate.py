@@ -116,6 +116,8 @@ def _int_at_least(lo: int):
 
 
 def parse_args(argv=None) -> list[evaluation.EvalConfig]:
+    from ndfjax import policy
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="mug", choices=(*tasks_lib.TASKS, "all"),
                    help="a registered task, or all = the reference's three (mug bowl bottle)")
@@ -127,7 +129,7 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p.add_argument("--seed", type=_int_at_least(0), default=None,
                    help="one seed (same as --seeds N)")
     p.add_argument("--workers", type=_int_at_least(1), default=1)
-    p.add_argument("--preset", default="gpu", choices=("gpu", "cpu", "reference"))
+    p.add_argument("--preset", default="gpu", choices=policy.PRESETS)
     p.add_argument("--no-select", action="store_true", help="lowest energy, no selection")
     p.add_argument("--grasp-refine", action="store_true", help="grasp post-process on")
     p.add_argument("--teleport-only", action="store_true", help="skip the physical execution")

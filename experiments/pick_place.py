@@ -1,6 +1,6 @@
 """The main job: one NDF pick-and-place episode per task with the shipped weights and demos.
 
-    python -m experiments.pick_place [--tasks mug bowl bottle] [--preset cpu|gpu|reference]
+    python -m experiments.pick_place [--tasks mug bowl bottle] [--preset cpu|cpu-fast|gpu|reference]
         [--seed 0]
         [--pose upright|arbitrary] [--out-dir results] [--weights DIR] [--demos-root DIR]
 
@@ -34,7 +34,8 @@ class PickPlaceConfig:
 
     Attributes:
       tasks: tasks to run, one episode each.
-      preset: ndfjax.policy preset ("cpu": 2-core budget; "gpu": the evaluation's; "reference").
+      preset: ndfjax.policy preset ("cpu": 2-core budget; "cpu-fast": about half its solve time;
+        "gpu": the evaluation's; "reference").
       seed: evaluation seed (instance, pose, render, solve key).
       pose: "upright" or "arbitrary".
       out_dir: where the MCAP logs and PNGs go.
@@ -62,8 +63,10 @@ class PickPlaceConfig:
         unknown = [t for t in self.tasks if t not in tasks.TASKS]
         if unknown or not self.tasks:
             raise ValueError(f"unknown tasks {unknown}; choose from {list(tasks.names())}.")
-        if self.preset not in ("cpu", "gpu", "reference"):
-            raise ValueError(f"unknown preset {self.preset!r}; choose cpu, gpu or reference.")
+        from ndfjax import policy
+
+        if self.preset not in policy.PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {policy.PRESETS}.")
         if self.pose not in ("upright", "arbitrary"):
             raise ValueError(f"pose must be 'upright' or 'arbitrary', got {self.pose!r}.")
         if self.seed < 0 or self.max_ik_checks < 1:
@@ -118,12 +121,13 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
 def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
     """The PickPlaceConfig of a command line (argparse exits with status 2 on a bad flag)."""
     from envs import tasks as tasks_lib
+    from ndfjax import policy
 
     p = argparse.ArgumentParser(prog="python -m experiments.pick_place",
                                 description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", default=list(tasks_lib.PAPER_TASKS),
                    choices=tasks_lib.names())
-    p.add_argument("--preset", default="cpu", choices=("cpu", "gpu", "reference"))
+    p.add_argument("--preset", default="cpu", choices=policy.PRESETS)
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (>= 0)")
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
     p.add_argument("--out-dir", default="results")

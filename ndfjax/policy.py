@@ -51,7 +51,7 @@ from ndfjax.fused_energy import EnergyConfig
 from ndfjax.occnet import OccNetConfig
 from ndfjax.pose_opt import PoseOptConfig
 
-PRESETS = ("gpu", "cpu", "reference")
+PRESETS = ("gpu", "cpu", "cpu-fast", "reference")
 PLACE_FRAMES = ("object", "query")
 
 
@@ -138,6 +138,11 @@ class PolicyConfig:
           than "reference"; measured in docs/POLICY.md. One trial per jitted call (solve_chunk 1):
           the main job solves a single trial, and an evaluation with the same preset then
           returns the same poses for the same cloud and key.
+        "cpu-fast": "cpu" with 100 query points, the pruned starts run on to 100 (grasp) and 150
+          (place) iterations, and the fused energy (same math, `fused_energy`): about half the
+          descriptor work, 7.4-8.3 s per task on the 2-core CPU against 16.8-17.0 s. On the
+          development seed (25 upright trials a task) its success was within the noise of
+          "cpu"'s (BENCHMARKS.md); not the main job's default until 100 trials a task say so.
         "reference": the original system's: 10 starts x 500 Adam iterations per stage, 500 query
           points, 1500 cloud points, no post-process.
 
@@ -155,13 +160,15 @@ class PolicyConfig:
                                                prune_after=25),
                        n_query_points=300, n_cloud_points=1000, grasp_refine=True,
                        solve_chunk=25)
-        elif name == "cpu":
-            base = cls(grasp_opt=PoseOptConfig(n_starts=32, n_iters=150, prune_to=8,
-                                               prune_after=25),
-                       place_opt=PoseOptConfig(n_starts=64, n_iters=200, prune_to=8,
-                                               prune_after=25),
-                       n_query_points=150, n_cloud_points=1000, grasp_refine=True,
-                       solve_chunk=1)
+        elif name in ("cpu", "cpu-fast"):
+            fast = name == "cpu-fast"
+            base = cls(grasp_opt=PoseOptConfig(n_starts=32, n_iters=100 if fast else 150,
+                                               prune_to=8, prune_after=25),
+                       place_opt=PoseOptConfig(n_starts=64, n_iters=150 if fast else 200,
+                                               prune_to=8, prune_after=25),
+                       n_query_points=100 if fast else 150, n_cloud_points=1000,
+                       grasp_refine=True, solve_chunk=1,
+                       energy=EnergyConfig(impl="fused" if fast else "reference"))
         else:
             raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
         return dataclasses.replace(base, **overrides)

@@ -269,6 +269,15 @@ def test_preset_and_config_validation():
         assert 4 * work(cpu, getattr(cpu, stage)) < work(ref, getattr(ref, stage))
         assert 4 * work(cpu, getattr(cpu, stage)) < work(gpu, getattr(gpu, stage))
         assert getattr(gpu, stage).n_starts > getattr(cpu, stage).n_starts
+    # "cpu-fast" is "cpu" with less work per stage (fewer query points and iterations; the
+    # starts and pruning kept) on the fused energy, the same math as the reference's.
+    fast = policy.PolicyConfig.preset("cpu-fast")
+    assert fast.energy.impl == "fused" and cpu.energy.impl == "reference"
+    for stage in ("grasp_opt", "place_opt"):
+        f, c = getattr(fast, stage), getattr(cpu, stage)
+        assert (f.n_starts, f.prune_to, f.prune_after) == (c.n_starts, c.prune_to, c.prune_after)
+        assert 1.5 * work(fast, f) < work(cpu, c)
+    assert set(policy.PRESETS) == {"gpu", "cpu", "cpu-fast", "reference"}
     with pytest.raises(ValueError, match="preset"):
         policy.PolicyConfig.preset("tpu")
     with pytest.raises(ValueError, match="metric"):
