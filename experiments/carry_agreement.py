@@ -225,9 +225,7 @@ def main(argv=None) -> dict:
         rows.append(row)
         print(f"trial {rec['trial']}: {time.perf_counter() - t0:.0f} s", flush=True)
     if inhand_path and len(inhand) > n_cached:  # new lift poses were read: keep them
-        tmp = inhand_path.with_name(f".{inhand_path.name}.partial")
-        tmp.write_text(json.dumps(inhand))
-        tmp.replace(inhand_path)
+        evaluation.write_atomic(inhand_path, json.dumps(inhand))
     names = [v.name for v in variants]
     out = {"results": a.results, "config": vars(a), "n": len(rows),
            "summary": summarise(rows, list(mods), names), "rows": rows}
@@ -238,10 +236,7 @@ def main(argv=None) -> dict:
               f"all-confirmed {s['confirmed_all_variants']}  first-passing hangs "
               f"{s['first_passing_hung']} (nominal {s['nominal_hung']})")
     if a.out:
-        path = pathlib.Path(a.out)
-        tmp = path.with_name(f".{path.name}.partial")
-        tmp.write_text(json.dumps(out, indent=1))
-        tmp.replace(path)
+        evaluation.write_atomic(pathlib.Path(a.out), json.dumps(out, indent=1))
     return out
 
 

@@ -207,9 +207,7 @@ def main(argv=None) -> dict:
     table = (reobserve_markdown(summary, a.seed, a.per_cell, a.results) if a.reobserve
              else table_markdown(summary, a.seed, a.per_cell))
     for name, text in ((f"{stem}.json", json.dumps(payload, indent=1)), (f"{stem}.md", table)):
-        tmp = out / f".{name}.partial"
-        tmp.write_text(text)
-        tmp.replace(out / name)
+        evaluation.write_atomic(out / name, text)
     print(table)
     return payload
 

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ndfjax
+from envs.eval_results import write_atomic
 from envs.timing import Stopwatch
 from ndfjax import data, occnet, reconstruct, shapes
 
@@ -169,12 +170,6 @@ def plot_examples(rows: list[dict], path: pathlib.Path) -> None:
     tmp = path.with_name(f".{path.stem}.partial.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    tmp.replace(path)
-
-
-def write_atomic(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(text)
     tmp.replace(path)
 
 

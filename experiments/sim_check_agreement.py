@@ -143,10 +143,7 @@ def main(argv=None) -> dict:
            "rows": rows}
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}))
     if a.out:
-        path = pathlib.Path(a.out)
-        tmp = path.with_name(f".{path.name}.partial")
-        tmp.write_text(json.dumps(out, indent=1))
-        tmp.replace(path)
+        evaluation.write_atomic(pathlib.Path(a.out), json.dumps(out, indent=1))
     return out
 
 
