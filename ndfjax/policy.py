@@ -140,9 +140,9 @@ class PolicyConfig:
           returns the same poses for the same cloud and key.
         "cpu-fast": "cpu" with 100 query points, the pruned starts run on to 100 (grasp) and 150
           (place) iterations, and the fused energy (same math, `fused_energy`): about half the
-          descriptor work, 7.4-8.3 s per task on the 2-core CPU against 16.8-17.0 s. On the
-          development seed (25 upright trials a task) its success was within the noise of
-          "cpu"'s (BENCHMARKS.md); not the main job's default until 100 trials a task say so.
+          descriptor work, 7.4-8.3 s per task on the 2-core CPU against 16.1-16.9 s, at some
+          success: on 100 upright development-seed trials a task, 236 against 246 of 300 with
+          the teleport check, bowl and bottle 8 points lower (BENCHMARKS.md). Not the default.
         "reference": the original system's: 10 starts x 500 Adam iterations per stage, 500 query
           points, 1500 cloud points, no post-process.
 
