@@ -37,62 +37,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ndfjax import adam, data, occnet, pretrained, shapes
+from ndfjax import adam, data, occnet, pretrained, shapes, shapes_host
 
 # ----------------------------------------------------------------------------------------------
 # Keypoints: semantic points whose true position on every instance follows from its parameters.
 
-KEYPOINTS = {
-    # handle: the handle centreline's outermost point; handle_hole: the hole's centre (where the
-    # rack's peg passes); rim: rim top at mid-wall opposite the handle; base: centre of the bottom.
-    "mug": ("handle", "handle_hole", "rim", "base"),
-    # rim: rim top at mid-wall (any azimuth: the bowl is a solid of revolution); rim_center: the
-    # centre of the rim's plane (free space); floor: centre of the inner floor; base: as above.
-    "bowl": ("rim", "rim_center", "floor", "base"),
-    # top: centre of the opening; neck: axis at mid-neck; body: axis at mid-body (inside);
-    # base: centre of the bottom.
-    "bottle": ("top", "neck", "body", "base"),
-}
-# Keypoints defined only up to a rotation about the object's axis: their error is the distance
-# to the circle of all equivalent points, not to one of them.
-_AXIAL_CIRCLES = {("bowl", "rim")}
-
-
-def _frames_point(category: str, name: str, frames: dict) -> np.ndarray:
-    table = {
-        ("mug", "handle"): lambda f: f["handle_grasp_point"],
-        ("mug", "handle_hole"): lambda f: f["T_obj_handle"][:3, 3],
-        ("mug", "rim"): lambda f: f["rim_grasp_point"],
-        ("bowl", "rim"): lambda f: np.array(
-            [0.5 * (f["rim_radius"] + f["rim_inner_radius"]), 0.0, f["rim_center"][2]]
-        ),
-        ("bowl", "rim_center"): lambda f: f["rim_center"],
-        ("bowl", "floor"): lambda f: f["bottom_center"],
-        ("bottle", "top"): lambda f: f["top_center"],
-        ("bottle", "neck"): lambda f: f["grasp_point_neck"],
-        ("bottle", "body"): lambda f: f["grasp_point_body"],
-    }
-    if name == "base":  # the object frame's origin is the centre of the bottom (ndfjax.shapes)
-        return np.zeros(3)
-    if (category, name) not in table:
-        raise ValueError(
-            f"point_transfer: no keypoint {name!r} for category {category!r}; "
-            f"choose from {KEYPOINTS.get(category)}"
-        )
-    return np.asarray(table[(category, name)](frames), np.float64)
+KEYPOINTS = shapes_host.TRANSFER_KEYPOINTS  # category -> keypoint names (defined with the shapes)
 
 
 def keypoint_obj(params: shapes.ShapeParams, name: str) -> np.ndarray:
     """True position (3,) of keypoint `name` on one instance, object frame, metres."""
     category = shapes.category_name(params)
-    return _frames_point(category, name, shapes.semantic_frames(params))
+    return shapes_host.keypoint_from_frames(category, name, shapes.semantic_frames(params))
 
 
 def keypoints_world(params: shapes.ShapeParams, T_world_obj: np.ndarray) -> np.ndarray:
     """All keypoints of the instance's category (KEYPOINTS order), posed: (K, 3) world, metres."""
     category = shapes.category_name(params)
     frames = shapes.semantic_frames(params)
-    pts_obj = np.stack([_frames_point(category, n, frames) for n in KEYPOINTS[category]])
+    pts_obj = np.stack([shapes_host.keypoint_from_frames(category, n, frames)
+                        for n in KEYPOINTS[category]])
     T = np.asarray(T_world_obj, np.float64)
     return pts_obj @ T[:3, :3].T + T[:3, 3]
 
@@ -108,7 +72,7 @@ def keypoint_error_m(
     T = np.asarray(T_world_obj, np.float64)
     x_obj = T[:3, :3].T @ (np.asarray(x_world, np.float64) - T[:3, 3])
     p_obj = keypoint_obj(params, name)
-    if (shapes.category_name(params), name) in _AXIAL_CIRCLES:
+    if (shapes.category_name(params), name) in shapes_host.AXIAL_KEYPOINTS:
         radius, z = np.hypot(p_obj[0], p_obj[1]), p_obj[2]
         return float(np.hypot(np.hypot(x_obj[0], x_obj[1]) - radius, x_obj[2] - z))
     return float(np.linalg.norm(x_obj - p_obj))

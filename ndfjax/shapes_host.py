@@ -429,3 +429,46 @@ def semantic_frames(params: ShapeParams) -> dict:
         grasp_point_neck=np.array([0.0, 0.0, 0.5 * (neck_bottom_z + neck_top_z)]),
     )
     return out
+
+
+# Keypoints for point transfer (experiments.point_transfer): semantic points whose true position
+# on every instance follows from its semantic frames (either family).
+TRANSFER_KEYPOINTS = {
+    # handle: the handle centreline's outermost point; handle_hole: the hole's centre (where the
+    # rack's peg passes); rim: rim top at mid-wall opposite the handle; base: centre of the bottom.
+    "mug": ("handle", "handle_hole", "rim", "base"),
+    # rim: rim top at mid-wall (any azimuth: the bowl is a solid of revolution); rim_center: the
+    # centre of the rim's plane (free space); floor: centre of the inner floor; base: as above.
+    "bowl": ("rim", "rim_center", "floor", "base"),
+    # top: centre of the opening; neck: axis at mid-neck; body: axis at mid-body (inside);
+    # base: centre of the bottom.
+    "bottle": ("top", "neck", "body", "base"),
+}
+# Keypoints defined only up to a rotation about the object's axis: their error is the distance
+# to the circle of all equivalent points, not to one of them.
+AXIAL_KEYPOINTS = {("bowl", "rim")}
+
+
+def keypoint_from_frames(category: str, name: str, frames: dict) -> np.ndarray:
+    """Keypoint `name` of a `category` instance (object frame, m) from its `semantic_frames`."""
+    table = {
+        ("mug", "handle"): lambda f: f["handle_grasp_point"],
+        ("mug", "handle_hole"): lambda f: f["T_obj_handle"][:3, 3],
+        ("mug", "rim"): lambda f: f["rim_grasp_point"],
+        ("bowl", "rim"): lambda f: np.array(
+            [0.5 * (f["rim_radius"] + f["rim_inner_radius"]), 0.0, f["rim_center"][2]]
+        ),
+        ("bowl", "rim_center"): lambda f: f["rim_center"],
+        ("bowl", "floor"): lambda f: f["bottom_center"],
+        ("bottle", "top"): lambda f: f["top_center"],
+        ("bottle", "neck"): lambda f: f["grasp_point_neck"],
+        ("bottle", "body"): lambda f: f["grasp_point_body"],
+    }
+    if name == "base":  # the object frame's origin is the centre of the bottom (ndfjax.shapes)
+        return np.zeros(3)
+    if (category, name) not in table:
+        raise ValueError(
+            f"no keypoint {name!r} for category {category!r}; "
+            f"choose from {TRANSFER_KEYPOINTS.get(category)}"
+        )
+    return np.asarray(table[(category, name)](frames), np.float64)

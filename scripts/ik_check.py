@@ -32,10 +32,12 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import envs  # noqa: E402
-from envs import robot  # noqa: E402
+from envs import robot, tasks  # noqa: E402
 from envs import scene as scene_lib  # noqa: E402
 
 _PANDA_XML = _ROOT / "mjcf" / "panda.xml"
+# One scene per fixture (rack, shelf), named by a task that uses it; the digests' row names.
+_FIXTURE_SCENES = ("mug", "bottle")
 
 
 def _digest(*parts) -> str:
@@ -82,9 +84,10 @@ def problems() -> list[dict]:
     T = robot.tcp_pose(model, idx.q_home)
     T[:3, 3] = (2.0, 0.0, 0.5)
     rows.append(_ik_row("bare_unreachable", robot.solve_ik(model, T, idx.q_home, cfg)))
-    for task, fix in (("mug", scene_lib.RACK_POS_WORLD), ("bottle", scene_lib.SHELF_POS_WORLD)):
-        sc = scene_lib.build_scene(scene_lib.SceneConfig(task=task),
-                                   scene_lib.box_asset((0.02, 0.02, 0.06)))
+    for task in _FIXTURE_SCENES:
+        scene_cfg = scene_lib.SceneConfig(task=task)
+        sc = scene_lib.build_scene(scene_cfg, scene_lib.box_asset((0.02, 0.02, 0.06)))
+        fix = tasks.get(task).fixture.position_world(scene_cfg)
         m = sc.model
         idx = robot.robot_index(m)
         ik = robot.ik_config_for_scene(sc)

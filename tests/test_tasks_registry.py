@@ -132,7 +132,12 @@ _BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["'](?!all["'])
                      r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*(==|!=)"""
                      # naming one fixture's geoms or the fixture itself: use Scene.env_geoms,
                      # Scene.fixture_geoms or the task's fixture
-                     r"""|\.(rack|shelf)_geoms\b|\b(tasks|fixtures)\.(RACK|SHELF)\b""")
+                     r"""|\.(rack|shelf)_geoms\b|\b(tasks|fixtures)\.(RACK|SHELF)\b"""
+                     # tables keyed by a task or category name, or pairing one with a fixture:
+                     # `{"mug": ...}`, `("mug", "handle"): ...`, `(("mug", RACK_POS_WORLD), ...)`
+                     r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*:"""
+                     r"""|\(\s*["'](mug|bowl|bottle)["']\s*,\s*["']\w+["']\s*\)\s*:"""
+                     r"""|\(\s*\(\s*["'](mug|bowl|bottle)["']\s*,""")
 
 
 def test_no_code_outside_the_task_modules_branches_on_a_task_name():

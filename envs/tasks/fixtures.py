@@ -91,10 +91,12 @@ def _shelf_query_box(lo, hi, scene_cfg):
 RACK = Fixture(
     name="rack", build=add_rack,
     reference_height_m=lambda cfg: cfg.rack_pos_world[2] + scene_lib.RACK_PEG_HEIGHT,
-    query_geoms=("rack_peg",), query_box=_rack_query_box)
+    query_geoms=("rack_peg",), query_box=_rack_query_box,
+    position_world=lambda cfg: cfg.rack_pos_world)
 SHELF = Fixture(
     name="shelf", build=add_shelf, reference_height_m=lambda cfg: cfg.shelf_pos_world[2],
-    query_geoms=("shelf_plate", "shelf_wall"), query_box=_shelf_query_box)
+    query_geoms=("shelf_plate", "shelf_wall"), query_box=_shelf_query_box,
+    position_world=lambda cfg: cfg.shelf_pos_world)
 FIXTURES = (RACK, SHELF)
 
 

@@ -43,6 +43,8 @@ class Fixture:
         fixture query points (`envs.policy_env.fixture_query_points`).
       query_box: query_box(lo, hi, scene_cfg) -> (lo, hi): that box (world, m, (3,) each)
         adjusted to where the placed object's functional part goes.
+      position_world: position_world(scene_cfg) -> (3,) where scene_cfg puts the fixture (world,
+        m; the rack: its base centre on the table, the shelf: its plate top's centre).
     """
 
     name: str
@@ -50,6 +52,7 @@ class Fixture:
     reference_height_m: Callable[[Any], float]
     query_geoms: tuple[str, ...]
     query_box: Callable[[np.ndarray, np.ndarray, Any], tuple[np.ndarray, np.ndarray]]
+    position_world: Callable[[Any], Any]
 
     def geoms(self, scene) -> frozenset[int]:
         """Geom ids of this fixture in a built envs.scene.Scene (empty when it is absent)."""
