@@ -24,11 +24,8 @@ from envs import scene as scene_lib
 from envs.tasks import fixtures, mug_on_rack
 from envs.tasks.protocol import ApproachVariant
 from ndfjax import shapes
+from tests.test_sim_check import _HALF, _ID, _RACK, _SHELF, _cube, _cube_poses
 
-_ID = np.array([1.0, 0.0, 0.0, 0.0])
-_HALF = 0.03  # a 6 cm cube
-_SHELF = scene_lib.SceneConfig(task="bowl")
-_RACK = scene_lib.SceneConfig(task="mug")
 _TOL = 1e-12  # closed-form float64 geometry
 
 
@@ -104,24 +101,10 @@ def test_choice_rule():
     assert approach_search.choose(np.array([[False, True], [False, True]])) == (0, False)
 
 
-def _cube() -> sim_check.SimObject:
-    return sim_check.object_from_pieces([shapes.CollisionPiece("box", np.zeros(3), _ID,
-                                                               np.full(3, _HALF))])
-
-
-def _on_and_air() -> np.ndarray:
-    """Cube poses on the shelf plate (1 mm above) and 25 cm in front, 15 cm above it."""
-    x, y, top = _SHELF.shelf_pos_world
-    T = np.tile(np.eye(4), (2, 1, 1))
-    T[0, :3, 3] = [x, y + 0.02, top + _HALF + 0.001]
-    T[1, :3, 3] = [x, y + 0.25, top + 0.15]
-    return T
-
-
 def _bowl_with_onto_shelf_variant() -> tasks.Task:
     """The bowl task with one more variant: released moved from the mid-air pose onto the
     plate (a test task: an answer known in advance)."""
-    on, air = _on_and_air()
+    on, air = _cube_poses()
     shift = on[:3, 3] - air[:3, 3]
     base = tasks.get("bowl")
     return dataclasses.replace(base, approach_variants=lambda cfg: (
@@ -136,7 +119,7 @@ def test_search_confirms_the_variant_that_puts_the_cube_on_the_shelf():
     T_rel there."""
     task = _bowl_with_onto_shelf_variant()
     obj = _cube()
-    T_rel = _on_and_air() @ np.linalg.inv(obj.T_world_body)
+    T_rel = _cube_poses() @ np.linalg.inv(obj.T_world_body)
     cfg = sim_check.SimCheckConfig(enabled=True, approach_search=True, search_robust_m=0.0)
     rank, summary, choice = approach_search.check_candidates(_SHELF, task, obj, T_rel,
                                                              np.array([0.2, 0.1]), cfg)
@@ -145,7 +128,7 @@ def test_search_confirms_the_variant_that_puts_the_cube_on_the_shelf():
     assert summary["variant"] == {"0": "nominal", "1": "onto_shelf"}
     assert summary["confirmed"] == {"0": 1, "1": 1} and summary["n_runs"] == 4
     np.testing.assert_allclose((choice.T_rel[1] @ obj.T_world_body)[:3, 3],
-                               _on_and_air()[0, :3, 3], atol=_TOL)
+                               _cube_poses()[0, :3, 3], atol=_TOL)
     np.testing.assert_array_equal(choice.T_rel[0], T_rel[0])
     np.testing.assert_array_equal(choice.preplace_offsets_world,
                                   np.stack([task.preplace_offset_world(_SHELF)] * 2))
@@ -157,8 +140,8 @@ def test_variant_offsets_match_the_nominal_call_bitwise():
     cfg = sim_check.SimCheckConfig(approach_m=0.05, settle_s=0.3)
     cm = sim_check.build_model(_SHELF, "bowl", _cube(), cfg)
     d = np.array([0.0, 0.0, 1.0])
-    a = sim_check.simulate_c(cm, _on_and_air(), d, cfg)
-    b = sim_check.simulate_c(cm, _on_and_air(), None, cfg, np.tile(0.05 * d, (2, 1)))
+    a = sim_check.simulate_c(cm, _cube_poses(), d, cfg)
+    b = sim_check.simulate_c(cm, _cube_poses(), None, cfg, np.tile(0.05 * d, (2, 1)))
     np.testing.assert_array_equal(a, b)
 
 
@@ -234,7 +217,7 @@ def test_evaluation_trial_executes_the_chosen_variant(monkeypatch):
     assert obs["cloud"] is not None
     c = obs["cloud"].mean(axis=0)
     obj = sim_check.object_from_pieces([shapes.CollisionPiece("box", c, _ID, np.full(3, _HALF))])
-    T_rel = _on_and_air() @ np.linalg.inv(obj.T_world_body)
+    T_rel = _cube_poses() @ np.linalg.inv(obj.T_world_body)
     Tg = np.eye(4)
     Tg[:3, :3] = np.diag([1.0, -1.0, -1.0])
     Tg[:3, 3] = c + [0.0, 0.0, 0.05]
@@ -249,7 +232,7 @@ def test_evaluation_trial_executes_the_chosen_variant(monkeypatch):
     # The executed place is the mid-air one moved by the variant's release shift (onto the plate).
     T0 = np.asarray(rec["poses"]["T_world_obj_start"])
     want = T_rel[1] @ T0
-    want[:3, 3] += _on_and_air()[0, :3, 3] - _on_and_air()[1, :3, 3]
+    want[:3, 3] += _cube_poses()[0, :3, 3] - _cube_poses()[1, :3, 3]
     np.testing.assert_allclose(rec["poses"]["T_world_obj_place"], want, atol=1e-9)
 
 
@@ -283,7 +266,7 @@ def test_mjx_runs_the_variants_as_more_rows():
     pytest.importorskip("mujoco.mjx")
     task = _bowl_with_onto_shelf_variant()
     obj = _cube()
-    T_rel = _on_and_air() @ np.linalg.inv(obj.T_world_body)
+    T_rel = _cube_poses() @ np.linalg.inv(obj.T_world_body)
     cfg = sim_check.SimCheckConfig(enabled=True, approach_search=True, search_robust_m=0.0,
                                    max_boxes=2, settle_s=1.0)
     outs = [approach_search.check_candidates(_SHELF, task, obj, T_rel, np.array([0.2, 0.1]),
