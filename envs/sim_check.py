@@ -539,11 +539,8 @@ def simulate(cm: CheckModel, T_world_body_place: np.ndarray, approach_dir_world,
     offsets_world: (K, 3) each run's own carried approach (None: approach_m along
     approach_dir_world)."""
     sim = simulate_mjx if cfg.backend == "mjx" else simulate_c
-    if offsets_world is None:  # the earlier call, kept so its results stay bitwise
-        q = sim(cm, np.asarray(T_world_body_place, np.float64), approach_dir_world, cfg)
-    else:
-        q = sim(cm, np.asarray(T_world_body_place, np.float64), approach_dir_world, cfg,
-                offsets_world)
+    q = sim(cm, np.asarray(T_world_body_place, np.float64), approach_dir_world, cfg,
+            offsets_world)
     return [outcome(cm, qk, Tk, scene_cfg, task) for qk, Tk in zip(q, T_world_body_place,
                                                                    strict=True)]
 
