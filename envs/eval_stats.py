@@ -107,3 +107,60 @@ def summarise(records: Sequence[dict]) -> dict:
     out["first_error"] = errors[0]["detail"] if errors else ""
     return out
 
+
+
+def mcnemar_exact_p(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value of b and c discordant pairs (a binomial test of b of
+    b + c at 1/2; 1.0 when there are none)."""
+    if b < 0 or c < 0:
+        raise ValueError(f"need b, c >= 0, got {b}, {c}")
+    n, k = b + c, min(b, c)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+def paired(records_a: Sequence[dict], records_b: Sequence[dict],
+           metric: str = "overall_teleport") -> dict:
+    """Two runs of the same trials compared trial by trial (an A/B test of two settings).
+
+    Trials are matched by (seed, trial); both runs must hold the same trials on the same
+    objects (same seeds and trial counts: `experiments.evaluate` draws them from the seed).
+
+    Returns:
+      {"n", "a", "b" (successes of each), "both", "a_only", "b_only", "neither",
+       "p_mcnemar" (exact, two-sided: how surprising the discordant split is if the two
+       settings succeed equally often)}.
+
+    Raises:
+      ValueError: the runs do not hold the same trials, or the metric is unknown.
+    """
+    if metric not in _FLAG_OF_METRIC:
+        raise ValueError(f"unknown metric {metric!r}; choose one of {METRICS}.")
+    field = _FLAG_OF_METRIC[metric]
+
+    def index(records, name):
+        out = {}
+        for r in records:
+            out[(int(r["seed"]), int(r["trial"]))] = r
+        if len(out) != len(records):
+            raise ValueError(f"run {name} holds a (seed, trial) twice.")
+        return out
+
+    a, b = index(records_a, "A"), index(records_b, "B")
+    if a.keys() != b.keys():
+        raise ValueError(f"the runs hold different trials ({len(a.keys() - b.keys())} only in "
+                         f"A, {len(b.keys() - a.keys())} only in B): compare runs of the same "
+                         "seeds and trial counts.")
+    counts = {"both": 0, "a_only": 0, "b_only": 0, "neither": 0}
+    for key, ra in a.items():
+        rb = b[key]
+        if object_key(ra) != object_key(rb):
+            raise ValueError(f"trial {key}: objects differ ({object_key(ra)} against "
+                             f"{object_key(rb)}): not the same trials.")
+        sa, sb = bool(ra[field]), bool(rb[field])
+        counts["both" if sa and sb else "a_only" if sa else "b_only" if sb else "neither"] += 1
+    return {"n": len(a), "a": counts["both"] + counts["a_only"],
+            "b": counts["both"] + counts["b_only"], **counts,
+            "p_mcnemar": mcnemar_exact_p(counts["a_only"], counts["b_only"])}

@@ -497,3 +497,57 @@ def test_ablation_report_tables_beside_the_papers(tmp_path):
     md = paths[1].read_text()
     assert "| first layer | 1 | 2 |" in md and "0.65" in md
     assert paths[2].stat().st_size > 1000
+
+
+# ----------------------------------------------------------------------------------------------
+# Paired comparison of two runs (envs.eval_stats.paired, experiments.compare_runs)
+
+
+def test_mcnemar_exact_matches_scipy_binomial_test():
+    # The exact McNemar test is a two-sided binomial test of b of b + c at 1/2; scipy's
+    # binomtest is the independent reference (agreement to 1e-12: both sum the same terms).
+    from scipy import stats
+
+    from envs import eval_stats
+
+    for b, c in [(0, 5), (1, 9), (13, 15), (20, 22), (7, 0), (3, 3), (40, 12)]:
+        want = stats.binomtest(b, b + c, 0.5).pvalue
+        assert eval_stats.mcnemar_exact_p(b, c) == pytest.approx(want, abs=1e-12), (b, c)
+    assert eval_stats.mcnemar_exact_p(0, 0) == 1.0
+    assert eval_stats.mcnemar_exact_p(0, 5) == pytest.approx(2 / 32, abs=1e-15)  # closed form
+
+
+def _rec(trial, ok_tele, ok_phys, seed=0, obj=None):
+    return dict(seed=seed, trial=trial, object_name=obj or f"test-{trial}@x", mesh_path="",
+                success_teleport=ok_tele, success_physical=ok_phys)
+
+
+def test_paired_counts_discordant_trials_and_refuses_other_trials(tmp_path, capsys):
+    from envs import eval_stats
+    from experiments import compare_runs
+
+    a = [_rec(0, True, True), _rec(1, True, False), _rec(2, False, False), _rec(3, True, True)]
+    b = [_rec(3, True, False), _rec(2, True, True), _rec(1, True, False), _rec(0, False, False)]
+    got = eval_stats.paired(a, b, "overall_teleport")  # order of records does not matter
+    assert got == dict(n=4, a=3, b=3, both=2, a_only=1, b_only=1, neither=0, p_mcnemar=1.0)
+    got = eval_stats.paired(a, b, "overall_physical")
+    assert (got["both"], got["a_only"], got["b_only"], got["neither"]) == (0, 2, 1, 1)
+    with pytest.raises(ValueError, match="different trials"):
+        eval_stats.paired(a, b[:3])
+    with pytest.raises(ValueError, match="objects differ"):
+        eval_stats.paired(a, [_rec(3, True, True, obj="test-99@x"), *b[1:]])
+    with pytest.raises(ValueError, match="unknown metric"):
+        eval_stats.paired(a, b, "speed")
+    # The program: result files in pairs, one row per pair and metric, then the sums.
+    cfg = dict(task="mug", pose="upright", preset="cpu", select=True, tag="")
+    paths = []
+    for name, recs in (("a", a), ("b", b)):
+        path = tmp_path / f"eval_{name}.json"
+        path.write_text(json.dumps(dict(config={**cfg, "tag": name}, records=recs)))
+        paths.append(str(path))
+    assert compare_runs.main([*paths, *paths, "--metrics", "overall_teleport"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2 + 2 + 1 and out[-1].startswith("| all | all | overall_teleport | 8 |")
+    with pytest.raises(SystemExit):  # an odd number of files is refused (argparse: status 2)
+        compare_runs.main(paths[:1])
+    assert "in pairs" in capsys.readouterr().err
