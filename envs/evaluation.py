@@ -494,7 +494,8 @@ class EvalConfig:
       seed: evaluation seed (instances, poses, renders, solves): DEV_SEED for development,
         TEST_SEEDS for reported numbers (docs/EVALUATION.md).
       workers: processes for phases 1 and 3.
-      preset: ndfjax.policy preset (`policy.PRESETS`: "gpu", "cpu", "cpu-fast", "reference").
+      preset: ndfjax.policy preset (`policy.PRESETS`: "gpu", "cpu-bf16", "cpu", "cpu-fast",
+        "reference").
       select: candidate selection on (False: lowest energy, the reference's rule).
       grasp_refine: the grasp post-process (None: the preset's default).
       physical: run the full execution (False: teleport place check only).

@@ -115,7 +115,10 @@ def _int_at_least(lo: int):
     return parse
 
 
-def parse_args(argv=None) -> list[evaluation.EvalConfig]:
+def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation.EvalConfig]:
+    """The cells of a command line (argparse exits with status 2 on a bad flag). With
+    `use_compile_cache` (the program's own call) `--compile-cache` is applied to JAX."""
+    from experiments import compile_cache
     from ndfjax import policy
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -181,6 +184,7 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
     p.add_argument("--policy-set", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="PolicyConfig overrides, e.g. grasp_opt.n_starts=16 n_query_points=100 "
                         "(tuning a preset on the development seed; give the run a --tag)")
+    compile_cache.add_argument(p)
     a = p.parse_args(argv)
     if a.query_scale is not None and not a.query_scale > 0:
         p.error(f"--query-scale must be > 0, got {a.query_scale}")
@@ -217,6 +221,11 @@ def parse_args(argv=None) -> list[evaluation.EvalConfig]:
             evaluation.check_writable(c, overwrite=a.force)
         except ValueError as err:
             p.error(str(err))
+    if use_compile_cache:
+        try:
+            compile_cache.enable(a.compile_cache)
+        except ValueError as err:
+            p.error(str(err))
     return cfgs
 
 
@@ -234,4 +243,4 @@ def exit_status(summaries: list[dict]) -> int:
 
 if __name__ == "__main__":
     # parse_args refused existing result files unless --force: what is left may be replaced.
-    sys.exit(exit_status(run_cells(parse_args(), force=True)))
+    sys.exit(exit_status(run_cells(parse_args(use_compile_cache=True), force=True)))

@@ -1,11 +1,13 @@
 """The main job: one NDF pick-and-place episode per task with the shipped weights and demos.
 
-    python -m experiments.pick_place [--tasks mug bowl bottle] [--preset cpu|cpu-fast|gpu|reference]
+    python -m experiments.pick_place [--tasks mug bowl bottle]
+        [--preset cpu-bf16|cpu|cpu-fast|gpu|reference]
         [--seed 0]
         [--pose upright|arbitrary] [--out-dir results] [--weights DIR] [--demos-root DIR]
+        [--compile-cache DIR|off]
 
 For each task: targets from demos/<task>/, one unseen test instance at a random pose, observe
-(4 depth cameras), solve (jitted; the "cpu" preset by default, sized for 2 CPU cores), select,
+(4 depth cameras), solve (jitted; the "cpu-bf16" preset by default, sized for 2 CPU cores), select,
 execute in MuJoCo, check. Prints what happened and writes results/pick_place_<task>.mcap and
 results/pick_place_<task>.png (experiments/render_episode.py). Headless: set MUJOCO_GL=egl (else
 rendering falls back to ray casting).
@@ -34,8 +36,9 @@ class PickPlaceConfig:
 
     Attributes:
       tasks: tasks to run, one episode each.
-      preset: ndfjax.policy preset ("cpu": 2-core budget; "cpu-fast": about half its solve time;
-        "gpu": the evaluation's; "reference").
+      preset: ndfjax.policy preset ("cpu-bf16": 2-core budget, bf16 matmuls; "cpu": the same
+        in float32, for CPUs without bf16 instructions; "cpu-fast"; "gpu": the evaluation's;
+        "reference"; `ndfjax.policy.PolicyConfig.preset`).
       seed: evaluation seed (instance, pose, render, solve key).
       pose: "upright" or "arbitrary".
       out_dir: where the MCAP logs and PNGs go.
@@ -45,10 +48,13 @@ class PickPlaceConfig:
       max_ik_checks: IK feasibility checks allowed per episode in the selection (24: with 8
         surviving place starts, 12 were used up by the first grasp's unreachable places on the
         shelf, bowl seed 0, so no second grasp was ever tried).
+      compile_cache: folder of JAX's persistent compilation cache, or "" / "off" to leave JAX as
+        it is (`experiments.compile_cache`; the command line's default is
+        `compile_cache.default_dir()`).
     """
 
     tasks: tuple[str, ...] = dataclasses.field(default_factory=lambda: _paper_tasks())
-    preset: str = "cpu"
+    preset: str = "cpu-bf16"
     seed: int = 0
     pose: str = "upright"
     out_dir: str = "results"
@@ -56,6 +62,7 @@ class PickPlaceConfig:
     demos_root: str = ""
     select: bool = True
     max_ik_checks: int = 24
+    compile_cache: str = ""
 
     def __post_init__(self):
         from envs import tasks  # (MuJoCo: imported when a config is made, not at import time)
@@ -76,10 +83,11 @@ class PickPlaceConfig:
 
 def main(cfg: PickPlaceConfig) -> list[dict]:
     from envs import episode_log, evaluation, policy_env
-    from experiments import render_episode
+    from experiments import compile_cache, render_episode
     from ndfjax import policy, pretrained
 
     total = Stopwatch()
+    compile_cache.enable(cfg.compile_cache)  # ValueError (a clear message) if unusable
     net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
     policy_cfg = policy.PolicyConfig.preset(cfg.preset).with_trajectory()  # energy curves
     root = pathlib.Path(cfg.demos_root) if cfg.demos_root else (
@@ -121,24 +129,26 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
 def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
     """The PickPlaceConfig of a command line (argparse exits with status 2 on a bad flag)."""
     from envs import tasks as tasks_lib
+    from experiments import compile_cache
     from ndfjax import policy
 
     p = argparse.ArgumentParser(prog="python -m experiments.pick_place",
                                 description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", default=list(tasks_lib.PAPER_TASKS),
                    choices=tasks_lib.names())
-    p.add_argument("--preset", default="cpu", choices=policy.PRESETS)
+    p.add_argument("--preset", default="cpu-bf16", choices=policy.PRESETS)
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (>= 0)")
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
     p.add_argument("--out-dir", default="results")
     p.add_argument("--weights", default="")
     p.add_argument("--demos-root", default="")
     p.add_argument("--no-select", action="store_true")
+    compile_cache.add_argument(p)
     a = p.parse_args(argv)
     try:
         return PickPlaceConfig(tasks=tuple(a.tasks), preset=a.preset, seed=a.seed, pose=a.pose,
                                out_dir=a.out_dir, weights=a.weights, demos_root=a.demos_root,
-                               select=not a.no_select)
+                               select=not a.no_select, compile_cache=a.compile_cache)
     except ValueError as err:
         p.error(str(err))
 

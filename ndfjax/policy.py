@@ -51,7 +51,7 @@ from ndfjax.fused_energy import EnergyConfig
 from ndfjax.occnet import OccNetConfig
 from ndfjax.pose_opt import PoseOptConfig
 
-PRESETS = ("gpu", "cpu", "cpu-fast", "reference")
+PRESETS = ("gpu", "cpu-bf16", "cpu", "cpu-fast", "reference")
 PLACE_FRAMES = ("object", "query")
 
 
@@ -129,8 +129,9 @@ class PolicyConfig:
           points (as in training and in the demos); the grasp post-process on; 25 trials per
           jitted call. 0.24-0.29 s per trial in the batched solve on an H200 / H100
           (docs/POLICY.md).
-        "cpu": for the 2-core CPU main job (under 5 min for three tasks): grasp 32 starts, the
-          best 8 after 25 iterations run on to 150; place 64 starts, the best 8 run on to 200;
+        "cpu": for a 2-core CPU main job (under 5 min for three tasks), float32: grasp 32
+          starts, the best 8 after 25 iterations run on to 150; place 64 starts, the best 8 run
+          on to 200;
           150 query points; 1000 cloud points (the network was trained and the demos recorded
           with 1000: at 500 the k-NN encoder sees a sparser cloud and the expert grasp no longer
           has the lowest energy); the grasp post-process on (the optimum is centimetres off the
@@ -138,11 +139,17 @@ class PolicyConfig:
           than "reference"; measured in docs/POLICY.md. One trial per jitted call (solve_chunk 1):
           the main job solves a single trial, and an evaluation with the same preset then
           returns the same poses for the same cloud and key.
+        "cpu-bf16": "cpu" (the same starts, iterations and query points) with the fused energy in
+          bfloat16 matmuls with float32 accumulation (`fused_energy`, precision "bf16"): the
+          main job's default. On this project's 2-core CPU (Intel Xeon with AMX and AVX512-BF16,
+          where XLA's bf16 matmuls run about 5x faster than float32) 6.8-7.1 s per task against
+          15.7-16.4 s; on 100 upright development-seed trials a task 247 against 246 of 300 with
+          the teleport check and 205 against 196 physically (BENCHMARKS.md). On CPUs without
+          bf16 instructions use "cpu".
         "cpu-fast": "cpu" with 100 query points, the pruned starts run on to 100 (grasp) and 150
-          (place) iterations, and the fused energy (same math, `fused_energy`): about half the
-          descriptor work, 7.4-8.3 s per task on the 2-core CPU against 16.1-16.9 s, at some
-          success: on 100 upright development-seed trials a task, 236 against 246 of 300 with
-          the teleport check, bowl and bottle 8 points lower (BENCHMARKS.md). Not the default.
+          (place) iterations, and the fused energy in float32: 7.4-8.3 s per task against
+          16.1-16.9 s, at some success (236 against 246 of 300 with the teleport check;
+          BENCHMARKS.md). For CPUs without bf16 instructions.
         "reference": the original system's: 10 starts x 500 Adam iterations per stage, 500 query
           points, 1500 cloud points, no post-process.
 
@@ -160,15 +167,16 @@ class PolicyConfig:
                                                prune_after=25),
                        n_query_points=300, n_cloud_points=1000, grasp_refine=True,
                        solve_chunk=25)
-        elif name in ("cpu", "cpu-fast"):
+        elif name in ("cpu", "cpu-bf16", "cpu-fast"):
             fast = name == "cpu-fast"
+            energy = {"cpu": EnergyConfig(), "cpu-fast": EnergyConfig(impl="fused"),
+                      "cpu-bf16": EnergyConfig(impl="fused", precision="bf16")}[name]
             base = cls(grasp_opt=PoseOptConfig(n_starts=32, n_iters=100 if fast else 150,
                                                prune_to=8, prune_after=25),
                        place_opt=PoseOptConfig(n_starts=64, n_iters=150 if fast else 200,
                                                prune_to=8, prune_after=25),
                        n_query_points=100 if fast else 150, n_cloud_points=1000,
-                       grasp_refine=True, solve_chunk=1,
-                       energy=EnergyConfig(impl="fused" if fast else "reference"))
+                       grasp_refine=True, solve_chunk=1, energy=energy)
         else:
             raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
         return dataclasses.replace(base, **overrides)

@@ -277,7 +277,11 @@ def test_preset_and_config_validation():
         f, c = getattr(fast, stage), getattr(cpu, stage)
         assert (f.n_starts, f.prune_to, f.prune_after) == (c.n_starts, c.prune_to, c.prune_after)
         assert 1.5 * work(fast, f) < work(cpu, c)
-    assert set(policy.PRESETS) == {"gpu", "cpu", "cpu-fast", "reference"}
+    # "cpu-bf16" is "cpu" with the same search and the fused energy in bf16 matmuls.
+    bf16 = policy.PolicyConfig.preset("cpu-bf16")
+    assert (bf16.energy.impl, bf16.energy.precision) == ("fused", "bf16")
+    assert dataclasses.replace(bf16, energy=cpu.energy) == cpu
+    assert set(policy.PRESETS) == {"gpu", "cpu-bf16", "cpu", "cpu-fast", "reference"}
     with pytest.raises(ValueError, match="preset"):
         policy.PolicyConfig.preset("tpu")
     with pytest.raises(ValueError, match="metric"):
@@ -502,7 +506,8 @@ def test_small_episode_runs_to_a_well_formed_record(tmp_path, monkeypatch):
 def test_bench_solve_times_the_main_jobs_solve(tmp_path):
     """experiments.bench_solve (issue 19): one task, two calls of the main job's solve with
     --policy-set overrides (tiny budgets, so the test is fast); the JSON records the settings
-    and positive, finite times, the first call including compilation, and a finite energy."""
+    and positive, finite times, the first call including compilation, and each call's best grasp
+    and place energies (finite)."""
     import json
 
     from experiments import bench_solve
@@ -513,7 +518,9 @@ def test_bench_solve_times_the_main_jobs_solve(tmp_path):
                              "place_opt.n_starts=4", "place_opt.prune_to=2",
                              "grasp_opt.n_iters=30", "place_opt.n_iters=30"]) == 0
     rec = json.loads(out.read_text())
-    assert rec["preset"] == "cpu" and "grasp_opt.n_starts=4" in rec["policy_set"]
+    assert rec["preset"] == "cpu-bf16" and "grasp_opt.n_starts=4" in rec["policy_set"]
     (row,) = rec["rows"]
     assert row["task"] == "bottle" and len(row["times_s"]) == 2
-    assert all(t > 0 for t in row["times_s"]) and np.isfinite(row["best_place_energy"])
+    assert all(t > 0 for t in row["times_s"])
+    for key in ("best_grasp_energy", "best_place_energy"):  # one per call (per key)
+        assert len(row[key]) == 2 and np.all(np.isfinite(row[key])), key
