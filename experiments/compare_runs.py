@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if len(a.runs) % 2:
         p.error(f"give the result files in pairs (A B [A2 B2 ...]); got {len(a.runs)} files")
-    pairs = list(zip(a.runs[0::2], a.runs[1::2]))
+    pairs = list(zip(a.runs[0::2], a.runs[1::2], strict=True))
     try:
         print(compare(pairs, a.metrics))
     except (ValueError, OSError) as err:
