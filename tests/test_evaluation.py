@@ -517,7 +517,7 @@ def test_mcnemar_exact_matches_scipy_binomial_test():
     assert eval_stats.mcnemar_exact_p(0, 5) == pytest.approx(2 / 32, abs=1e-15)  # closed form
 
 
-def _rec(trial, ok_tele, ok_phys, seed=0, obj=None):
+def _trial_rec(trial, ok_tele, ok_phys, seed=0, obj=None):
     return dict(seed=seed, trial=trial, object_name=obj or f"test-{trial}@x", mesh_path="",
                 success_teleport=ok_tele, success_physical=ok_phys)
 
@@ -526,8 +526,8 @@ def test_paired_counts_discordant_trials_and_refuses_other_trials(tmp_path, caps
     from envs import eval_stats
     from experiments import compare_runs
 
-    a = [_rec(0, True, True), _rec(1, True, False), _rec(2, False, False), _rec(3, True, True)]
-    b = [_rec(3, True, False), _rec(2, True, True), _rec(1, True, False), _rec(0, False, False)]
+    a = [_trial_rec(0, True, True), _trial_rec(1, True, False), _trial_rec(2, False, False), _trial_rec(3, True, True)]
+    b = [_trial_rec(3, True, False), _trial_rec(2, True, True), _trial_rec(1, True, False), _trial_rec(0, False, False)]
     got = eval_stats.paired(a, b, "overall_teleport")  # order of records does not matter
     assert got == dict(n=4, a=3, b=3, both=2, a_only=1, b_only=1, neither=0, p_mcnemar=1.0)
     got = eval_stats.paired(a, b, "overall_physical")
@@ -535,7 +535,7 @@ def test_paired_counts_discordant_trials_and_refuses_other_trials(tmp_path, caps
     with pytest.raises(ValueError, match="different trials"):
         eval_stats.paired(a, b[:3])
     with pytest.raises(ValueError, match="objects differ"):
-        eval_stats.paired(a, [_rec(3, True, True, obj="test-99@x"), *b[1:]])
+        eval_stats.paired(a, [_trial_rec(3, True, True, obj="test-99@x"), *b[1:]])
     with pytest.raises(ValueError, match="unknown metric"):
         eval_stats.paired(a, b, "speed")
     # The program: result files in pairs, one row per pair and metric, then the sums.
