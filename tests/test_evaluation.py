@@ -526,8 +526,10 @@ def test_paired_counts_discordant_trials_and_refuses_other_trials(tmp_path, caps
     from envs import eval_stats
     from experiments import compare_runs
 
-    a = [_trial_rec(0, True, True), _trial_rec(1, True, False), _trial_rec(2, False, False), _trial_rec(3, True, True)]
-    b = [_trial_rec(3, True, False), _trial_rec(2, True, True), _trial_rec(1, True, False), _trial_rec(0, False, False)]
+    a = [_trial_rec(0, True, True), _trial_rec(1, True, False), _trial_rec(2, False, False),
+         _trial_rec(3, True, True)]
+    b = [_trial_rec(3, True, False), _trial_rec(2, True, True), _trial_rec(1, True, False),
+         _trial_rec(0, False, False)]
     got = eval_stats.paired(a, b, "overall_teleport")  # order of records does not matter
     assert got == dict(n=4, a=3, b=3, both=2, a_only=1, b_only=1, neither=0, p_mcnemar=1.0)
     got = eval_stats.paired(a, b, "overall_physical")
