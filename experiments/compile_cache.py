@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import sys
 
 OFF = "off"
 
@@ -38,21 +39,33 @@ def add_argument(parser, default: str | None = None) -> None:
              f"(default {default}; $NDFJAX_COMPILE_CACHE sets the default folder)")
 
 
-def enable(path: str) -> str | None:
+def enable(path: str, strict: bool | None = None) -> str | None:
     """Turns the persistent cache on in `path` (every compiled program is cached, however fast
     it compiled); "off" or "" leaves JAX as it is. Returns the folder used, or None.
 
+    Args:
+      path: a folder (created if missing), "off" or "".
+      strict: raise when the folder cannot be used (default: only when `path` is not
+        `default_dir()`; the default folder that cannot be created gives a warning on stderr and
+        the program runs on without a cache, since the user did not ask for it).
+
     Raises:
-      ValueError: `path` exists and is not a folder, or cannot be created.
+      ValueError: `path` exists and is not a folder, or cannot be created (strict).
     """
     if not path or path == OFF:
         return None
+    if strict is None:
+        strict = path != default_dir()
     folder = pathlib.Path(path).expanduser()
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"--compile-cache {path!r}: cannot use it as a folder ({err}); give a "
-                         "writable folder or 'off'.") from err
+        msg = (f"--compile-cache {path!r}: cannot use it as a folder ({err}); give a writable "
+               "folder or 'off'.")
+        if strict:
+            raise ValueError(msg) from err
+        print(f"warning: {msg} Running without a compilation cache.", file=sys.stderr)
+        return None
     import jax
     from jax.experimental.compilation_cache import compilation_cache
 

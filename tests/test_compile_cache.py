@@ -45,7 +45,7 @@ def test_second_process_loads_the_compiled_program(tmp_path):
     assert v2 == v1  # the same executable: bitwise the same result
 
 
-def test_off_changes_nothing_and_bad_folders_are_refused(tmp_path, monkeypatch):
+def test_off_changes_nothing_and_bad_folders_are_refused(tmp_path, monkeypatch, capsys):
     import jax
 
     before = jax.config.jax_compilation_cache_dir
@@ -55,6 +55,11 @@ def test_off_changes_nothing_and_bad_folders_are_refused(tmp_path, monkeypatch):
     not_a_folder.write_text("x")
     with pytest.raises(ValueError, match="cannot use it as a folder"):
         compile_cache.enable(str(not_a_folder))
+    assert jax.config.jax_compilation_cache_dir == before
+    # The default folder (not asked for) that cannot be made: a warning, no cache, no error.
+    monkeypatch.setenv("NDFJAX_COMPILE_CACHE", str(not_a_folder))
+    assert compile_cache.enable(compile_cache.default_dir()) is None
+    assert "Running without a compilation cache" in capsys.readouterr().err
     assert jax.config.jax_compilation_cache_dir == before
     monkeypatch.setenv("NDFJAX_COMPILE_CACHE", "off")
     assert compile_cache.default_dir() == "off"
