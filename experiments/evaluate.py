@@ -95,7 +95,7 @@ def expand(cfg: evaluation.EvalConfig, task: str, pose: str,
            seeds=None) -> list[evaluation.EvalConfig]:
     """The cells of `--task` x `--pose` x `--seeds` ("all" = the reference's three tasks,
     envs.tasks.PAPER_TASKS, and every pose; another registered task is named on its own)."""
-    tasks = tasks_lib.PAPER_TASKS if task == "all" else (task,)
+    tasks = tasks_lib.selected(task)
     poses = evaluation.POSE_MODES if pose == "all" else (pose,)
     seeds = (cfg.seed,) if seeds is None else tuple(seeds)
     return [dataclasses.replace(cfg, task=t, pose=p, seed=s)
@@ -122,7 +122,7 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     from ndfjax import policy
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="mug", choices=(*tasks_lib.TASKS, "all"),
+    p.add_argument("--task", default="mug", choices=(*tasks_lib.TASKS, tasks_lib.ALL),
                    help="a registered task, or all = the reference's three (mug bowl bottle)")
     p.add_argument("--pose", default="upright", choices=(*evaluation.POSE_MODES, "all"))
     p.add_argument("--trials", type=_int_at_least(1), default=100, help="per cell and seed")
@@ -197,7 +197,7 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     if a.approach_search == "on" and a.sim_check != "on":
         p.error("--approach-search on chooses among the places the simulated check confirms: "
                 "add --sim-check on")
-    if a.mesh and a.task == "all":
+    if a.mesh and len(tasks_lib.selected(a.task)) > 1:
         p.error("--mesh needs one --task (the category of the meshes)")
     try:
         meshes = evaluation.expand_meshes(a.mesh)

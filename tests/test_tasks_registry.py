@@ -38,6 +38,13 @@ def test_unknown_task_error_lists_the_known_names():
         assert repr(name) in str(err.value)
 
 
+def test_selected_reads_the_command_lines_task_word():
+    assert tasks.selected(tasks.ALL) == tasks.PAPER_TASKS == ("mug", "bowl", "bottle")
+    assert tasks.selected("mug_on_shelf") == ("mug_on_shelf",)
+    with pytest.raises(ValueError, match="unknown task 'spoon'"):
+        tasks.selected("spoon")
+
+
 def test_register_adds_a_task_and_refuses_a_clash():
     new = dataclasses.replace(tasks.get("bowl"), name="test_bowl_copy")
     try:
@@ -125,9 +132,9 @@ def test_every_task_has_expert_plans_that_its_teleport_check_accepts(name):
     assert tasks.fixture_geoms(sc, name) == task.fixture.geoms(sc)
 
 
-# `task == "mug"`, `fixture == "rack"`, `cat in ("mug", ...)`, `"mug" == task` (not `task == "all"`,
-# the command lines' word for the paper's three tasks).
-_BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["'](?!all["'])"""
+# `task == "mug"`, `fixture == "rack"`, `cat in ("mug", ...)`, `"mug" == task`, and `task == "all"`
+# (the command lines' word for the paper's three tasks: `tasks.selected` reads it).
+_BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["']"""
                      r"""|\bin\s*\(\s*["'](mug|bowl|bottle)["']"""
                      r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*(==|!=)"""
                      # naming one fixture's geoms or the fixture itself: use Scene.env_geoms,
@@ -137,7 +144,9 @@ _BRANCH = re.compile(r"""\b(task|fixture|category|cat)\s*[!=]=\s*["'](?!all["'])
                      # `{"mug": ...}`, `("mug", "handle"): ...`, `(("mug", RACK_POS_WORLD), ...)`
                      r"""|["'](mug|bowl|bottle|rack|shelf)["']\s*:"""
                      r"""|\(\s*["'](mug|bowl|bottle)["']\s*,\s*["']\w+["']\s*\)\s*:"""
-                     r"""|\(\s*\(\s*["'](mug|bowl|bottle)["']\s*,""")
+                     r"""|\(\s*\(\s*["'](mug|bowl|bottle)["']\s*,"""
+                     # a list of task names picked by hand (`("mug", "bottle")`): use the registry
+                     r"""|\(\s*["'](mug|bowl|bottle)["']\s*,\s*["'](mug|bowl|bottle)["']""")
 
 
 def test_no_code_outside_the_task_modules_branches_on_a_task_name():

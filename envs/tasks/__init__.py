@@ -61,6 +61,14 @@ from envs.tasks.registry import (  # noqa: F401
 )
 
 PAPER_TASKS = ("mug", "bowl", "bottle")  # the reference's tasks, in its order
+ALL = "all"  # the command lines' word for PAPER_TASKS
+
+
+def selected(name: str) -> tuple[str, ...]:
+    """The tasks a command line's `--task NAME` means: ALL is PAPER_TASKS, any other name the
+    one registered task (ValueError, listing the names, if there is none)."""
+    return PAPER_TASKS if name == ALL else (get(name).name,)
+
 # Modules of this package that are not tasks.
 _FRAMEWORK = frozenset({"checks", "fixtures", "grasps", "keypoints", "protocol", "registry"})
 
