@@ -36,8 +36,15 @@ from envs import robot, tasks  # noqa: E402
 from envs import scene as scene_lib  # noqa: E402
 
 _PANDA_XML = _ROOT / "mjcf" / "panda.xml"
-# One scene per fixture (rack, shelf), named by a task that uses it; the digests' row names.
-_FIXTURE_SCENES = ("mug", "bottle")
+
+
+def _fixture_scenes() -> list[tuple[str, str]]:
+    """(fixture name, the first registered task that uses it) for every fixture: one scene per
+    fixture, its rows named by the fixture."""
+    out: dict[str, str] = {}
+    for name in tasks.names():
+        out.setdefault(tasks.get(name).fixture.name, name)
+    return list(out.items())
 
 
 def _digest(*parts) -> str:
@@ -84,7 +91,7 @@ def problems() -> list[dict]:
     T = robot.tcp_pose(model, idx.q_home)
     T[:3, 3] = (2.0, 0.0, 0.5)
     rows.append(_ik_row("bare_unreachable", robot.solve_ik(model, T, idx.q_home, cfg)))
-    for task in _FIXTURE_SCENES:
+    for fixture, task in _fixture_scenes():
         scene_cfg = scene_lib.SceneConfig(task=task)
         sc = scene_lib.build_scene(scene_cfg, scene_lib.box_asset((0.02, 0.02, 0.06)))
         fix = tasks.get(task).fixture.position_world(scene_cfg)
@@ -95,12 +102,14 @@ def problems() -> list[dict]:
         goals = [_down((0.1, 0.2, 0.0)), _down((0.1, 0.2, 0.03)), _down((0.45, 0.0, 0.12)),
                  _down(fix + (0.0, 0.0, 0.05)), _down(fix + (0.0, 0.0, 0.2))]
         for i, T in enumerate(goals):
-            rows.append(_ik_row(f"{task}_coll_{i}", robot.solve_ik(m, T, idx.q_home, ik)))
-            rows.append(_ik_row(f"{task}_coll_{i}_f0", robot.solve_ik(m, T, idx.q_home, ik, 0.0)))
+            rows.append(_ik_row(f"{fixture}_coll_{i}", robot.solve_ik(m, T, idx.q_home, ik)))
+            rows.append(_ik_row(f"{fixture}_coll_{i}_f0",
+                                robot.solve_ik(m, T, idx.q_home, ik, 0.0)))
         for i, (a, b) in enumerate([(2, 1), (4, 3)]):
             q0 = robot.solve_ik(m, goals[a], idx.q_home, ik).q
             path = robot.plan_cartesian_line(m, q0, robot.tcp_pose(m, q0), goals[b], ik)
-            rows.append({"name": f"{task}_line_{i}", "success": bool(path.success), "attempts": 1,
+            rows.append({"name": f"{fixture}_line_{i}", "success": bool(path.success),
+                         "attempts": 1,
                          "digest": _digest(path.q_knots, path.success, path.reason, path.iters)})
         T_home = robot.tcp_pose(m, idx.q_home)
         T_low, T_fwd = T_home.copy(), T_home.copy()
@@ -110,7 +119,7 @@ def problems() -> list[dict]:
                                             (T_home, [T_low, T_fwd])]):
             q, paths, n_ok, iters = robot.plan_entry(m, T_pre, lines, idx.q_home, ik,
                                                      robot.GRIPPER_OPEN_M, 4)
-            rows.append({"name": f"{task}_entry_{i}", "success": q is not None,
+            rows.append({"name": f"{fixture}_entry_{i}", "success": q is not None,
                          "attempts": int(n_ok),
                          "digest": _digest(q, n_ok, iters, *[p.q_knots for p in paths])})
     return rows
