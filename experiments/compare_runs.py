@@ -26,9 +26,8 @@ def compare(pairs: list[tuple[str, str]], metrics) -> str:
     totals = {m: dict(n=0, a=0, b=0, both=0, a_only=0, b_only=0, neither=0) for m in metrics}
 
     def row(name_a, name_b, m, c):
-        p = eval_stats.mcnemar_exact_p(c["a_only"], c["b_only"])
         return (f"| {name_a} | {name_b} | {m} | {c['n']} | {c['a']} | {c['b']} | {c['both']} | "
-                f"{c['a_only']} | {c['b_only']} | {c['neither']} | {p:.3g} |")
+                f"{c['a_only']} | {c['b_only']} | {c['neither']} | {c['p_mcnemar']:.3g} |")
 
     for path_a, path_b in pairs:
         ra, rb = eval_results.read_results(path_a), eval_results.read_results(path_b)
@@ -41,7 +40,9 @@ def compare(pairs: list[tuple[str, str]], metrics) -> str:
                 totals[m][k] += c[k]
     if len(pairs) > 1:
         for m in metrics:
-            lines.append(row("all", "all", m, totals[m]))
+            t = totals[m]
+            t["p_mcnemar"] = eval_stats.mcnemar_exact_p(t["a_only"], t["b_only"])
+            lines.append(row("all", "all", m, t))
     return "\n".join(lines)
 
 

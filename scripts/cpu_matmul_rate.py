@@ -16,23 +16,26 @@ import time
 import jax
 import jax.numpy as jnp
 
+# The product timed: float32 accumulation whatever the inputs' dtype, as the fused energy's.
+_product = jax.jit(lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32))
+
+
+def _operands(rows: int, dtype):
+    return jnp.ones((rows, 256), dtype), jnp.ones((256, 256), dtype)
+
 
 def rate(rows: int, dtype, repeats: int) -> float:
-    a = jnp.ones((rows, 256), dtype)
-    w = jnp.ones((256, 256), dtype)
-    f = jax.jit(lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32))
-    f(a, w).block_until_ready()
+    a, w = _operands(rows, dtype)
+    _product(a, w).block_until_ready()
     t = time.perf_counter()
     for _ in range(repeats):
-        out = f(a, w)
+        out = _product(a, w)
     out.block_until_ready()
     return 2 * rows * 256 * 256 * repeats / (time.perf_counter() - t) / 1e9
 
 
 def fusion_kind(dtype) -> str:
-    a = jnp.ones((64, 256), dtype)
-    text = jax.jit(lambda a, w: jnp.dot(a, w, preferred_element_type=jnp.float32)).lower(
-        a, a[:256].T[:256]).compile().as_text()
+    text = _product.lower(*_operands(64, dtype)).compile().as_text()
     kinds = sorted(set(re.findall(r'"kind":"(__[a-z_]+)"', text)))
     return ", ".join(kinds) or "none (XLA's own dot)"
 

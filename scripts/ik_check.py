@@ -39,12 +39,10 @@ _PANDA_XML = _ROOT / "mjcf" / "panda.xml"
 
 
 def _fixture_scenes() -> list[tuple[str, str]]:
-    """(fixture name, the first registered task that uses it) for every fixture: one scene per
-    fixture, its rows named by the fixture."""
-    out: dict[str, str] = {}
-    for name in tasks.names():
-        out.setdefault(tasks.get(name).fixture.name, name)
-    return list(out.items())
+    """(fixture name, the first registered task that uses it) for every registered fixture:
+    one scene per fixture, its rows named by the fixture."""
+    return [(f.name, next(n for n in tasks.names() if tasks.get(n).fixture is f))
+            for f in tasks.registered_fixtures()]
 
 
 def _digest(*parts) -> str:
