@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from envs import provenance
+
 if TYPE_CHECKING:
     from envs.evaluation import EvalConfig
 
@@ -118,7 +120,8 @@ def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: di
                   out_dir: str | pathlib.Path | None = None,
                   overwrite: bool = True) -> pathlib.Path:
     """Writes one run's results/eval_<task>_<pose>[_<tag>]_s<seed>.json (config, summary, phase
-    wall times, every record), atomically. `experiments.eval_report` pools runs into tables
+    wall times, every record, and the packages and machine that made it:
+    `envs.provenance.environment()`), atomically. `experiments.eval_report` pools runs into tables
     and figures. `overwrite=False` refuses to replace an existing file (`check_writable`).
 
     Returns:
@@ -127,7 +130,7 @@ def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: di
     js = check_writable(cfg, out_dir, overwrite)  # another run's file is never replaced
     js.parent.mkdir(parents=True, exist_ok=True)
     payload = {"config": dataclasses.asdict(cfg), "summary": summary, "phase_wall_s": times,
-               "records": records}
+               "environment": provenance.environment(), "records": records}
     write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
     return js
 

@@ -7,7 +7,9 @@ The trial's scene is rebuilt from the file's config (task, pose, seed, trial ind
 instance and start pose), and the chosen grasp and place poses stored in the record (`poses`,
 with the recorded first closing stage `selection.preclose_m` and, for a run with the approach
 search, the recorded pre-place offset `selection.preplace_offset_world`) are executed and checked
-as in the evaluation; the physics is deterministic, so the outcome repeats. The cloud is rendered
+as in the evaluation; the physics is deterministic, so on the same packages and machine the outcome
+repeats (another build may put the object elsewhere at the start: the replay then starts from the
+recorded pose and warns, naming the packages that changed; `start_pose`). The cloud is rendered
 again (1000 points) only for the MCAP log, or, for a run with `--reobserve on`, as the evaluation
 did, for the in-hand re-observation, which is run again.
 Prints the original and the replayed outcome, and writes a PNG with one frame per phase (grasp,
@@ -25,7 +27,8 @@ from envs import evaluation, policy_env
 
 
 def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalConfig, dict]:
-    """(EvalConfig, record) of trial `trial` in an evaluation results file."""
+    """(EvalConfig, record) of trial `trial` in an evaluation results file; the record carries
+    the file's "environment" (`envs.provenance`; None in files written before it was kept)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise SystemExit(f"{path} does not exist; run python -m experiments.evaluate first")
@@ -35,7 +38,8 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
     recs = {r["trial"]: r for r in payload["records"]}
     if trial not in recs:
         raise SystemExit(f"{path} has no trial {trial}; it has trials 0..{len(recs) - 1}")
-    rec = recs[trial]
+    # The file's packages and machine travel with the record (named if the replay differs).
+    rec = {**recs[trial], "environment": payload.get("environment")}
     missing = [k for k in ("T_world_tcp_grasp", "T_world_tcp_place", "T_world_obj_place")
                if k not in rec.get("poses", {})]
     if missing:
@@ -43,6 +47,47 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
                          f"before selection ({rec['failure_stage']}: {rec['detail']}), or the "
                          "file was written before poses were recorded; rerun the evaluation")
     return cfg, rec
+
+
+# Start poses that differ by less than this (metres, and rotation-matrix entries) are one pose
+# rounded differently by another build of the mesh library or the simulator.
+START_POSE_ATOL = 1e-6
+
+
+def start_pose(rec: dict, spec, name: str, T_rebuilt: np.ndarray, scene,
+               environment: dict | None) -> np.ndarray:
+    """The start pose to replay from: the recorded one.
+
+    The trial is rebuilt from its seed; if that gives another object the file comes from
+    another version of the trial randomisation, and replaying its poses would mean nothing
+    (SystemExit). If the object is the same but its rebuilt start pose is not (a newer MuJoCo
+    settles a dropped object elsewhere; `environment` is the file's `envs.provenance` stamp),
+    the object is put at the recorded pose and a warning says by how much the two differ and
+    which packages changed: the replay then shows the recorded poses executed on this build,
+    which need not repeat the recorded outcome.
+    """
+    from envs import provenance
+    from envs import scene as scene_lib
+
+    if rec.get("object_name", name) != name or \
+            rec.get("instance_seed", spec.instance_seed) != spec.instance_seed:
+        raise SystemExit(f"the rebuilt trial has object {name} (instance seed "
+                         f"{spec.instance_seed}), the file {rec.get('object_name')} "
+                         f"({rec.get('instance_seed')}): the file comes from another version of "
+                         "the trial randomisation; rerun that evaluation")
+    T_rec = np.asarray(rec["poses"]["T_world_obj_start"], np.float64)
+    gap = float(np.abs(T_rebuilt - T_rec).max())
+    if gap <= START_POSE_ATOL:
+        return T_rebuilt
+    move_mm = 1e3 * float(np.linalg.norm(T_rebuilt[:3, 3] - T_rec[:3, 3]))
+    cos = (np.trace(T_rebuilt[:3, :3].T @ T_rec[:3, :3]) - 1.0) / 2.0
+    turn_deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    print(f"warning: this build puts trial {rec['trial']}'s object {move_mm:.3f} mm and "
+          f"{turn_deg:.3f} deg from its recorded start pose "
+          f"({provenance.describe_differences(environment)}); replaying from the recorded pose, "
+          "so the outcome may differ from the recorded one")
+    scene_lib.reset_to_home(scene, T_rec)
+    return T_rec
 
 
 def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=None,
@@ -57,9 +102,7 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
     spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                   cfg.up_axis)[rec["trial"]]
     scene, T0, name = evaluation.build_trial_scene(spec)
-    if not np.allclose(T0, rec["poses"]["T_world_obj_start"], atol=1e-9):
-        raise SystemExit("the rebuilt start pose differs from the recorded one: the file comes "
-                         "from another version of the trial randomisation")
+    T0 = start_pose(rec, spec, name, T0, scene, rec.get("environment"))
     # With the re-observation on, its registration uses the first cloud: render it as the
     # evaluation did (the preset's size); otherwise the cloud is only logged.
     n_points = 1000

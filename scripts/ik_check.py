@@ -9,8 +9,10 @@ configurations on the bare Panda (restarts included), an unreachable target, and
 the table and the rack/shelf of built scenes with the scene's collision limit
 (`ik_config_for_scene`), straight lines and entry plans. Per problem it stores the SHA-256 of
 the result (joint values to the last bit, iteration and attempt counts, reasons). `compare` exits 1
-naming every problem whose digest changed. Record before the change and compare after, on the same
-machine and packages (rounding in the QP solver and BLAS may differ elsewhere). To record from
+naming every problem whose digest changed (with its success and attempts before and after), and
+the packages that differ from the recording's (`envs.provenance`, kept in the file). Record before
+the change and compare after, on the same machine and packages (rounding in the QP solver and
+BLAS may differ elsewhere). To record from
 another checkout, run this file with NDFJAX_CHECKOUT=<that checkout> (`envs` is imported from it).
 """
 
@@ -34,6 +36,17 @@ import numpy as np  # noqa: E402
 import envs  # noqa: E402
 from envs import robot, tasks  # noqa: E402
 from envs import scene as scene_lib  # noqa: E402
+
+
+def _provenance():
+    """envs.provenance of this file's checkout (the checkout recorded from may predate it)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_ndfjax_provenance",
+                                                  _ROOT / "envs" / "provenance.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 _PANDA_XML = _ROOT / "mjcf" / "panda.xml"
 
@@ -133,17 +146,28 @@ def main(argv=None) -> int:
     if a.mode == "record":
         tmp = out.with_suffix(".tmp")
         tmp.write_text(json.dumps({"envs": str(pathlib.Path(envs.__file__).parent),
+                                   "environment": _provenance().environment(),
                                    "problems": rows}, indent=1))
         tmp.replace(out)
         print(f"recorded {len(rows)} IK problems in {out}")
         return 0
     if not out.is_file():
         raise SystemExit(f"{out} does not exist: run `record` first (before the change)")
-    before = {r["name"]: r for r in json.loads(out.read_text())["problems"]}
-    changed = [r["name"] for r in rows if before.get(r["name"], {}).get("digest") != r["digest"]]
+    recorded = json.loads(out.read_text())
+    before = {r["name"]: r for r in recorded["problems"]}
+    changed = [r for r in rows if before.get(r["name"], {}).get("digest") != r["digest"]]
     print(f"{len(rows) - len(changed)} of {len(rows)} IK problems bitwise identical")
-    for n in changed:
-        print(f"  changed: {n}")
+    for r in changed:
+        b = before.get(r["name"], {})
+        was = f"success {b.get('success')}, {b.get('attempts')} attempts" if b else "new"
+        print(f"  changed: {r['name']} ({was} -> success {r['success']}, "
+              f"{r['attempts']} attempts)")
+    prov = _provenance()
+    diff = prov.differences(recorded.get("environment"), prov.environment())
+    if changed and diff:
+        print("the digests were recorded with other packages or on another machine ("
+              + "; ".join(diff) + "): changes are expected from that alone; record on this "
+              "machine from the commit before the change (NDFJAX_CHECKOUT), then compare")
     return 1 if changed or len(rows) != len(before) else 0
 
 

@@ -10,7 +10,8 @@ from the file, the recorded grasp and place poses executed and checked) and stor
 the SHA-256 of the replayed record (every outcome field, failure name, and every pose to the
 last bit, the final object pose included; wall-clock timings left out) next to the outcome.
 `compare` replays the same trials with the code as it is now and exits 1 naming every trial
-whose digest changed. A refactor that claims "behaviour unchanged" runs `record` before and
+whose digest changed. The file keeps the packages and machine it was recorded with
+(`envs.provenance`); `compare` names those that differ when digests change. A refactor that claims "behaviour unchanged" runs `record` before and
 `compare` after, on the same machine (the physics is deterministic for a given build and CPU).
 """
 
@@ -25,7 +26,7 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from envs import evaluation, tasks  # noqa: E402
+from envs import evaluation, provenance, tasks  # noqa: E402
 from experiments import replay_trial  # noqa: E402
 
 CELLS = [(t, p) for t in tasks.PAPER_TASKS for p in evaluation.POSE_MODES]
@@ -82,7 +83,8 @@ def main(argv=None) -> int:
     if a.mode == "record":
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f".{out.name}.partial")
-        tmp.write_text(json.dumps({"trials": rows}, indent=1))
+        tmp.write_text(json.dumps({"environment": provenance.environment(), "trials": rows},
+                                  indent=1))
         tmp.replace(out)
         print(f"wrote {out}")
         return 0
@@ -91,6 +93,11 @@ def main(argv=None) -> int:
     for b, r in changed:
         print(f"CHANGED {b['file']} trial {b['trial']}: {b['outcome']} -> {r['outcome']}")
     print(f"{len(rows) - len(changed)} of {len(rows)} replays bitwise identical")
+    diff = provenance.differences(before.get("environment"), provenance.environment())
+    if changed and diff:
+        print("the digests were recorded with other packages or on another machine ("
+              + "; ".join(diff) + "): changes are expected from that alone; record the digests "
+              "on this machine from the commit before the change, then compare")
     return 1 if changed else 0
 
 
