@@ -1,7 +1,7 @@
 """Wall time of the policy's solve (grasp + place) on this machine, per task.
 
-    python -m experiments.bench_solve [--preset cpu-bf16] [--tasks mug bowl bottle] [--repeats 3] \
-        [--policy-set grasp_opt.n_starts=16 ...] [--json PATH]
+    python -m experiments.bench_solve [--preset auto|cpu-bf16|cpu|...] [--tasks mug bowl bottle] \
+        [--repeats 3] [--policy-set grasp_opt.n_starts=16 ...] [--json PATH]
 
 For each task: the shipped demos' targets, then `ndfjax.policy.solve_trial` (the main job's
 solve: one trial, `PolicyConfig.solve_chunk` of the preset) on the first demo's recorded cloud,
@@ -62,7 +62,8 @@ def main(argv=None) -> int:
     from experiments import compile_cache
     from ndfjax import policy
 
-    p.add_argument("--preset", default="cpu-bf16", choices=policy.PRESETS)
+    p.add_argument("--preset", default=policy.AUTO, choices=(policy.AUTO, *policy.PRESETS),
+                   help="default auto: the main job's choice on this machine")
 
     p.add_argument("--tasks", nargs="+", default=list(tasks_lib.PAPER_TASKS),
                    choices=tasks_lib.names())
@@ -79,8 +80,10 @@ def main(argv=None) -> int:
         p.error(str(err))
     import jax
 
-    rows = bench(a.tasks, a.preset, a.policy_set, a.repeats)
-    out = dict(preset=a.preset, policy_set=a.policy_set, compile_cache=cache,
+    preset, why = policy.resolve_preset(a.preset)
+    print(f"preset {preset!r} ({why})")
+    rows = bench(a.tasks, preset, a.policy_set, a.repeats)
+    out = dict(preset=preset, policy_set=a.policy_set, compile_cache=cache,
                device=str(jax.devices()[0]),
                cpu_count=os.cpu_count(), load_avg=os.getloadavg(), rows=rows)
     if a.json:

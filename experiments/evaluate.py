@@ -1,7 +1,8 @@
 """Evaluate the NDF policy on unseen test instances: success rates with 95% Wilson intervals.
 
     python -m experiments.evaluate --task mug --pose upright --trials 100 --seeds 1 2 3 \
-        [--workers W] [--preset gpu|cpu|reference] [--no-select] [--grasp-refine] \
+        [--workers W] [--preset gpu|cpu-bf16|cpu|cpu-fast|reference|auto] \
+        [--no-select] [--grasp-refine] \
         [--log-mcap DIR] [--mesh PATH|DIR|GLOB ...] [--up-axis z] [--demos DIR] \
         [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
         [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights] \
@@ -132,7 +133,8 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     p.add_argument("--seed", type=_int_at_least(0), default=None,
                    help="one seed (same as --seeds N)")
     p.add_argument("--workers", type=_int_at_least(1), default=1)
-    p.add_argument("--preset", default="gpu", choices=policy.PRESETS)
+    p.add_argument("--preset", default="gpu", choices=(*policy.PRESETS, policy.AUTO),
+                   help="default gpu (the tables'); auto: this machine's (policy.auto_preset)")
     p.add_argument("--no-select", action="store_true", help="lowest energy, no selection")
     p.add_argument("--grasp-refine", action="store_true", help="grasp post-process on")
     p.add_argument("--teleport-only", action="store_true", help="skip the physical execution")
@@ -204,10 +206,13 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     except ValueError as err:
         p.error(f"--mesh: {err}")
     seeds = [a.seed] if a.seed is not None else a.seeds
+    preset, why = policy.resolve_preset(a.preset)
+    if a.preset == policy.AUTO:
+        print(f"preset {preset!r} ({why})")
     cfg = evaluation.EvalConfig(
         task=tasks_lib.PAPER_TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials,
         seed=seeds[0], workers=a.workers,
-        preset=a.preset, select=not a.no_select, grasp_refine=True if a.grasp_refine else None,
+        preset=preset, select=not a.no_select, grasp_refine=True if a.grasp_refine else None,
         physical=not a.teleport_only, meshes=meshes, demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
         solve_chunk=a.solve_chunk, max_ik_checks=a.max_ik_checks, place_frame=a.place_frame,

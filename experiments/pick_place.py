@@ -1,13 +1,14 @@
 """The main job: one NDF pick-and-place episode per task with the shipped weights and demos.
 
     python -m experiments.pick_place [--tasks mug bowl bottle]
-        [--preset cpu-bf16|cpu|cpu-fast|gpu|reference]
+        [--preset auto|cpu-bf16|cpu|cpu-fast|gpu|reference]
         [--seed 0]
         [--pose upright|arbitrary] [--out-dir results] [--weights DIR] [--demos-root DIR]
         [--compile-cache DIR|off]
 
 For each task: targets from demos/<task>/, one unseen test instance at a random pose, observe
-(4 depth cameras), solve (jitted; the "cpu-bf16" preset by default, sized for 2 CPU cores), select,
+(4 depth cameras), solve (jitted; preset "auto" by default: "cpu-bf16", sized for 2 CPU cores, on a
+CPU with bf16 instructions, else "cpu" in float32, "gpu" on a GPU; it prints which), select,
 execute in MuJoCo, check. Prints what happened and writes results/pick_place_<task>.mcap and
 results/pick_place_<task>.png (experiments/render_episode.py). Headless: set MUJOCO_GL=egl (else
 rendering falls back to ray casting).
@@ -36,9 +37,10 @@ class PickPlaceConfig:
 
     Attributes:
       tasks: tasks to run, one episode each.
-      preset: ndfjax.policy preset ("cpu-bf16": 2-core budget, bf16 matmuls; "cpu": the same
-        in float32, for CPUs without bf16 instructions; "cpu-fast"; "gpu": the evaluation's;
-        "reference"; `ndfjax.policy.PolicyConfig.preset`).
+      preset: ndfjax.policy preset, or "auto" (`ndfjax.policy.auto_preset`: "cpu-bf16" on a
+        CPU with bf16 instructions, "cpu" on one without, "gpu" on a GPU); "cpu-bf16": 2-core
+        budget, bf16 matmuls; "cpu": the same in float32; "cpu-fast"; "gpu": the evaluation's;
+        "reference" (`ndfjax.policy.PolicyConfig.preset`).
       seed: evaluation seed (instance, pose, render, solve key).
       pose: "upright" or "arbitrary".
       out_dir: where the MCAP logs and PNGs go.
@@ -54,7 +56,7 @@ class PickPlaceConfig:
     """
 
     tasks: tuple[str, ...] = dataclasses.field(default_factory=lambda: _paper_tasks())
-    preset: str = "cpu-bf16"
+    preset: str = "auto"
     seed: int = 0
     pose: str = "upright"
     out_dir: str = "results"
@@ -72,8 +74,7 @@ class PickPlaceConfig:
             raise ValueError(f"unknown tasks {unknown}; choose from {list(tasks.names())}.")
         from ndfjax import policy
 
-        if self.preset not in policy.PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose one of {policy.PRESETS}.")
+        policy.resolve_preset(self.preset)  # ValueError naming the choices
         if self.pose not in ("upright", "arbitrary"):
             raise ValueError(f"pose must be 'upright' or 'arbitrary', got {self.pose!r}.")
         if self.seed < 0 or self.max_ik_checks < 1:
@@ -89,7 +90,9 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
     total = Stopwatch()
     compile_cache.enable(cfg.compile_cache)  # ValueError (a clear message) if unusable
     net_cfg, params = pretrained.load_pretrained(cfg.weights or None)
-    policy_cfg = policy.PolicyConfig.preset(cfg.preset).with_trajectory()  # energy curves
+    preset, why = policy.resolve_preset(cfg.preset)
+    print(f"preset {preset!r} ({why})")
+    policy_cfg = policy.PolicyConfig.preset(preset).with_trajectory()  # energy curves
     root = pathlib.Path(cfg.demos_root) if cfg.demos_root else (
         pathlib.Path(__file__).resolve().parent.parent / "demos")
     out = pathlib.Path(cfg.out_dir)
@@ -136,7 +139,7 @@ def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
                                 description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", default=list(tasks_lib.PAPER_TASKS),
                    choices=tasks_lib.names())
-    p.add_argument("--preset", default="cpu-bf16", choices=policy.PRESETS)
+    p.add_argument("--preset", default=policy.AUTO, choices=(policy.AUTO, *policy.PRESETS))
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (>= 0)")
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
     p.add_argument("--out-dir", default="results")

@@ -52,7 +52,55 @@ from ndfjax.occnet import OccNetConfig
 from ndfjax.pose_opt import PoseOptConfig
 
 PRESETS = ("gpu", "cpu-bf16", "cpu", "cpu-fast", "reference")
+AUTO = "auto"  # a command line's word for `auto_preset()`, resolved before any config is made
 PLACE_FRAMES = ("object", "query")
+# CPU flags (Linux /proc/cpuinfo names) of instructions that multiply bfloat16 natively; XLA's
+# CPU matmuls in bf16 are fast only with them (BENCHMARKS.md: 4-5x float32 on a Xeon with both,
+# half of float32 on an AMD EPYC with neither).
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_flags() -> frozenset[str]:
+    """The host CPU's feature flags as Linux lists them (empty where /proc/cpuinfo is absent)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def auto_preset(backend: str | None = None,
+                flags: frozenset[str] | None = None) -> tuple[str, str]:
+    """(preset, why) for this machine: "gpu" on an accelerator; on a CPU "cpu-bf16" when it
+    multiplies bf16 natively (`BF16_CPU_FLAGS`), else "cpu" (float32). The same machine always
+    gets the same preset (no timing decides it); `scripts/cpu_matmul_rate.py` measures both
+    precisions where the flags mislead.
+
+    Args:
+      backend: JAX's backend name (default `jax.default_backend()`).
+      flags: CPU flags (default `cpu_flags()`).
+    """
+    backend = jax.default_backend() if backend is None else backend
+    if backend != "cpu":
+        return "gpu", f"JAX runs on {backend}"
+    flags = cpu_flags() if flags is None else flags
+    have = [f for f in BF16_CPU_FLAGS if f in flags]
+    if have:
+        return "cpu-bf16", f"this CPU multiplies bf16 natively ({', '.join(have)})"
+    return "cpu", ("this CPU has no bf16 matmul instructions (" + " / ".join(BF16_CPU_FLAGS)
+                   + "): float32 is faster")
+
+
+def resolve_preset(name: str) -> tuple[str, str]:
+    """(preset, why): `auto_preset()` for AUTO, else the name itself (checked against PRESETS)."""
+    if name == AUTO:
+        return auto_preset()
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {(AUTO, *PRESETS)}.")
+    return name, "asked for"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,11 +189,11 @@ class PolicyConfig:
           returns the same poses for the same cloud and key.
         "cpu-bf16": "cpu" (the same starts, iterations and query points) with the fused energy in
           bfloat16 matmuls with float32 accumulation (`fused_energy`, precision "bf16"): the
-          main job's default. On this project's 2-core CPU (Intel Xeon with AMX and AVX512-BF16,
-          where XLA's bf16 matmuls run about 5x faster than float32) 6.8-7.1 s per task against
-          15.7-16.4 s; on 100 upright development-seed trials a task 247 against 246 of 300 with
-          the teleport check and 205 against 196 physically (BENCHMARKS.md). On CPUs without
-          bf16 instructions use "cpu".
+          main job's choice (`auto_preset`) on CPUs with bf16 instructions. On a 2-core Intel
+          Xeon with AMX and AVX512-BF16 (XLA's bf16 matmuls about 5x faster than float32) 6.8-7.1
+          s per task against 15.7-16.4 s; on 100 upright development-seed trials a task 247
+          against 246 of 300 with the teleport check and 205 against 196 physically
+          (BENCHMARKS.md). On CPUs without them bf16 is slower than float32: use "cpu".
         "cpu-fast": "cpu" with 100 query points, the pruned starts run on to 100 (grasp) and 150
           (place) iterations, and the fused energy in float32: 7.4-8.3 s per task against
           16.1-16.9 s, at some success (236 against 246 of 300 with the teleport check;

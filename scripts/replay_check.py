@@ -11,8 +11,9 @@ the SHA-256 of the replayed record (every outcome field, failure name, and every
 last bit, the final object pose included; wall-clock timings left out) next to the outcome.
 `compare` replays the same trials with the code as it is now and exits 1 naming every trial
 whose digest changed. The file keeps the packages and machine it was recorded with
-(`envs.provenance`); `compare` names those that differ when digests change. A refactor that claims "behaviour unchanged" runs `record` before and
-`compare` after, on the same machine (the physics is deterministic for a given build and CPU).
+(`envs.provenance`); `compare` names those that differ when digests change. A refactor that
+claims "behaviour unchanged" runs `record` before and `compare` after, on the same machine and
+packages (the physics is deterministic for a given build and CPU).
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ single-trial solve, selection rejects a hand in the table and an unreachable gra
 load from .npy/.ply, and one tiny episode runs the whole pipeline to a well-formed record."""
 
 import dataclasses
+import pathlib
 import warnings
 
 import jax
@@ -288,6 +289,34 @@ def test_preset_and_config_validation():
         dataclasses.replace(gpu, metric="cosine")
 
 
+def test_auto_preset_follows_the_backend_and_the_cpu_flags(tmp_path):
+    """The rule, on given inputs (exact): an accelerator gets "gpu"; a CPU with either bf16 flag
+    "cpu-bf16"; without, "cpu". `cpu_flags` reads this machine's flags line (checked against a
+    direct read of /proc/cpuinfo where it exists); `resolve_preset` passes names through."""
+    assert policy.auto_preset("gpu", frozenset())[0] == "gpu"
+    assert policy.auto_preset("cpu", frozenset({"avx2", "amx_bf16"}))[0] == "cpu-bf16"
+    assert policy.auto_preset("cpu", frozenset({"avx512_bf16"}))[0] == "cpu-bf16"
+    name, why = policy.auto_preset("cpu", frozenset({"avx2", "fma", "avx512f"}))
+    assert name == "cpu" and "no bf16" in why
+    assert policy.resolve_preset("reference") == ("reference", "asked for")
+    assert policy.resolve_preset(policy.AUTO) == policy.auto_preset()
+    with pytest.raises(ValueError, match="auto"):
+        policy.resolve_preset("tpu")
+    cpuinfo = pathlib.Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        line = next((ln for ln in cpuinfo.read_text().splitlines() if ln.startswith("flags")), "")
+        assert policy.cpu_flags() == frozenset(line.partition(":")[2].split())
+
+
+def test_main_job_defaults_to_auto():
+    from experiments import pick_place
+
+    cfg = pick_place.parse_args([])
+    assert cfg.preset == policy.AUTO
+    with pytest.raises(ValueError, match="unknown preset"):
+        pick_place.PickPlaceConfig(preset="fast")
+
+
 # ----------------------------------------------------------------------------------------------
 # Host side (MuJoCo)
 
@@ -518,7 +547,8 @@ def test_bench_solve_times_the_main_jobs_solve(tmp_path):
                              "place_opt.n_starts=4", "place_opt.prune_to=2",
                              "grasp_opt.n_iters=30", "place_opt.n_iters=30"]) == 0
     rec = json.loads(out.read_text())
-    assert rec["preset"] == "cpu-bf16" and "grasp_opt.n_starts=4" in rec["policy_set"]
+    # the default "auto" is recorded as what it resolved to on this machine
+    assert rec["preset"] == policy.auto_preset()[0] and "grasp_opt.n_starts=4" in rec["policy_set"]
     (row,) = rec["rows"]
     assert row["task"] == "bottle" and len(row["times_s"]) == 2
     assert all(t > 0 for t in row["times_s"])
