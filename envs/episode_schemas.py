@@ -9,7 +9,6 @@ quaternions), base64 payloads and NaN-as-null conversions shared by the writer
 from __future__ import annotations
 
 import math
-import pathlib
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -319,17 +318,6 @@ def jsonable(value: Any, what: str) -> Any:
                      "JSON-serialisable; pass numbers, strings, bools, lists, dicts or arrays")
 
 
-def ndfjax_version() -> str:
-    try:
-        from importlib.metadata import version
-        return version("ndfjax")
-    except Exception:  # not installed as a distribution: read the checkout's pyproject
-        try:
-            import tomllib
-            pyproject = pathlib.Path(__file__).resolve().parents[1] / "pyproject.toml"
-            return str(tomllib.loads(pyproject.read_text())["project"]["version"])
-        except Exception:
-            return "unknown"
 
 
 def rgba_json(color: Sequence[float]) -> dict:

@@ -44,13 +44,13 @@ from envs.episode_schemas import (
     check_points,
     check_pose,
     jsonable,
-    ndfjax_version,
     num_or_null,
     pose_json,
     rgba_json,
     sim_time_ns,
     stamp_json,
 )
+from envs.provenance import ndfjax_version
 from ndfjax.cameras import CameraSpec
 
 

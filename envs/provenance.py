@@ -10,12 +10,13 @@ and the readers name the packages that differ when a comparison or a replay does
     env = provenance.environment()          # {"packages": {...}, "python": ..., "machine": ...}
     provenance.differences(old_env, env)    # ["mujoco 4.0.1 -> 4.2.0", ...]; [] if the same
 
-Versions are read from the installed distributions' metadata (`importlib.metadata`); nothing is
-imported, so this module is cheap and safe to call anywhere.
+Versions are read from the installed distributions' metadata (`importlib.metadata`; nothing is
+imported), the commit from `git` where the code runs from a checkout.
 """
 
 from __future__ import annotations
 
+import pathlib
 import platform
 import sys
 
@@ -25,22 +26,61 @@ PACKAGES = ("ndfjax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "mink", "daqp", "
             "numpy", "scipy", "trimesh", "manifold3d", "PyMCubes")
 
 
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def ndfjax_version() -> str:
+    """ndfjax's version: the installed distribution's, else the checkout's pyproject.toml (a
+    checkout used through PYTHONPATH, as on the GPU machine), else "unknown"."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("ndfjax")
+    except metadata.PackageNotFoundError:
+        pass
+    try:
+        import tomllib
+
+        return str(tomllib.loads((_ROOT / "pyproject.toml").read_text())["project"]["version"])
+    except (OSError, KeyError, ValueError):
+        return "unknown"
+
+
+def git_commit() -> str | None:
+    """The checkout's commit (with "+changes" if tracked files differ from it), or None where
+    this is not a git checkout or git is missing."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "-C", str(_ROOT), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(_ROOT), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+
+
 def package_versions(packages: tuple[str, ...] = PACKAGES) -> dict[str, str | None]:
-    """{distribution: version, None where it is not installed}."""
+    """{distribution: version, None where it is not installed}; ndfjax's by `ndfjax_version`."""
     from importlib import metadata
 
     out = {}
     for name in packages:
         try:
-            out[name] = metadata.version(name)
+            out[name] = ndfjax_version() if name == "ndfjax" else metadata.version(name)
         except metadata.PackageNotFoundError:
             out[name] = None
     return out
 
 
 def environment() -> dict:
-    """Package versions, Python and the machine (plain JSON data)."""
+    """Package versions, the checkout's commit, Python and the machine (plain JSON data)."""
     return {"packages": package_versions(),
+            "commit": git_commit(),
             "python": platform.python_version(),
             "machine": f"{platform.system()} {platform.machine()}",
             "processor": _processor()}
@@ -70,7 +110,7 @@ def differences(recorded: dict | None, current: dict) -> list[str]:
     for name in sorted(set(old) | set(new), key=lambda n: (n not in PACKAGES, n)):
         if old.get(name) != new.get(name):
             out.append(f"{name} {old.get(name) or 'absent'} -> {new.get(name) or 'absent'}")
-    for key in ("python", "machine", "processor"):
+    for key in ("python", "machine", "processor"):  # (the commit differs by design: not listed)
         if recorded.get(key) != current.get(key):
             out.append(f"{key} {recorded.get(key)} -> {current.get(key)}")
     return out

@@ -76,3 +76,20 @@ def test_replay_start_pose_rules(capsys, monkeypatch):
 
     with pytest.raises(SystemExit, match="another version of the trial randomisation"):
         replay_trial.start_pose(_rec(T, name="test-8", seed=8), _Spec, "test-7", T, None, None)
+
+
+def test_ndfjax_version_and_commit():
+    """The version is pyproject's whether or not ndfjax is installed (the GPU machine runs the
+    checkout through PYTHONPATH); the commit is git's HEAD (a 40-hex-digit name, optionally
+    "+changes") in a checkout, None elsewhere."""
+    import pathlib
+    import re
+    import tomllib
+
+    pyproject = pathlib.Path(provenance.__file__).resolve().parents[1] / "pyproject.toml"
+    assert provenance.ndfjax_version() == tomllib.loads(pyproject.read_text())["project"]["version"]
+    commit = provenance.git_commit()
+    if (pyproject.parent / ".git").exists():
+        assert re.fullmatch(r"[0-9a-f]{40}(\+changes)?", commit)
+    assert provenance.differences({**provenance.environment(), "commit": "0" * 40},
+                                  provenance.environment()) == []
