@@ -56,7 +56,8 @@ START_POSE_ATOL = 1e-6
 
 def start_pose(rec: dict, spec, name: str, T_rebuilt: np.ndarray, scene,
                environment: dict | None) -> np.ndarray:
-    """The start pose to replay from: the recorded one.
+    """The start pose to replay from: the rebuilt one where it matches the record (within
+    START_POSE_ATOL), else the recorded one.
 
     The trial is rebuilt from its seed; if that gives another object the file comes from
     another version of the trial randomisation, and replaying its poses would mean nothing
