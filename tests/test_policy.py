@@ -308,13 +308,17 @@ def test_auto_preset_follows_the_backend_and_the_cpu_flags(tmp_path):
         assert policy.cpu_flags() == frozenset(line.partition(":")[2].split())
 
 
-def test_main_job_defaults_to_auto():
-    from experiments import pick_place
+def test_command_lines_take_auto(tmp_path):
+    """The main job defaults to "auto" (resolved when it runs); evaluate resolves it before
+    its configs are made, so result files name the preset that ran."""
+    from experiments import evaluate, pick_place
 
-    cfg = pick_place.parse_args([])
-    assert cfg.preset == policy.AUTO
+    assert pick_place.parse_args([]).preset == policy.AUTO
     with pytest.raises(ValueError, match="unknown preset"):
         pick_place.PickPlaceConfig(preset="fast")
+    cfgs = evaluate.parse_args(["--preset", "auto", "--trials", "1", "--seeds", "0",
+                                "--out-dir", str(tmp_path)])
+    assert [c.preset for c in cfgs] == [policy.auto_preset()[0]]
 
 
 # ----------------------------------------------------------------------------------------------
