@@ -89,7 +89,9 @@ def test_ndfjax_version_and_commit():
     pyproject = pathlib.Path(provenance.__file__).resolve().parents[1] / "pyproject.toml"
     assert provenance.ndfjax_version() == tomllib.loads(pyproject.read_text())["project"]["version"]
     commit = provenance.git_commit()
-    if (pyproject.parent / ".git").exists():
+    import shutil
+
+    if (pyproject.parent / ".git").exists() and shutil.which("git"):
         assert re.fullmatch(r"[0-9a-f]{40}(\+changes)?", commit)
     assert provenance.differences({**provenance.environment(), "commit": "0" * 40},
                                   provenance.environment()) == []
