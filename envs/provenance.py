@@ -125,6 +125,18 @@ def describe_differences(recorded: dict | None, current: dict | None = None) -> 
     return "recorded with other packages or another machine: " + "; ".join(diff)
 
 
+def digests_note(recorded: dict | None, how_to_record: str) -> str:
+    """For the digest checks' `compare`: "" when the digests were recorded with this machine's
+    packages, else a sentence naming the differences (changed digests are then expected from
+    them alone) and `how_to_record` a valid baseline."""
+    diff = differences(recorded, environment())
+    if not diff:
+        return ""
+    return ("the digests were recorded with other packages or on another machine ("
+            + "; ".join(diff) + f"): changes are expected from that alone; {how_to_record}, "
+            "then compare")
+
+
 if __name__ == "__main__":  # python -m envs.provenance: print this machine's environment
     import json
 

@@ -24,6 +24,7 @@ import pathlib
 import numpy as np
 
 from envs import evaluation, policy_env
+from ndfjax import se3
 
 
 def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalConfig, dict]:
@@ -54,15 +55,15 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
 START_POSE_ATOL = 1e-6
 
 
-def start_pose(rec: dict, spec, name: str, T_rebuilt: np.ndarray, scene,
-               environment: dict | None) -> np.ndarray:
+def start_pose(rec: dict, spec, name: str, T_rebuilt: np.ndarray, scene) -> np.ndarray:
     """The start pose to replay from: the rebuilt one where it matches the record (within
     START_POSE_ATOL), else the recorded one.
 
     The trial is rebuilt from its seed; if that gives another object the file comes from
     another version of the trial randomisation, and replaying its poses would mean nothing
     (SystemExit). If the object is the same but its rebuilt start pose is not (a newer MuJoCo
-    settles a dropped object elsewhere; `environment` is the file's `envs.provenance` stamp),
+    settles a dropped object elsewhere; the record's "environment" is the file's
+    `envs.provenance` stamp, `load_trial`),
     the object is put at the recorded pose and a warning says by how much the two differ and
     which packages changed: the replay then shows the recorded poses executed on this build,
     which need not repeat the recorded outcome.
@@ -81,11 +82,11 @@ def start_pose(rec: dict, spec, name: str, T_rebuilt: np.ndarray, scene,
     if gap <= START_POSE_ATOL:
         return T_rebuilt
     move_mm = 1e3 * float(np.linalg.norm(T_rebuilt[:3, 3] - T_rec[:3, 3]))
-    cos = (np.trace(T_rebuilt[:3, :3].T @ T_rec[:3, :3]) - 1.0) / 2.0
-    turn_deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    turn_deg = float(np.degrees(se3.geodesic_distance(T_rebuilt[:3, :3], T_rec[:3, :3], xp=np)))
     print(f"warning: this build puts trial {rec['trial']}'s object {move_mm:.3f} mm and "
           f"{turn_deg:.3f} deg from its recorded start pose "
-          f"({provenance.describe_differences(environment)}); replaying from the recorded pose, "
+          f"({provenance.describe_differences(rec.get('environment'))}); replaying from the "
+          "recorded pose, "
           "so the outcome may differ from the recorded one")
     scene_lib.reset_to_home(scene, T_rec)
     return T_rec
@@ -103,7 +104,7 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
     spec = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                   cfg.up_axis)[rec["trial"]]
     scene, T0, name = evaluation.build_trial_scene(spec)
-    T0 = start_pose(rec, spec, name, T0, scene, rec.get("environment"))
+    T0 = start_pose(rec, spec, name, T0, scene)
     # With the re-observation on, its registration uses the first cloud: render it as the
     # evaluation did (the preset's size); otherwise the cloud is only logged.
     n_points = 1000

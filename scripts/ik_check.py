@@ -162,12 +162,10 @@ def main(argv=None) -> int:
         was = f"success {b.get('success')}, {b.get('attempts')} attempts" if b else "new"
         print(f"  changed: {r['name']} ({was} -> success {r['success']}, "
               f"{r['attempts']} attempts)")
-    prov = _provenance()
-    diff = prov.differences(recorded.get("environment"), prov.environment())
-    if changed and diff:
-        print("the digests were recorded with other packages or on another machine ("
-              + "; ".join(diff) + "): changes are expected from that alone; record on this "
-              "machine from the commit before the change (NDFJAX_CHECKOUT), then compare")
+    note = _provenance().digests_note(recorded.get("environment"), "record on this machine "
+                                      "from the commit before the change (NDFJAX_CHECKOUT)")
+    if changed and note:
+        print(note)
     return 1 if changed or len(rows) != len(before) else 0
 
 

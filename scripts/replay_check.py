@@ -94,11 +94,10 @@ def main(argv=None) -> int:
     for b, r in changed:
         print(f"CHANGED {b['file']} trial {b['trial']}: {b['outcome']} -> {r['outcome']}")
     print(f"{len(rows) - len(changed)} of {len(rows)} replays bitwise identical")
-    diff = provenance.differences(before.get("environment"), provenance.environment())
-    if changed and diff:
-        print("the digests were recorded with other packages or on another machine ("
-              + "; ".join(diff) + "): changes are expected from that alone; record the digests "
-              "on this machine from the commit before the change, then compare")
+    note = provenance.digests_note(before.get("environment"), "record the digests on this "
+                                   "machine from the commit before the change")
+    if changed and note:
+        print(note)
     return 1 if changed else 0
 
 

@@ -289,7 +289,7 @@ def test_preset_and_config_validation():
         dataclasses.replace(gpu, metric="cosine")
 
 
-def test_auto_preset_follows_the_backend_and_the_cpu_flags(tmp_path):
+def test_auto_preset_follows_the_backend_and_the_cpu_flags():
     """The rule, on given inputs (exact): an accelerator gets "gpu"; a CPU with either bf16 flag
     "cpu-bf16"; without, "cpu". `cpu_flags` reads this machine's flags line (checked against a
     direct read of /proc/cpuinfo where it exists); `resolve_preset` passes names through."""

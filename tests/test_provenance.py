@@ -64,18 +64,18 @@ def test_replay_start_pose_rules(capsys, monkeypatch):
     T = np.eye(4)
     near = T.copy()
     near[0, 3] += 0.5 * replay_trial.START_POSE_ATOL
-    assert replay_trial.start_pose(_rec(T), _Spec, "test-7", near, None, None) is near
+    assert replay_trial.start_pose(_rec(T), _Spec, "test-7", near, None) is near
     assert placed == [] and capsys.readouterr().out == ""
 
     far = np.array([[0.0, -1, 0, 0.001], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-    got = replay_trial.start_pose(_rec(T), _Spec, "test-7", far, None, None)
+    got = replay_trial.start_pose(_rec(T), _Spec, "test-7", far, None)
     np.testing.assert_array_equal(got, T)
     assert len(placed) == 1
     out = capsys.readouterr().out
     assert "1.000 mm and 90.000 deg" in out and "written before" in out
 
     with pytest.raises(SystemExit, match="another version of the trial randomisation"):
-        replay_trial.start_pose(_rec(T, name="test-8", seed=8), _Spec, "test-7", T, None, None)
+        replay_trial.start_pose(_rec(T, name="test-8", seed=8), _Spec, "test-7", T, None)
 
 
 def test_ndfjax_version_and_commit():
@@ -95,3 +95,13 @@ def test_ndfjax_version_and_commit():
         assert re.fullmatch(r"[0-9a-f]{40}(\+changes)?", commit)
     assert provenance.differences({**provenance.environment(), "commit": "0" * 40},
                                   provenance.environment()) == []
+
+
+def test_digests_note_names_the_differences():
+    env = provenance.environment()
+    assert provenance.digests_note(env, "record again") == ""
+    old = json.loads(json.dumps(env))
+    old["packages"]["mujoco"] = "0.0.1"
+    note = provenance.digests_note(old, "record again")
+    assert f"mujoco 0.0.1 -> {env['packages']['mujoco']}" in note
+    assert note.endswith("record again, then compare")
