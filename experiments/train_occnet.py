@@ -9,6 +9,8 @@ short for `--net-encoder` and `--sample-pose-mode`. See docs/TRAINING.md.
 
     python -m experiments.train_occnet --preset reference --out runs/occnet --time-budget-s 3300
     python -m experiments.train_occnet --out runs/occnet --resume            # continue
+    python -m experiments.train_occnet --out runs/occnet --resume --steps 150000 \
+        --lr-schedule cosine --decay-start 100000           # continue, annealing from 100k
     python -m experiments.train_occnet --preset reference --benchmark-steps 50
     python -m experiments.train_occnet --out runs/occnet --export-weights ndfjax/weights/occnet
     python -m experiments.train_occnet --meshes DIR --category mug --out runs/my_mugs  # own meshes
@@ -193,6 +195,25 @@ def config_from_args(args: argparse.Namespace):
     return _apply(cfg, overrides)
 
 
+def resume_overrides(args: argparse.Namespace) -> tuple[str, ...]:
+    """The TrainConfig fields given as flags that a resumed run takes (train.RESUME_OVERRIDABLE);
+    prints a warning naming the given flags that a resumed run ignores."""
+    from ndfjax import train
+
+    given = [dest[len("cfg__"):] for dest, v in vars(args).items()
+             if dest.startswith("cfg__") and v is not None and dest != "cfg__steps"]
+    taken = tuple(g for g in given if g in train.RESUME_OVERRIDABLE)
+    ignored = [g for g in given if g not in train.RESUME_OVERRIDABLE]
+    if ignored:
+        def flags(names):
+            return ", ".join("--" + g.replace("__", "-").replace("_", "-") for g in names)
+
+        print(f"warning: resuming keeps the checkpoint's config; ignored: {flags(ignored)}. (A "
+              f"resumed run may change --steps, {flags(train.RESUME_OVERRIDABLE)}.)",
+              file=sys.stderr)
+    return taken
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -242,8 +263,12 @@ def main(argv: list[str] | None = None) -> int:
         result = train.benchmark(cfg, args.benchmark_steps, source)
         print(json.dumps(result, indent=1))
         return 0
+    overrides = ()
+    if args.resume and (out / "ckpt" / "state.json").is_file():
+        overrides = resume_overrides(args)
     opts = train.RunOptions(
         resume=args.resume,
+        resume_overrides=overrides,
         max_steps=args.max_steps,
         time_budget_s=args.time_budget_s,
         progress=not args.no_progress,

@@ -582,39 +582,53 @@ def _bank_size(bank: MeshParams) -> int:
     return int(bank.pitch.shape[0])
 
 
+def _heldout_fn(scfg: data.SampleConfig, net) -> Callable:
+    """jit(params, bank, key) -> (ious (M, 2), valid (M, 2)): upright and arbitrary poses."""
+
+    def one(params, p, key):
+        k_up, k_arb, k_cloud = jax.random.split(key, 3)
+        T_all = jnp.stack([data.sample_pose(k_up, p, "upright", scfg, SHAPE_FNS),
+                           data.sample_pose(k_arb, p, "arbitrary", scfg, SHAPE_FNS)])
+
+        def at_pose(k, T):
+            s = data.sample_at_pose(k, p, T, scfg, shape_fns=SHAPE_FNS)
+            q_world = p.query_uniform @ T[:3, :3].T + T[:3, 3]
+            pred = train.example_logits(params, net, s.cloud, q_world) > 0.0
+            inter, union = jnp.sum(pred & p.occ_uniform), jnp.sum(pred | p.occ_uniform)
+            return jnp.where(union > 0, inter / jnp.maximum(union, 1), 1.0), s.valid
+
+        return jax.vmap(at_pose)(jax.random.split(k_cloud, 2), T_all)
+
+    @jax.jit
+    def run(params, bank, key):
+        keys = jax.random.split(key, _bank_size(bank))
+        return jax.lax.map(lambda kp: one(params, kp[1], kp[0]), (keys, bank))
+
+    return run
+
+
+def heldout_ious(bank: MeshParams, cfg: train.TrainConfig, params) -> tuple[np.ndarray, ...]:
+    """Per-mesh IoU at an upright (random yaw) and an arbitrary pose fixed by cfg.seed and the
+    mesh's place in the bank: (ious (M, 2), valid (M, 2)) numpy, poses in
+    `train_eval.EVAL_POSES` order. The cloud is made as in training without noise; IoU at
+    p > 0.5 on the mesh's uniform query points (exact labels); valid: the cameras saw it."""
+    fn = _heldout_fn(train_eval.eval_sample_config(cfg.sample), cfg.net)
+    key = jax.random.fold_in(jax.random.key(cfg.seed), 0x5EED)
+    return tuple(np.asarray(checkpoint.host(a)) for a in fn(params, bank, key))
+
+
 def make_heldout_eval(heldout: MeshParams, category: str) -> Callable:
     """`make_eval(cfg, mesh) -> evaluate(params) -> {"<category>/<pose>": IoU, .../n}` over the
-    held-out meshes: the cloud as in training without noise, at an upright (random yaw) and an
-    arbitrary pose fixed by cfg.seed; IoU at p > 0.5 on the mesh's uniform query points (exact
-    labels). Meshes the cameras do not see are left out of the mean; "/n" counts the rest."""
+    held-out meshes (`heldout_ious`, averaged). Meshes the cameras do not see are left out of
+    the mean; "/n" counts the rest."""
 
     def make_eval(cfg: train.TrainConfig, mesh=None):
-        scfg = train_eval.eval_sample_config(cfg.sample)
-        net = cfg.net
+        fn = _heldout_fn(train_eval.eval_sample_config(cfg.sample), cfg.net)
         key_eval = jax.random.fold_in(jax.random.key(cfg.seed), 0x5EED)
         bank = sharding.put_replicated(heldout, mesh) if mesh is not None else heldout
 
-        def one(params, p, key):
-            k_up, k_arb, k_cloud = jax.random.split(key, 3)
-            T_all = jnp.stack([data.sample_pose(k_up, p, "upright", scfg, SHAPE_FNS),
-                               data.sample_pose(k_arb, p, "arbitrary", scfg, SHAPE_FNS)])
-
-            def at_pose(k, T):
-                s = data.sample_at_pose(k, p, T, scfg, shape_fns=SHAPE_FNS)
-                q_world = p.query_uniform @ T[:3, :3].T + T[:3, 3]
-                pred = train.example_logits(params, net, s.cloud, q_world) > 0.0
-                inter, union = jnp.sum(pred & p.occ_uniform), jnp.sum(pred | p.occ_uniform)
-                return jnp.where(union > 0, inter / jnp.maximum(union, 1), 1.0), s.valid
-
-            return jax.vmap(at_pose)(jax.random.split(k_cloud, 2), T_all)
-
-        @jax.jit
-        def run(params, bank):
-            keys = jax.random.split(key_eval, _bank_size(bank))
-            return jax.lax.map(lambda kp: one(params, kp[1], kp[0]), (keys, bank))
-
         def evaluate(params) -> dict:
-            ious, valid = (np.asarray(checkpoint.host(a)) for a in run(params, bank))  # (M, 2)
+            ious, valid = (np.asarray(checkpoint.host(a)) for a in fn(params, bank, key_eval))
             out = {}
             for i, pose in enumerate(train_eval.EVAL_POSES):
                 v = valid[:, i]

@@ -87,6 +87,10 @@ class TrainConfig:
       warmup_steps: linear learning-rate warm-up from 0 over this many steps (0: none).
       lr_schedule: "constant" or "cosine" (cosine decay from lr to lr * min_lr_ratio at `steps`).
       min_lr_ratio: final learning rate of the cosine schedule, as a fraction of lr.
+      decay_start: "cosine" only: the step where the decay begins; the rate is constant before
+        it (after any warm-up). 0: at the end of the warm-up, the usual cosine schedule. A run
+        trained at a constant rate is annealed by resuming it with `lr_schedule="cosine"`,
+        `decay_start` = its step and a larger `steps` (`RunOptions.resume_overrides`).
       grad_clip_norm: clip the gradient to this global L2 norm (0: no clipping).
       data_parallel: "auto" (on when more than one device), "on" or "off" (first device only).
       matmul_precision: `jax.default_matmul_precision` inside the step: "default" (TF32 on
@@ -125,6 +129,7 @@ class TrainConfig:
     warmup_steps: int = 0
     lr_schedule: str = "constant"
     min_lr_ratio: float = 0.0
+    decay_start: int = 0
     grad_clip_norm: float = 0.0
     data_parallel: str = "auto"
     matmul_precision: str = "default"
@@ -147,6 +152,7 @@ class TrainConfig:
                           eval_instances_per_category=self.eval_instances_per_category)
         validate.non_negative("TrainConfig", eval_every=self.eval_every,
                               ckpt_every=self.ckpt_every, warmup_steps=self.warmup_steps,
+                              decay_start=self.decay_start,
                               grad_clip_norm=self.grad_clip_norm, eval_pad=self.eval_pad)
         validate.in_range("TrainConfig", "bce_eps", self.bce_eps, 0.0, 0.5, hi_open=True)
         validate.in_range("TrainConfig", "min_lr_ratio", self.min_lr_ratio, 0.0, 1.0)
@@ -313,8 +319,9 @@ def learning_rate(cfg: TrainConfig, step: jax.Array) -> jax.Array:
     s = jnp.asarray(step, jnp.float32)
     lr = jnp.asarray(cfg.lr, jnp.float32)
     if cfg.lr_schedule == "cosine":
-        total = max(cfg.steps - cfg.warmup_steps, 1)
-        frac = jnp.clip((s - cfg.warmup_steps) / total, 0.0, 1.0)
+        start = max(cfg.warmup_steps, cfg.decay_start)
+        total = max(cfg.steps - start, 1)
+        frac = jnp.clip((s - start) / total, 0.0, 1.0)
         cos = 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
         lr = lr * (cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * cos)
     if cfg.warmup_steps > 0:
@@ -590,6 +597,10 @@ class RunOptions:
       time_budget_s: stop cleanly, with a checkpoint, before this many seconds of wall time.
       progress: show a tqdm progress bar.
       eval_at_end: evaluate after the last step.
+      resume_overrides: names of TrainConfig fields (of RESUME_OVERRIDABLE) that a resumed run
+        takes from the config passed to `train` instead of the checkpoint's: a new learning-rate
+        schedule (e.g. a cosine decay from the current step) or evaluation/checkpoint cadence.
+        The run's `start` log event records the config in force.
     """
 
     resume: bool = False
@@ -597,6 +608,19 @@ class RunOptions:
     time_budget_s: float | None = None
     progress: bool = True
     eval_at_end: bool = True
+    resume_overrides: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        bad = sorted(set(self.resume_overrides) - set(RESUME_OVERRIDABLE))
+        if bad:
+            raise ValueError(f"RunOptions.resume_overrides: {bad} cannot change when a run is "
+                             f"resumed (the data, network and optimiser constants define it); "
+                             f"these can: {RESUME_OVERRIDABLE}.")
+
+
+# What a resumed run may take from the caller's config (`steps` always comes from it).
+RESUME_OVERRIDABLE = ("lr", "lr_schedule", "decay_start", "min_lr_ratio", "eval_every",
+                      "ckpt_every", "log_every")
 
 
 def _metrics_to_host(sums: dict, n: int) -> dict:
@@ -609,7 +633,8 @@ def _set_up(cfg: TrainConfig, ckpt_dir: Path, opts: RunOptions, source: DataSour
     host_state = None
     if opts.resume and (ckpt_dir / _STATE_FILE).is_file():
         host_state, ckpt_cfg = load_checkpoint(ckpt_dir, optimizer)
-        cfg = dataclasses.replace(ckpt_cfg, steps=cfg.steps)
+        cfg = dataclasses.replace(ckpt_cfg, steps=cfg.steps,
+                                  **{k: getattr(cfg, k) for k in opts.resume_overrides})
     mesh = make_mesh(cfg)
     if host_state is None:
         host_state = init_state(cfg, optimizer)

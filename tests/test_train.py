@@ -5,7 +5,7 @@ What they prove:
   * a checkpoint round-trips bit-exactly, and a truncated or corrupted file raises a ValueError
     naming the file;
   * resuming from a checkpoint at step k gives bit-identical parameters at step n to training
-    straight through to n;
+    straight through to n; a resumed run can take a new learning-rate schedule (closed form);
   * the evaluation IoU runs and lies in [0, 1];
   * exported weights load back exactly; missing and corrupted weight files raise clear errors;
   * the program's flags reach TrainConfig, and --time-budget-s stops cleanly with a checkpoint.
@@ -77,6 +77,49 @@ def test_lr_schedule_warmup_and_cosine():
     assert lrs[2] == pytest.approx(1.0)
     assert lrs[3] == pytest.approx(0.1 + 0.9 * 0.5, rel=1e-5)
     assert lrs[5] == pytest.approx(0.1, rel=1e-5)
+
+
+def test_lr_schedule_decay_start():
+    # Constant until decay_start, then the cosine over the rest, against the closed form.
+    cfg = _tiny_cfg(lr=1.0, steps=100, lr_schedule="cosine", decay_start=60)
+    lrs = [float(train.learning_rate(cfg, s)) for s in (0, 59, 60, 70, 80, 100)]
+    want = [1.0, 1.0, 1.0, 0.5 * (1 + np.cos(np.pi * 10 / 40)), 0.5, 0.0]
+    np.testing.assert_allclose(lrs, want, rtol=0, atol=1e-6)  # float32 arithmetic
+    with pytest.raises(ValueError, match="decay_start"):
+        _tiny_cfg(decay_start=-1)
+
+
+def test_resume_with_a_new_schedule(tmp_path):
+    # A run trained at a constant rate is annealed from the step it stopped at.
+    cfg = _tiny_cfg(steps=8, ckpt_every=0, log_every=2, eval_every=0)
+    opts = train.RunOptions(progress=False, eval_at_end=False)
+    train.train(cfg, tmp_path, dataclasses.replace(opts, max_steps=4))
+    anneal = dataclasses.replace(cfg, lr_schedule="cosine", decay_start=4, batch_size=2)
+    train.train(anneal, tmp_path, dataclasses.replace(
+        opts, resume=True, resume_overrides=("lr_schedule", "decay_start")))
+    log = train_log.read_log(tmp_path / "train_log.jsonl")
+    starts = [r for r in log if r.get("event") == "start"]
+    assert starts[-1]["step"] == 4 and starts[-1]["config"]["lr_schedule"] == "cosine"
+    assert starts[-1]["config"]["batch_size"] == cfg.batch_size  # not an override: kept
+    lr_log = {r["step"]: r["lr"] for r in log if "lr" in r}
+    closed = [cfg.lr * 0.5 * (1 + np.cos(np.pi * (s - 4) / 4)) for s in range(8)]
+    assert lr_log[4] == pytest.approx(cfg.lr, rel=1e-6)  # before the resume: constant
+    for end in (6, 8):  # a logged lr is the mean over its window of 2 steps
+        assert lr_log[end] == pytest.approx(np.mean(closed[end - 2:end]), rel=1e-5)
+    with pytest.raises(ValueError, match="batch_size"):
+        train.RunOptions(resume_overrides=("batch_size",))
+
+
+def test_program_resume_flags(tmp_path, capsys):
+    from experiments import train_occnet
+
+    args = train_occnet.parse_args(["--out", str(tmp_path), "--resume", "--lr-schedule",
+                                    "cosine", "--decay-start", "100", "--batch-size", "32",
+                                    "--net-hidden-dim", "64", "--steps", "200"])
+    assert train_occnet.resume_overrides(args) == ("lr_schedule", "decay_start")
+    err = capsys.readouterr().err
+    ignored = err.split("ignored: ")[1].split(".")[0].split(", ")
+    assert sorted(ignored) == ["--batch-size", "--net-hidden-dim"]
 
 
 def test_checkpoint_round_trip_and_corruption(tmp_path):
