@@ -130,9 +130,20 @@ def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: di
     js = check_writable(cfg, out_dir, overwrite)  # another run's file is never replaced
     js.parent.mkdir(parents=True, exist_ok=True)
     payload = {"config": dataclasses.asdict(cfg), "summary": summary, "phase_wall_s": times,
-               "environment": provenance.environment(), "records": records}
+               "environment": provenance.environment(), "weights": _weights(cfg),
+               "records": records}
     write_atomic(js, json.dumps(payload, indent=1, default=_json_default))
     return js
+
+
+def _weights(cfg: EvalConfig) -> dict | None:
+    """The NDF network's identity (`pretrained.weights_identity`); None where the run used
+    none (DON, or freshly initialised weights)."""
+    from ndfjax import pretrained  # jax: only where a results file is written
+
+    if cfg.method != "ndf" or cfg.random_weights:
+        return None
+    return pretrained.weights_identity(cfg.weights or None)
 
 
 def write_atomic(path: pathlib.Path, text: str) -> None:

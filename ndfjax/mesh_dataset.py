@@ -582,8 +582,10 @@ def _bank_size(bank: MeshParams) -> int:
     return int(bank.pitch.shape[0])
 
 
-def _heldout_fn(scfg: data.SampleConfig, net) -> Callable:
-    """jit(params, bank, key) -> (ious (M, 2), valid (M, 2)): upright and arbitrary poses."""
+def _heldout_fn(scfg: data.SampleConfig, net, seed: int) -> Callable:
+    """jit(params, bank) -> (ious (M, 2), valid (M, 2)): upright and arbitrary poses, fixed by
+    seed (a constant of the computation, as the training's other evaluation inputs)."""
+    key_eval = jax.random.fold_in(jax.random.key(seed), 0x5EED)
 
     def one(params, p, key):
         k_up, k_arb, k_cloud = jax.random.split(key, 3)
@@ -600,8 +602,8 @@ def _heldout_fn(scfg: data.SampleConfig, net) -> Callable:
         return jax.vmap(at_pose)(jax.random.split(k_cloud, 2), T_all)
 
     @jax.jit
-    def run(params, bank, key):
-        keys = jax.random.split(key, _bank_size(bank))
+    def run(params, bank):
+        keys = jax.random.split(key_eval, _bank_size(bank))
         return jax.lax.map(lambda kp: one(params, kp[1], kp[0]), (keys, bank))
 
     return run
@@ -612,9 +614,8 @@ def heldout_ious(bank: MeshParams, cfg: train.TrainConfig, params) -> tuple[np.n
     mesh's place in the bank: (ious (M, 2), valid (M, 2)) numpy, poses in
     `train_eval.EVAL_POSES` order. The cloud is made as in training without noise; IoU at
     p > 0.5 on the mesh's uniform query points (exact labels); valid: the cameras saw it."""
-    fn = _heldout_fn(train_eval.eval_sample_config(cfg.sample), cfg.net)
-    key = jax.random.fold_in(jax.random.key(cfg.seed), 0x5EED)
-    return tuple(np.asarray(checkpoint.host(a)) for a in fn(params, bank, key))
+    fn = _heldout_fn(train_eval.eval_sample_config(cfg.sample), cfg.net, cfg.seed)
+    return tuple(np.asarray(checkpoint.host(a)) for a in fn(params, bank))
 
 
 def make_heldout_eval(heldout: MeshParams, category: str) -> Callable:
@@ -623,12 +624,11 @@ def make_heldout_eval(heldout: MeshParams, category: str) -> Callable:
     the mean; "/n" counts the rest."""
 
     def make_eval(cfg: train.TrainConfig, mesh=None):
-        fn = _heldout_fn(train_eval.eval_sample_config(cfg.sample), cfg.net)
-        key_eval = jax.random.fold_in(jax.random.key(cfg.seed), 0x5EED)
+        fn = _heldout_fn(train_eval.eval_sample_config(cfg.sample), cfg.net, cfg.seed)
         bank = sharding.put_replicated(heldout, mesh) if mesh is not None else heldout
 
         def evaluate(params) -> dict:
-            ious, valid = (np.asarray(checkpoint.host(a)) for a in fn(params, bank, key_eval))
+            ious, valid = (np.asarray(checkpoint.host(a)) for a in fn(params, bank))
             out = {}
             for i, pose in enumerate(train_eval.EVAL_POSES):
                 v = valid[:, i]

@@ -106,6 +106,30 @@ def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNe
     return net_cfg, params
 
 
+def weights_identity(path: str | os.PathLike | None = None) -> dict:
+    """Which network a weights folder holds, for results files: the folder, the SHA-256 of
+    params.npz as SHA256SUMS lists it, and from config.json the training step, shape family
+    ("v1" for folders written before families existed) and parameter count.
+
+    Raises:
+      FileNotFoundError / ValueError: as `load_pretrained` for a missing or malformed folder.
+    """
+    folder = Path(path) if path is not None else DEFAULT_DIR
+    sums = _read_checksums(folder)
+    if "params.npz" not in sums:
+        raise ValueError(f"pretrained weights: {folder / CHECKSUM_FILE} lists no checksum for "
+                         f"params.npz. {RETRAIN_HINT}")
+    try:
+        meta = json.loads((folder / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"pretrained weights: {folder / 'config.json'} is unreadable: {e}. "
+                         f"{RETRAIN_HINT}") from e
+    train_cfg = meta.get("train") or {}
+    return {"folder": str(folder.resolve()), "params_sha256": sums["params.npz"],
+            "step": meta.get("step"), "family": train_cfg.get("family", "v1"),
+            "n_params": meta.get("n_params")}
+
+
 def export_weights(ckpt_dir: str | os.PathLike, out_dir: str | os.PathLike) -> Path:
     """Writes the shipped-weights folder from a training checkpoint.
 

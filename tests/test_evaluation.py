@@ -3,6 +3,7 @@ trial randomisation is deterministic and follows the documented ranges, results 
 and updated, and records do not depend on the number of worker processes."""
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from envs import evaluation
+from ndfjax import pretrained
 
 # Published 95% Wilson score intervals (Newcombe 1998, Stat. Med. 17:857, Table I, method 3),
 # given to 4 decimals.
@@ -165,6 +167,13 @@ def test_results_per_seed_and_the_pooled_report(tmp_path):
         js = evaluation.write_results(cfg, rs, evaluation.summarise(rs), {}, out_dir=tmp_path)
         assert js.name == f"eval_bowl_upright_s{seed}.json"
         assert json.loads(js.read_text())["summary"]["grasp"]["k"] == 1
+    # The network is named by its file's hash (checked against hashlib) and its training.
+    shipped = json.loads(js.read_text())["weights"]
+    params = pathlib.Path(pretrained.DEFAULT_DIR) / "params.npz"
+    assert shipped["params_sha256"] == hashlib.sha256(params.read_bytes()).hexdigest()
+    meta = json.loads((params.parent / "config.json").read_text())
+    assert shipped["step"] == meta["step"]
+    assert shipped["family"] == meta["train"].get("family", "v1")  # folders older than families
     other = evaluation.EvalConfig(task="bowl", pose="upright", trials=2, preset="cpu",
                                   select=False, seed=1)
     with pytest.raises(ValueError, match="give this one a --tag"):  # would overwrite seed 1
