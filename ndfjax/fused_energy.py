@@ -26,11 +26,11 @@ number with less work and less memory, for the optimiser's forward and backward 
   On GPUs with bf16 tensor cores this doubles matmul throughput over TF32 and halves the matmul
   inputs' bytes.
 
-No Pallas kernel: with the "l1" metric the 2c+1 + d (1 + n_blocks) activations of a point (2049
-floats) must all exist before the norm, and a point tile of them does not fit in a GPU's shared
-memory at a useful tile size, so a kernel would need two forward passes plus a hand-written
-backward (custom_vjp) whose speed cannot be checked without a GPU. XLA fusion comes first; see
-BENCHMARKS.md ("Fused pose energy").
+The Pallas kernel (`ndfjax.pallas_energy`, impl "pallas") is the other route: the forward pass
+with a tile's activations on chip, at twice the matmul FLOPs (two passes over the decoder, since
+with the "l1" metric the 2c+1 + d (1 + n_blocks) activations of a point, 2049 floats, must all
+exist before the norm and a tile of them does not fit on chip); its backward pass is this
+module's. Checked on the CPU in interpret mode; not yet measured on a GPU (BENCHMARKS.md).
 
 `EnergyConfig` selects the implementation (`PolicyConfig.energy`); the default is the reference,
 unchanged until the GPU measurements say otherwise.
@@ -48,7 +48,7 @@ import jax.numpy as jnp
 from ndfjax import fields, vn
 from ndfjax.occnet import Latent, OccNetConfig
 
-IMPLS = ("reference", "fused")
+IMPLS = ("reference", "fused", "pallas")
 PRECISIONS = ("float32", "bf16")
 
 
@@ -57,11 +57,14 @@ class EnergyConfig:
     """How the pose energy is computed (static: it shapes the computation).
 
     Attributes:
-      impl: "reference" (`fields.pose_energy`, the default) or "fused" (this module).
+      impl: "reference" (`fields.pose_energy`, the default), "fused" (this module) or
+        "pallas" (`ndfjax.pallas_energy`: the forward pass as one kernel, the backward pass the
+        fused one; layers "all" only; interpreted, slowly, on the CPU).
       precision: "float32": matmuls in the arrays' own dtype (float32 in use; float64 in x64
         tests), at JAX's matmul precision setting; "bf16": the decoder's d x d matmuls in
         bfloat16 with float32 accumulation ("fused" only).
-      point_chunk: "fused" only: query points per chunk (None: all points of a pose at once).
+      point_chunk: "fused": query points per chunk (None: all points of a pose at once);
+        "pallas": query points per kernel program (None: 64).
       remat: "fused" only: recompute each chunk's activations in the backward pass
         (`jax.checkpoint`) instead of storing them; only used with point_chunk.
     """
@@ -84,7 +87,8 @@ class EnergyConfig:
             )
         if self.impl == "reference" and (self.precision != "float32" or self.point_chunk):
             raise ValueError(
-                "EnergyConfig: precision 'bf16' and point_chunk need impl='fused' (the reference "
+                "EnergyConfig: precision 'bf16' and point_chunk need impl='fused' or 'pallas' "
+                "(the reference "
                 f"is float32, unchunked); got precision={self.precision!r}, "
                 f"point_chunk={self.point_chunk}."
             )
@@ -95,6 +99,8 @@ VARIANTS = {
     "reference": EnergyConfig(),
     "fused": EnergyConfig(impl="fused"),
     "fused-bf16": EnergyConfig(impl="fused", precision="bf16"),
+    "pallas": EnergyConfig(impl="pallas"),
+    "pallas-bf16": EnergyConfig(impl="pallas", precision="bf16"),
 }
 
 
@@ -310,6 +316,9 @@ def pose_energy(
     if energy.impl == "reference":
         return fields.pose_energy(params, cfg, latent, T_world_q, query_pts_q, target, metric,
                                   layers)
+    if energy.impl == "pallas":
+        return _pallas(params, cfg, latent, T_world_q[None], query_pts_q, target, metric, layers,
+                       energy)[0]
     return fused_pose_energy(params, cfg, latent, T_world_q, query_pts_q, target, metric, layers,
                              energy.precision, energy.point_chunk, energy.remat)
 
@@ -334,10 +343,21 @@ def batched_pose_energy(
     if energy.impl == "reference":
         return fields.batched_pose_energy(params, cfg, latent, T_batch, query_pts_q, target,
                                           metric, layers, chunk_size)
+    if energy.impl == "pallas" and chunk_size is None:  # one kernel launch for every pose
+        return _pallas(params, cfg, latent, T_batch, query_pts_q, target, metric, layers, energy)
     return fields.map_poses(
         lambda T: pose_energy(params, cfg, latent, T, query_pts_q, target, metric, layers,
                               energy),
         T_batch, chunk_size)
+
+
+def _pallas(params, cfg, latent, T_batch, query_pts_q, target, metric, layers, energy):
+    from ndfjax import pallas_energy  # imports this module
+
+    return pallas_energy.pallas_pose_energies(
+        params, cfg, latent, T_batch, query_pts_q, target, metric, layers, energy.precision,
+        energy.point_chunk or pallas_energy.DEFAULT_TILE,
+        interpret=jax.default_backend() == "cpu")
 
 
 def flops_per_point(cfg: OccNetConfig, impl: str = "reference", layers: str = "all") -> int:
@@ -349,7 +369,8 @@ def flops_per_point(cfg: OccNetConfig, impl: str = "reference", layers: str = "a
       blocks: n * 2 * (2 * d^2).
     layers="first" needs z p only, "last" skips z p in the fused form. Elementwise work (ReLU,
     norm, distance) is left out: ~2049 x a few operations, about 1 % at defaults. At defaults
-    the reference counts 1,574,912 and the fused form 1,313,792 FLOPs per point.
+    the reference counts 1,574,912 and the fused form 1,313,792 FLOPs per point; "pallas"
+    runs the blocks twice (one pass for the norm, one for the distance): 2,624,512.
 
     Args:
       cfg: network sizes.
@@ -368,4 +389,6 @@ def flops_per_point(cfg: OccNetConfig, impl: str = "reference", layers: str = "a
     blocks = n * 2 * 2 * d * d
     if impl == "reference":
         return zp + 2 * (2 * c + 1) * d + blocks
+    if impl == "pallas":
+        return zp + 2 * 3 * d + 2 * blocks
     return (0 if layers == "last" else zp) + 2 * 3 * d + blocks

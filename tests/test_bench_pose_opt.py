@@ -48,6 +48,8 @@ def test_flop_formula_and_roofline_fractions():
     net = occnet.OccNetConfig()
     assert fused_energy.flops_per_point(net, "reference") == 1_574_912
     assert fused_energy.flops_per_point(net, "fused") == 1_313_792
+    # two passes over the blocks (2 x 1,310,720), z p and the folded fc_in once
+    assert fused_energy.flops_per_point(net, "pallas") == 2_624_512
     assert fused_energy.flops_per_point(net, "fused", "first") == 2 * 3 * net.latent_dim
     # 10 starts x 500 iterations x 500 points: 2x forward per step, plus the final energies.
     assert bench.solve_flops(net, "fused", 500, 500, 10) == 1_313_792 * 500 * (2 * 5000 + 10)
@@ -62,7 +64,7 @@ def test_flop_formula_and_roofline_fractions():
     unknown = bench.roofline_fractions(row, "Some GPU", "gpu")
     assert "flop_frac" not in unknown and unknown["flop_per_s"] == pytest.approx(989e12 / 2)
     with pytest.raises(ValueError, match="unknown variants"):
-        bench.BenchConfig(variants=("pallas",))
+        bench.BenchConfig(variants=("triton",))
 
 
 def test_reference_rows_and_table(tmp_path):

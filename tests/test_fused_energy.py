@@ -211,7 +211,7 @@ def test_pose_opt_with_fused_energy_follows_reference():
 
 def test_energy_config_checks_and_policy_default():
     assert policy.PolicyConfig().energy == EnergyConfig(impl="reference", precision="float32")
-    for bad in ({"impl": "pallas"}, {"precision": "fp16"}, {"impl": "fused", "point_chunk": 0},
+    for bad in ({"impl": "triton"}, {"precision": "fp16"}, {"impl": "fused", "point_chunk": 0},
                 {"precision": "bf16"}, {"point_chunk": 10}):
         with pytest.raises(ValueError, match="EnergyConfig"):
             EnergyConfig(**bad)
