@@ -413,7 +413,7 @@ def plot(payload: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-def _weights_arg(text: str) -> tuple[str, str]:
+def weights_arg(text: str) -> tuple[str, str]:
     name, sep, folder = text.partition("=")
     if not sep or not name or not folder:
         raise argparse.ArgumentTypeError(f"expected NAME=DIR (DIR may be '{SHIPPED}'), got "
@@ -423,7 +423,7 @@ def _weights_arg(text: str) -> tuple[str, str]:
 
 def parse_args(argv=None) -> EquivarianceConfig:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--weights", nargs="+", type=_weights_arg, default=[],
+    p.add_argument("--weights", nargs="+", type=weights_arg, default=[],
                    metavar="NAME=DIR", help="weights folders; 'vn' defaults to the shipped ones")
     p.add_argument("--seed", type=int, default=EquivarianceConfig.seed)
     p.add_argument("--instances", type=int, default=None)

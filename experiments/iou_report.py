@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.equivariance import SHIPPED, Model, load_model, write_atomic
-from ndfjax import mesh_dataset, shapes, train, train_eval
+from experiments.equivariance import SHIPPED, Model, load_model, weights_arg
+from ndfjax import checkpoint, mesh_dataset, shapes, train, train_eval
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,8 +133,8 @@ def run(cfg: IouReportConfig) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     table = markdown(payload)
-    write_atomic(out / "iou_report.json", json.dumps(payload, indent=1))
-    write_atomic(out / "iou_report.md", table)
+    checkpoint.atomic_write_bytes(out / "iou_report.json", json.dumps(payload, indent=1).encode())
+    checkpoint.atomic_write_bytes(out / "iou_report.md", table.encode())
     print(table)
     return payload
 
@@ -167,7 +167,7 @@ def markdown(payload: dict) -> str:
 def parse_args(argv=None) -> IouReportConfig:
     p = argparse.ArgumentParser(prog="python -m experiments.iou_report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--weights", action="append", metavar="NAME=DIR",
+    p.add_argument("--weights", action="append", type=weights_arg, metavar="NAME=DIR",
                    help=f"a weights folder to measure (repeatable; DIR {SHIPPED!r}: the shipped "
                         "weights); default: shipped=shipped")
     p.add_argument("--families", default="v1", help="procedural families, comma-separated")
@@ -179,12 +179,7 @@ def parse_args(argv=None) -> IouReportConfig:
     p.add_argument("--eval-grid", type=int, default=None)
     p.add_argument("--out", default="runs/iou_report")
     a = p.parse_args(argv)
-    weights = []
-    for w in a.weights or [f"shipped={SHIPPED}"]:
-        name, sep, folder = w.partition("=")
-        if not sep or not name or not folder:
-            p.error(f"--weights takes NAME=DIR, got {w!r}")
-        weights.append((name, folder))
+    weights = a.weights or [("shipped", SHIPPED)]
     try:
         return IouReportConfig(weights=tuple(weights),
                                families=tuple(f for f in a.families.split(",") if f),
