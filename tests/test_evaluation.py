@@ -313,7 +313,7 @@ def test_energy_flag_reaches_the_policy_and_the_label(tmp_path):
     assert pcfg.energy == fused_energy.VARIANTS["fused-bf16"]
     assert evaluation.load_policy(default)[2].energy == fused_energy.EnergyConfig()
     with pytest.raises(ValueError, match="EvalConfig.energy"):
-        evaluation.EvalConfig(energy="pallas")
+        evaluation.EvalConfig(energy="triton")
 
 
 def test_evaluate_cli_seeds_and_flag_validation(capsys, tmp_path):
