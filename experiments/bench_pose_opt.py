@@ -90,6 +90,7 @@ class BenchConfig:
         first only: its matmuls are bf16 whatever the setting).
       variants: energy implementations, keys of VARIANTS.
       point_chunk: EnergyConfig.point_chunk of the fused variants (None: unchunked).
+      pallas_tile: query points per kernel program of the pallas variants (None: the default).
       lr: Adam learning rate.
       time_budget_s: rows not started within this many seconds are recorded as skipped.
       cost_analysis: also compile each row's unchunked step for XLA's byte (and FLOP) counts.
@@ -109,6 +110,7 @@ class BenchConfig:
     precisions: tuple[str, ...] = ("default", "highest")
     variants: tuple[str, ...] = ("reference", "fused", "fused-bf16")
     point_chunk: int | None = None
+    pallas_tile: int | None = None
     lr: float = 1e-2
     time_budget_s: float | None = None
     cost_analysis: bool = True
@@ -135,10 +137,13 @@ class BenchConfig:
         )
 
 
-def energy_config(variant: str, point_chunk: int | None = None) -> EnergyConfig:
-    """The EnergyConfig of a variant; point_chunk applies to the fused ones."""
+def energy_config(variant: str, point_chunk: int | None = None,
+                  pallas_tile: int | None = None) -> EnergyConfig:
+    """The EnergyConfig of a variant; point_chunk applies to the fused ones, pallas_tile (as
+    EnergyConfig.point_chunk) to the pallas ones."""
     cfg = VARIANTS[variant]
-    return dataclasses.replace(cfg, point_chunk=point_chunk) if cfg.impl == "fused" else cfg
+    chunk = {"fused": point_chunk, "pallas": pallas_tile}.get(cfg.impl)
+    return dataclasses.replace(cfg, point_chunk=chunk) if cfg.impl != "reference" else cfg
 
 
 def peak_flops(device_kind: str, variant: str, precision: str, platform: str) -> float | None:
@@ -360,7 +365,7 @@ def _step_cost(params, net, latent, query_pts_q, target, energy: EnergyConfig, n
 
 def _energy_row(cfg, prob, latent, variant, precision) -> dict:
     params, cloud_world, query_pts_q, target, _ = prob
-    energy = energy_config(variant, cfg.point_chunk)
+    energy = energy_config(variant, cfg.point_chunk, cfg.pallas_tile)
     B = cfg.n_energy_poses
     T_batch = random_poses(jnp.mean(cloud_world, 0), B)
 
@@ -385,7 +390,7 @@ def _energy_row(cfg, prob, latent, variant, precision) -> dict:
 
 def _solve_row(cfg, prob, latent, variant, m, prune_to, prune_after) -> dict:
     params, cloud_world, query_pts_q, target, T_true = prob
-    energy = energy_config(variant, cfg.point_chunk)
+    energy = energy_config(variant, cfg.point_chunk, cfg.pallas_tile)
     opt_cfg = pose_opt.PoseOptConfig(n_starts=m, n_iters=cfg.n_iters, lr=cfg.lr,
                                      prune_to=prune_to, prune_after=prune_after or 50)
     solve = _solve_fn(params, cfg.net, opt_cfg, energy)
@@ -458,7 +463,8 @@ def main(cfg: BenchConfig, json_path: str | None = None, md_path: str | None = N
     for precision, variant, kind, size in _jobs(cfg):
         base = dict(variant=variant, impl=VARIANTS[variant].impl,
                     dtype=VARIANTS[variant].precision, precision=precision,
-                    point_chunk=cfg.point_chunk if VARIANTS[variant].impl == "fused" else None)
+                    point_chunk=energy_config(variant, cfg.point_chunk,
+                                              cfg.pallas_tile).point_chunk)
         if kind == "solve":
             base.update(kind="solve", n_starts=size[0], prune_to=size[1], prune_after=size[2])
         else:
@@ -572,6 +578,8 @@ if __name__ == "__main__":
                         help=f"comma-separated energy variants from {sorted(VARIANTS)}")
     parser.add_argument("--point-chunk", type=int, default=None,
                         help="query points per chunk in the fused variants (default: unchunked)")
+    parser.add_argument("--pallas-tile", type=int, default=None,
+                        help="query points per program in the pallas variants (default 64)")
     parser.add_argument("--starts", default=None, help="comma-separated unpruned M values")
     parser.add_argument("--no-pruned", action="store_true", help="skip the pruned rows")
     parser.add_argument("--n-iters", type=int, default=None, help="Adam iterations per solve")
@@ -602,7 +610,7 @@ if __name__ == "__main__":
                         ("energy_poses", "n_energy_poses")):
         if getattr(a, flag):
             over[field] = getattr(a, flag)
-    over.update(point_chunk=a.point_chunk, time_budget_s=a.time_budget_s,
-                profile_dir=a.profile_dir,
+    over.update(point_chunk=a.point_chunk, pallas_tile=a.pallas_tile,
+                time_budget_s=a.time_budget_s, profile_dir=a.profile_dir,
                 cost_analysis=not a.no_cost_analysis)
     main(dataclasses.replace(config, **over), a.json, a.md, a.reference_json)

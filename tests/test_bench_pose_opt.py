@@ -65,6 +65,11 @@ def test_flop_formula_and_roofline_fractions():
     assert "flop_frac" not in unknown and unknown["flop_per_s"] == pytest.approx(989e12 / 2)
     with pytest.raises(ValueError, match="unknown variants"):
         bench.BenchConfig(variants=("triton",))
+    # --point-chunk reaches the fused variants, --pallas-tile the pallas ones, neither the
+    # reference.
+    assert bench.energy_config("fused", 8, 32).point_chunk == 8
+    assert bench.energy_config("pallas-bf16", 8, 32).point_chunk == 32
+    assert bench.energy_config("reference", 8, 32).point_chunk is None
 
 
 def test_reference_rows_and_table(tmp_path):
