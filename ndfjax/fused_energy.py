@@ -232,6 +232,15 @@ def _chunk_sum(folded, cfg, layers, metric, p, target, weight):
     return jnp.sum(total * weight)
 
 
+def network_points(cfg: OccNetConfig, latent: Latent, T_world_q: jax.Array,
+                   query_pts_q: jax.Array) -> jax.Array:
+    """Query points (Q, 3) of frame q posed by T_world_q (4, 4), in the decoder's frame (centred
+    on the cloud, scaled): the same operations as occnet's decoder on the posed points, so
+    float32 inputs agree bitwise."""
+    R_world_q, t_world_q = T_world_q[:3, :3], T_world_q[:3, 3]
+    return (query_pts_q @ R_world_q.T + t_world_q - latent.center_world) * cfg.scale
+
+
 def fused_pose_energy(
     params: dict,
     cfg: OccNetConfig,
@@ -270,9 +279,7 @@ def fused_pose_energy(
     fields.check_energy_args(cfg, T_world_q, query_pts_q, target, layers)
     n_query, dim = target.shape
     folded = _fold(params, cfg, latent, precision)
-    R_world_q, t_world_q = T_world_q[:3, :3], T_world_q[:3, 3]
-    # The same operations as occnet's decoder on query_pts_world, so float32 inputs agree bitwise.
-    p = (query_pts_q @ R_world_q.T + t_world_q - latent.center_world) * cfg.scale  # (Q, 3)
+    p = network_points(cfg, latent, T_world_q, query_pts_q)  # (Q, 3)
 
     def chunk_sum(p, target, weight):
         return _chunk_sum(folded, cfg, layers, metric, p, target, weight)

@@ -49,6 +49,7 @@ uniform query points (exact labels), for an upright and an arbitrary pose, like 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -582,9 +583,11 @@ def _bank_size(bank: MeshParams) -> int:
     return int(bank.pitch.shape[0])
 
 
+@functools.lru_cache(maxsize=8)  # one jitted function per settings (train_eval._eval_jit too)
 def _heldout_fn(scfg: data.SampleConfig, net, seed: int) -> Callable:
     """jit(params, bank) -> (ious (M, 2), valid (M, 2)): upright and arbitrary poses, fixed by
-    seed (a constant of the computation, as the training's other evaluation inputs)."""
+    seed (a constant of the computation, as the training's other evaluation inputs). Cached,
+    so every model measured with the same settings reuses one compilation per bank shape."""
     key_eval = jax.random.fold_in(jax.random.key(seed), 0x5EED)
 
     def one(params, p, key):

@@ -101,10 +101,8 @@ def point_sums(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Arr
     folded = fused_energy._fold(params, cfg, latent, "float32")  # bf16: cast in the kernel
     n_q = query_pts_q.shape[0]
     q_pad = math.ceil(n_q / tile) * tile
-    R, t = T_batch[:, :3, :3], T_batch[:, :3, 3]
-    # The same operations as occnet's decoder on the posed points (fused_energy does the same).
-    p = (jnp.einsum("qj,bij->bqi", query_pts_q, R) + t[:, None, :] - latent.center_world)
-    p = jnp.pad(p * cfg.scale, ((0, 0), (0, q_pad - n_q), (0, 0)))  # (B, Qp, 3)
+    p = jax.vmap(lambda T: fused_energy.network_points(cfg, latent, T, query_pts_q))(T_batch)
+    p = jnp.pad(p, ((0, 0), (0, q_pad - n_q), (0, 0)))  # (B, Qp, 3)
     coords = [p[..., i : i + 1] for i in range(3)]  # (B, Qp, 1) each
     rows = [folded.z_t[i][None, :] for i in range(3)]  # (1, c) each
     a_rows = [folded.A_t[i][None, :] for i in range(3)]  # (1, d) each
