@@ -4,12 +4,12 @@
         [--instances 10] [--eval-grid 48] [--n-query 256] [--n-rotations 4] [--out-dir results]
         [--quick]
 
-Each `--weights NAME=DIR` is a weights folder (`ndfjax.load_pretrained(DIR)`; DIR `shipped` is
-the shipped one). The entry "vn" is the shipped VN model unless `--weights` names a "vn" itself;
-it comes first. Every model is measured on the same test-split instances
-(`shapes.split_seeds("test", instances)`) of mug, bowl and bottle, each posed upright (random
-yaw, on the table) and arbitrarily (uniform on SO(3), above the table), with poses and clouds
-fixed by --seed, so the models see identical clouds:
+Each `--weights NAME=DIR` is a weights folder (`ndfjax.load_pretrained(DIR)`; DIR may name a shipped
+one, `shipped` or `rich`: `pretrained.NAMED`). The entry "vn" is the shipped VN model unless
+`--weights` names a "vn" itself; it comes first. Every model is measured on the same test-split
+instances (`shapes.split_seeds("test", instances)`) of mug, bowl and bottle, each posed upright
+(random yaw, on the table) and arbitrarily (uniform on SO(3), above the table), with poses and
+clouds fixed by --seed, so the models see identical clouds:
 
 (a) occupancy IoU: `ndfjax.train_eval.make_eval_fn`, the measure of the README's IoU table
     (p > 0.5 on an eval-grid^3 grid over the object's box), with the first model's cloud settings
@@ -62,7 +62,7 @@ class EquivarianceConfig:
     """Settings of one run (see the module docstring).
 
     Attributes:
-      weights: (NAME, DIR) pairs in order; DIR "shipped" is `ndfjax/weights/occnet`.
+      weights: (NAME, DIR) pairs in order; DIR may be a name of `pretrained.NAMED`.
       seed: fixes poses, clouds, queries and motions (1 for reported numbers).
       instances: test-split instances per category (for the IoU and the equivariance error).
       eval_grid: IoU grid points per axis (None: the first model's training config's).
@@ -119,7 +119,7 @@ def load_model(name: str, folder: str) -> Model:
       FileNotFoundError / ValueError: from `load_pretrained`, or naming config.json when it
         holds no valid "train" entry.
     """
-    path = pretrained.DEFAULT_DIR if folder == SHIPPED else Path(folder)
+    path = pretrained.resolve(folder)
     net_cfg, params = pretrained.load_pretrained(path)
     meta_path = Path(path) / "config.json"
     meta = json.loads(meta_path.read_text())
@@ -416,7 +416,8 @@ def plot(payload: dict, path: Path) -> None:
 def weights_arg(text: str) -> tuple[str, str]:
     name, sep, folder = text.partition("=")
     if not sep or not name or not folder:
-        raise argparse.ArgumentTypeError(f"expected NAME=DIR (DIR may be '{SHIPPED}'), got "
+        raise argparse.ArgumentTypeError(f"expected NAME=DIR (DIR may be a shipped name: "
+                                         f"{sorted(pretrained.NAMED)}), got "
                                          f"{text!r}")
     return name, folder
 

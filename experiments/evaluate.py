@@ -144,7 +144,9 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     p.add_argument("--up-axis", default="z", choices=("x", "y", "z", "-x", "-y", "-z"),
                    help="which axis of the mesh files points up")
     p.add_argument("--demos", default="", help="demo folder (default demos/<task>)")
-    p.add_argument("--weights", default="", help="weights folder (default shipped)")
+    p.add_argument("--weights", default="",
+                   help="weights folder, or a shipped network's name: shipped (the default, "
+                        "v1 family) or rich (the rich family; ndfjax.pretrained.NAMED)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--tag", default="", help="suffix of the result files")
     p.add_argument("--force", action="store_true",

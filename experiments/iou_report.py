@@ -1,7 +1,7 @@
 """Occupancy IoU of weights folders, side by side: procedural test splits and real mesh folders.
 
 Run:
-    python -m experiments.iou_report --weights v1=shipped --weights rich=runs/rich_w \\
+    python -m experiments.iou_report --weights v1=shipped --weights rich=rich \\
         --families v1,rich --meshes runs/real_meshes --out results/iou_report
 
 Each model is measured on the same inputs:
@@ -168,8 +168,8 @@ def parse_args(argv=None) -> IouReportConfig:
     p = argparse.ArgumentParser(prog="python -m experiments.iou_report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", action="append", type=weights_arg, metavar="NAME=DIR",
-                   help=f"a weights folder to measure (repeatable; DIR {SHIPPED!r}: the shipped "
-                        "weights); default: shipped=shipped")
+                   help="a weights folder to measure (repeatable; DIR may name a shipped "
+                        "network: shipped, rich); default: shipped=shipped")
     p.add_argument("--families", default="v1", help="procedural families, comma-separated")
     p.add_argument("--meshes", default=None, help="DIR/<category>/<meshes> to measure too")
     p.add_argument("--mesh-cache", default=None, help="preprocessing cache (default DIR/...)")

@@ -1,6 +1,12 @@
 """Shipped occupancy-network weights: export from a training checkpoint, and load.
 
-Folder layout (default `ndfjax/weights/occnet/` in the repository):
+Two networks ship, each a folder under `ndfjax/weights/`, and can be named instead of a path
+wherever a weights folder is taken (`NAMED`): "shipped" (also "v1"; the default) is `occnet/`,
+trained on the v1 procedural family; "rich" is `occnet_rich/`, trained on the rich family (issue
+13, docs/TRAINING.md "The rich-family run"). A name wins over a folder of the same name in the
+working directory: write `./rich` for that.
+
+Folder layout:
 
     params.npz        the network parameters, flat, keyed by '/'-joined pytree paths
     config.json       {"net": OccNetConfig fields, "train": the full TrainConfig, "step": int}
@@ -25,7 +31,9 @@ import jax
 
 from ndfjax import checkpoint, occnet, train, train_log
 
-DEFAULT_DIR = Path(__file__).resolve().parent / "weights" / "occnet"
+WEIGHTS_ROOT = Path(__file__).resolve().parent / "weights"
+DEFAULT_DIR = WEIGHTS_ROOT / "occnet"
+NAMED = {"shipped": DEFAULT_DIR, "v1": DEFAULT_DIR, "rich": WEIGHTS_ROOT / "occnet_rich"}
 CHECKSUM_FILE = "SHA256SUMS"
 REQUIRED = ("params.npz", "config.json")
 
@@ -52,11 +60,22 @@ def _read_checksums(folder: Path) -> dict[str, str]:
     return sums
 
 
+def resolve(path: str | os.PathLike | None = None) -> Path:
+    """The folder a weights argument names: None or "" the default (shipped) weights, a key of
+    `NAMED` its shipped folder, anything else the path itself (not checked here)."""
+    if path is None or str(path) == "":
+        return DEFAULT_DIR
+    if isinstance(path, str) and path in NAMED:
+        return NAMED[path]
+    return Path(path)
+
+
 def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNetConfig, dict]:
     """Loads shipped VN-OccNet weights after verifying their checksums.
 
     Args:
-      path: the weights folder (None: ndfjax/weights/occnet/ in the repository).
+      path: the weights folder, or a name of `NAMED` ("shipped", "v1", "rich"); None or "":
+        the default, ndfjax/weights/occnet/.
 
     Returns:
       (OccNetConfig, params) ready for occnet.encode / occupancy_logit / point_descriptor.
@@ -65,10 +84,11 @@ def load_pretrained(path: str | os.PathLike | None = None) -> tuple[occnet.OccNe
       FileNotFoundError: naming the missing folder or file, with the command to retrain.
       ValueError: naming the file whose checksum, structure or content is wrong.
     """
-    folder = Path(path) if path is not None else DEFAULT_DIR
+    folder = resolve(path)
     if not folder.is_dir():
         raise FileNotFoundError(
-            f"pretrained weights folder {folder} does not exist. {RETRAIN_HINT}"
+            f"pretrained weights folder {folder} does not exist (names: {sorted(NAMED)}). "
+            f"{RETRAIN_HINT}"
         )
     sums = _read_checksums(folder)
     for name in REQUIRED:
@@ -114,7 +134,7 @@ def weights_identity(path: str | os.PathLike | None = None) -> dict:
     Raises:
       FileNotFoundError / ValueError: as `load_pretrained` for a missing or malformed folder.
     """
-    folder = Path(path) if path is not None else DEFAULT_DIR
+    folder = resolve(path)
     sums = _read_checksums(folder)
     if "params.npz" not in sums:
         raise ValueError(f"pretrained weights: {folder / CHECKSUM_FILE} lists no checksum for "
