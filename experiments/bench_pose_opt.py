@@ -20,16 +20,17 @@ same GPU call and puts its seconds beside the matching rows.
 
 Rooflines: each row gives its FLOP/s and bytes/s as fractions of the card's peaks (`ROOFLINES`,
 keyed by `jax.Device.device_kind`; an unknown device gets no fractions). FLOPs are counted
-analytically (`fused_energy.flops_per_point`: the matmuls, 2 per multiply-add; a value-and-
-gradient step counts twice the forward, since the backward's input-gradient products have the
-forward's shapes and no weight gradient is formed; remat's recomputation is not counted, it is
-overhead, not work). Bytes are XLA's own estimate (`compiled.cost_analysis()["bytes accessed"]`:
-operand and result bytes of every HLO op, cache-unaware) of one unchunked call: the energy call,
-or one value-and-gradient step of all starts times the iterations for a solve. The peak that
-applies is bf16 for "fused-bf16", TF32 for float32 at JAX's "default" matmul precision on a GPU
-and full float32 at "highest". Where both fractions exist, a row also says which resource bounds
-it at the peaks (`bound`: the larger of flops / peak FLOP/s and bytes / peak bytes/s, that time
-being `roofline_s`), a first profile of what limits it.
+analytically (`fused_energy.flops_per_point`: the matmuls, 2 per multiply-add; a value-and- gradient
+step counts twice the forward, since the backward's input-gradient products have the forward's
+shapes and no weight gradient is formed, and for "pallas" what its gradient kernel computes, five
+times the blocks: `fused_energy.value_and_grad_flops_per_point`; remat's recomputation is not
+counted, it is overhead, not work). Bytes are XLA's own estimate (`compiled.cost_analysis()["bytes
+accessed"]`: operand and result bytes of every HLO op, cache-unaware) of one unchunked call: the
+energy call, or one value-and-gradient step of all starts times the iterations for a solve. The peak
+that applies is bf16 for "fused-bf16", TF32 for float32 at JAX's "default" matmul precision on a GPU
+and full float32 at "highest". Where both fractions exist, a row also says which resource bounds it
+at the peaks (`bound`: the larger of flops / peak FLOP/s and bytes / peak bytes/s, that time being
+`roofline_s`), a first profile of what limits it.
 
 The problem: an L-shaped cloud (no symmetry) P, query points at a pose T0 near it, target =
 pose_descriptor(P, T0); the cloud is then moved by a random rigid A and the optimiser must find
@@ -183,14 +184,16 @@ def roofline_fractions(row: dict, device_kind: str, platform: str) -> dict:
 
 def solve_flops(net: occnet.OccNetConfig, impl: str, n_query: int, n_iters: int, n_starts: int,
                 prune_to: int | None = None, prune_after: int | None = None) -> float:
-    """Analytic FLOPs of one solve: value-and-gradient steps (2x forward) and energy calls."""
+    """Analytic FLOPs of one solve: value-and-gradient steps
+    (`fused_energy.value_and_grad_flops_per_point`) and energy calls."""
     per_point = fused_energy.flops_per_point(net, impl)
+    per_step = fused_energy.value_and_grad_flops_per_point(net, impl)
     if prune_to is None:
         steps, evals = n_starts * n_iters, n_starts
     else:
         steps = n_starts * prune_after + prune_to * (n_iters - prune_after)
         evals = n_starts + prune_to
-    return float(per_point * n_query * (2 * steps + evals))
+    return float(n_query * (per_step * steps + per_point * evals))
 
 
 def read_reference_rows(path: str | None) -> list[dict]:

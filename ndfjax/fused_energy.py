@@ -399,3 +399,17 @@ def flops_per_point(cfg: OccNetConfig, impl: str = "reference", layers: str = "a
     if impl == "pallas":
         return zp + 2 * 3 * d + 2 * blocks
     return (0 if layers == "last" else zp) + 2 * 3 * d + blocks
+
+
+def value_and_grad_flops_per_point(cfg: OccNetConfig, impl: str = "reference") -> int:
+    """Matmul FLOPs of one query point's term in a value-and-pose-gradient step (layers "all").
+
+    "reference" and "fused": twice the forward pass (the backward's input-gradient products
+    have the forward's shapes; no weight gradient is formed). "pallas": the gradient kernel
+    (`pallas_energy._grad_kernel`) runs the blocks once for the norm, then once more with three
+    forward-mode tangents of two products each: five times the blocks' forward FLOPs.
+    """
+    if impl != "pallas":
+        return 2 * flops_per_point(cfg, impl)
+    c, d, n = cfg.latent_dim, cfg.decoder_hidden, cfg.n_decoder_blocks
+    return 2 * 3 * c + 2 * 3 * d + 5 * n * 2 * 2 * d * d

@@ -1,4 +1,4 @@
-"""The pose energy's forward pass as one Pallas kernel: a tile of query points per program.
+"""The pose energy and its pose gradient as Pallas kernels: a tile of query points per program.
 
 `fused_energy` leaves the decoder to XLA, which writes every layer's activations to memory and
 reads them back (BENCHMARKS.md: the 4096-pose energy moves 56-72 % of the H100's bandwidth and
@@ -12,11 +12,14 @@ fit on chip, so the kernel makes two passes over the decoder: the first sums the
 norm), the second recomputes the layers and sums |a / |a| - t|. That doubles the matmul FLOPs
 (2 x 1.31 MFLOP a point at defaults) to keep the bytes at the inputs and one float a point.
 
-Forward only. `pallas_pose_energies` has a custom VJP whose backward pass is the XLA
-`fused_energy` one (recomputed), so it can stand in the optimiser, but only the forward pass is
-faster; the backward kernel is not written. `interpret=True` runs the kernel on any backend
-(the CPU tests compare it with `fields.pose_energy`); on a GPU it lowers through Triton and has
-not been measured yet (`python -m experiments.bench_pose_opt --variants fused,pallas`).
+Gradients: `_grad_kernel` returns each point's gradient beside its sum, computed in forward
+mode (the three coordinates' derivatives carried through the layers, so nothing is stored for a
+backward sweep; 4 x the block FLOPs of the second pass). `pallas_pose_energies` has a custom VJP
+that uses it whenever only the poses are differentiated (the pose optimiser), so one launch per
+iteration gives energies and gradients; differentiating the network or the latent falls back to
+the XLA fused backward pass. `interpret=True` runs the kernels on any backend (the CPU tests
+compare them with `fields.pose_energy` and its gradient); on a GPU they lower through Triton and
+have not been measured yet (`python -m experiments.bench_pose_opt --variants fused,pallas`).
 Metric "l1" or "l2", layers "all" only (the paper's and the default).
 """
 
@@ -35,52 +38,134 @@ from ndfjax.occnet import Latent, OccNetConfig
 DEFAULT_TILE = 64  # query points per program
 
 
-def _kernel(*refs, n_blocks, metric, bf16):
-    """One tile. refs: x, y, z (T, 1); z rows zx, zy, zz (1, c); z_inv (1, c); w_p2 (1, d); A
-    rows ax, ay, az (1, d); b_in (1, d); per block W0 (d, d), b0 (1, d), W1, b1; targets t0
-    (T, 1), tz, tzi (T, c), tn_0..tn_n (T, d); then the output (T, 1) of per-point sums. Every
-    block dimension is a power of two or the array's own (what the Triton lowering needs)."""
-    x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = (r[...] for r in refs[:12])
+def _unpack(refs, n_blocks):
+    """The kernel's inputs: the point coordinates and constants as values, the per-block weight
+    refs, and the target refs (t0, tz, tzi, then one per decoder layer)."""
+    vals = tuple(r[...] for r in refs[:12])
     blocks = [refs[12 + 4 * k : 16 + 4 * k] for k in range(n_blocks)]
     t0_ref, tz_ref, tzi_ref = refs[12 + 4 * n_blocks : 15 + 4 * n_blocks]
     tn_refs = refs[15 + 4 * n_blocks : 16 + 5 * n_blocks]
-    out_ref = refs[-1]
-    p2 = x * x + y * y + z * z  # (T, 1)
-    zp = x * zx + y * zy + z * zz  # (T, c)
-    net0 = p2 * wp2 + x * ax + y * ay + z * az + b_in  # (T, d): fc_in, folded
+    return vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs
 
+
+def _dot_fn(bf16):
     def dot(a, w_ref):
         w = w_ref[...]
         if bf16:
             return jnp.dot(a.astype(jnp.bfloat16), w.astype(jnp.bfloat16),
                            preferred_element_type=jnp.float32)
         return jnp.dot(a, w)
+    return dot
 
-    def layers(visit, acc):
-        net = net0
-        acc = visit(acc, net, 0)
-        for k, (w0, b0, w1, b1) in enumerate(blocks):
-            h = dot(jnp.maximum(net, 0.0), w0) + b0[...]
-            net = net + dot(jnp.maximum(h, 0.0), w1) + b1[...]
-            acc = visit(acc, net, k + 1)
-        return acc
 
-    def rowsum(a):
-        return jnp.sum(a, axis=1, keepdims=True)  # (T, 1)
+def _rowsum(a):
+    return jnp.sum(a, axis=1, keepdims=True)  # (T, 1)
 
-    sq = p2 * p2 + rowsum(zp * zp) + jnp.sum(zinv * zinv)
-    sq = layers(lambda acc, a, _: acc + rowsum(a * a), sq)  # first pass: the norm
-    inv = jnp.where(sq > 0.0, jax.lax.rsqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)  # (T, 1)
 
-    def term(a, t):
-        diff = a * inv - t
-        return jnp.abs(diff) if metric == "l1" else diff * diff
+def _block(net, w0, b0, w1, b1, dot):
+    """One residual block: (the new activation, the ReLU masks of its input and hidden layer)."""
+    mask_n = net > 0.0
+    h = dot(jnp.where(mask_n, net, 0.0), w0) + b0[...]
+    mask_h = h > 0.0
+    return net + dot(jnp.where(mask_h, h, 0.0), w1) + b1[...], mask_n, mask_h
 
-    total = term(p2, t0_ref[...]) + rowsum(term(zp, tz_ref[...]))
-    total = total + rowsum(term(zinv, tzi_ref[...]))
+
+def _inv_norm(p2, zp, zinv, net0, blocks, dot):
+    """First pass over the decoder: 1 / |descriptor| per point (T, 1), 0 for a zero one."""
+    sq = p2 * p2 + _rowsum(zp * zp) + jnp.sum(zinv * zinv)
+    net = net0
+    sq = sq + _rowsum(net * net)
+    for w0, b0, w1, b1 in blocks:
+        net = _block(net, w0, b0, w1, b1, dot)[0]
+        sq = sq + _rowsum(net * net)
+    return jnp.where(sq > 0.0, jax.lax.rsqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
+
+
+def _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in):
+    p2 = x * x + y * y + z * z  # (T, 1)
+    zp = x * zx + y * zy + z * zz  # (T, c)
+    net0 = p2 * wp2 + x * ax + y * ay + z * az + b_in  # (T, d): fc_in, folded
+    return p2, zp, net0
+
+
+def _term_fns(metric):
+    """(phi, phi') of one descriptor entry's distance term, of e = a / |a| - t."""
+    if metric == "l1":
+        return jnp.abs, jnp.sign
+    return (lambda e: e * e), (lambda e: 2.0 * e)
+
+
+def _kernel(*refs, n_blocks, metric, bf16):
+    """One tile. refs: x, y, z (T, 1); z rows zx, zy, zz (1, c); z_inv (1, c); w_p2 (1, d); A
+    rows ax, ay, az (1, d); b_in (1, d); per block W0 (d, d), b0 (1, d), W1, b1; targets t0
+    (T, 1), tz, tzi (T, c), tn_0..tn_n (T, d); then the output (T, 1) of per-point sums. Every
+    block dimension is a power of two or the array's own (what the Triton lowering needs)."""
+    vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs = _unpack(refs, n_blocks)
+    x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = vals
+    out_ref = refs[-1]
+    dot = _dot_fn(bf16)
+    phi = _term_fns(metric)[0]
+    p2, zp, net = _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in)
+    inv = _inv_norm(p2, zp, zinv, net, blocks, dot)  # first pass: the norm
     # Second pass: the layers again, each term against its target piece.
-    total = layers(lambda acc, a, k: acc + rowsum(term(a, tn_refs[k][...])), total)
+    total = phi(p2 * inv - t0_ref[...]) + _rowsum(phi(zp * inv - tz_ref[...]))
+    total = total + _rowsum(phi(zinv * inv - tzi_ref[...]))
+    total = total + _rowsum(phi(net * inv - tn_refs[0][...]))
+    for k, (w0, b0, w1, b1) in enumerate(blocks):
+        net = _block(net, w0, b0, w1, b1, dot)[0]
+        total = total + _rowsum(phi(net * inv - tn_refs[k + 1][...]))
     out_ref[...] = total
+
+
+def _grad_kernel(*refs, n_blocks, metric, bf16):
+    """One tile's per-point sums S and their gradients dS/dx, dS/dy, dS/dz, in two passes.
+
+    The first pass is the norm. The second carries, beside each layer's activation a, its
+    forward-mode derivatives along the three coordinates (so nothing is stored for a backward
+    sweep) and accumulates, with w = phi'(a / |a| - t): u = sum w a, G = sum w da and H = sum
+    a da. Since d(1/|a|)/da = -a / |a|^3, dS/dp = G / |a| - u H / |a|^3. The tangents cost
+    three more products per matmul: 4 d x d products per layer and point instead of 1.
+    Inputs as `_kernel`; outputs four (T, 1) refs: S, dS/dx, dS/dy, dS/dz.
+    """
+    vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs = _unpack(refs, n_blocks)
+    x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = vals
+    s_ref, gx_ref, gy_ref, gz_ref = refs[-4:]
+    dot = _dot_fn(bf16)
+    phi, dphi = _term_fns(metric)
+    p2, zp, net = _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in)
+    inv = _inv_norm(p2, zp, zinv, net, blocks, dot)
+    coords, zrows = (x, y, z), (zx, zy, zz)
+    e = p2 * inv - t0_ref[...]  # p2's derivative along coordinate i is 2 p_i
+    total, w = phi(e), dphi(e)
+    u = w * p2
+    G = [w * 2.0 * c for c in coords]
+    H = [p2 * 2.0 * c for c in coords]
+    e = zp * inv - tz_ref[...]  # z p's derivative along coordinate i is z's row i
+    total, w = total + _rowsum(phi(e)), dphi(e)
+    u = u + _rowsum(w * zp)
+    G = [g + _rowsum(w * r) for g, r in zip(G, zrows, strict=True)]
+    H = [h + _rowsum(zp * r) for h, r in zip(H, zrows, strict=True)]
+    e = zinv * inv - tzi_ref[...]  # independent of the point: only in the norm's term u
+    total, u = total + _rowsum(phi(e)), u + _rowsum(dphi(e) * zinv)
+    tans = [2.0 * c * wp2 + a for c, a in zip(coords, (ax, ay, az), strict=True)]
+
+    def visit(total, u, G, H, net, tans, t_ref):
+        e = net * inv - t_ref[...]
+        w = dphi(e)
+        return (total + _rowsum(phi(e)), u + _rowsum(w * net),
+                [g + _rowsum(w * t) for g, t in zip(G, tans, strict=True)],
+                [h + _rowsum(net * t) for h, t in zip(H, tans, strict=True)])
+
+    total, u, G, H = visit(total, u, G, H, net, tans, tn_refs[0])
+    for k, (w0, b0, w1, b1) in enumerate(blocks):
+        net, mask_n, mask_h = _block(net, w0, b0, w1, b1, dot)
+        tans = [t + dot(jnp.where(mask_h, dot(jnp.where(mask_n, t, 0.0), w0), 0.0), w1)
+                for t in tans]
+        total, u, G, H = visit(total, u, G, H, net, tans, tn_refs[k + 1])
+    inv3_u = inv * inv * inv * u
+    s_ref[...] = total
+    for out, g, h in zip((gx_ref, gy_ref, gz_ref), G, H, strict=True):
+        out[...] = inv * g - inv3_u * h
 
 
 def _targets(target: jax.Array, cfg: OccNetConfig, q_pad: int) -> list:
@@ -93,11 +178,9 @@ def _targets(target: jax.Array, cfg: OccNetConfig, q_pad: int) -> list:
         t[:, base + k * d : base + (k + 1) * d] for k in range(n + 1)]
 
 
-def point_sums(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
-               query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
-               precision: str = "float32", tile: int = DEFAULT_TILE,
-               interpret: bool = False) -> jax.Array:
-    """(B, Q) per-point sums of the distance terms of B poses (the energy before its mean)."""
+def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, metric,
+            precision, tile, interpret):
+    """Runs `kernel` over (pose, tile) programs; returns its n_out (B, Q) per-point outputs."""
     folded = fused_energy._fold(params, cfg, latent, "float32")  # bf16: cast in the kernel
     n_q = query_pts_q.shape[0]
     q_pad = math.ceil(n_q / tile) * tile
@@ -119,17 +202,36 @@ def point_sums(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Arr
         return pl.BlockSpec((tile, a.shape[1]), lambda i, j: (j, 0))
 
     point_spec = pl.BlockSpec((None, tile, 1), lambda i, j: (i, j, 0))
-    kernel = functools.partial(_kernel, n_blocks=cfg.n_decoder_blocks, metric=metric,
-                               bf16=precision == "bf16")
     out = pl.pallas_call(
-        kernel,
-        out_shape=jax.ShapeDtypeStruct((n_b, q_pad, 1), p.dtype),
+        functools.partial(kernel, n_blocks=cfg.n_decoder_blocks, metric=metric,
+                          bf16=precision == "bf16"),
+        out_shape=[jax.ShapeDtypeStruct((n_b, q_pad, 1), p.dtype)] * n_out,
         grid=(n_b, q_pad // tile),
         in_specs=[point_spec] * 3 + [whole(a) for a in consts] + [per_point(a) for a in targets],
-        out_specs=point_spec,
+        out_specs=[point_spec] * n_out,
         interpret=interpret,
     )(*coords, *consts, *targets)
-    return out[:, :n_q, 0]
+    return [o[:, :n_q, 0] for o in out]
+
+
+def point_sums(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
+               query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
+               precision: str = "float32", tile: int = DEFAULT_TILE,
+               interpret: bool = False) -> jax.Array:
+    """(B, Q) per-point sums of the distance terms of B poses (the energy before its mean)."""
+    return _launch(_kernel, 1, params, cfg, latent, T_batch, query_pts_q, target, metric,
+                   precision, tile, interpret)[0]
+
+
+def point_sums_and_grads(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
+                         query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
+                         precision: str = "float32", tile: int = DEFAULT_TILE,
+                         interpret: bool = False) -> tuple[jax.Array, jax.Array]:
+    """(B, Q) per-point sums, and (B, Q, 3) their gradients with respect to the points in the
+    network's frame (`fused_energy.network_points`), from one launch of `_grad_kernel`."""
+    s, gx, gy, gz = _launch(_grad_kernel, 4, params, cfg, latent, T_batch, query_pts_q, target,
+                            metric, precision, tile, interpret)
+    return s, jnp.stack([gx, gy, gz], axis=-1)
 
 
 def pallas_pose_energies(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
@@ -137,6 +239,12 @@ def pallas_pose_energies(params: dict, cfg: OccNetConfig, latent: Latent, T_batc
                          layers: str = "all", precision: str = "float32", tile: int = DEFAULT_TILE,
                          interpret: bool = False) -> jax.Array:
     """Energies (B,) of B poses (B, 4, 4), as `fields.batched_pose_energy` (layers "all").
+
+    Differentiable: where only the poses are differentiated (the pose optimiser: the network
+    and the latent are constants), the forward pass of a gradient is `_grad_kernel`, which
+    returns each point's gradient beside its sum, and the backward pass only chains those
+    through the posing of the query points. Where the network's parameters or the latent are
+    differentiated too, both passes are the XLA fused ones (`fused_energy`).
 
     Raises:
       ValueError: layers other than "all", an unknown metric or precision, or inconsistent
@@ -153,22 +261,32 @@ def pallas_pose_energies(params: dict, cfg: OccNetConfig, latent: Latent, T_batc
     fields.check_energy_args(cfg, T_batch[0], query_pts_q, target, layers)
     n_q, dim = target.shape
     scale = 1.0 / (n_q * dim) if metric == "l1" else 1.0 / n_q
+    args = (query_pts_q, target, metric, precision, tile, interpret)
 
     @jax.custom_vjp
     def energies(params, latent, T_batch):
-        sums = point_sums(params, cfg, latent, T_batch, query_pts_q, target, metric, precision,
-                          tile, interpret)
-        return jnp.sum(sums, axis=1) * scale
+        return jnp.sum(point_sums(params, cfg, latent, T_batch, *args), axis=1) * scale
 
-    def xla(params, latent, T_batch):  # the backward pass's forward: fused_energy, in XLA
+    def xla(params, latent, T_batch):  # the general backward pass: fused_energy, in XLA
         return jax.vmap(lambda T: fused_energy.fused_pose_energy(
             params, cfg, latent, T, query_pts_q, target, metric, layers, precision))(T_batch)
 
     def fwd(params, latent, T_batch):
-        return energies(params, latent, T_batch), (params, latent, T_batch)
+        leaves = jax.tree.leaves((params, latent))
+        params, latent, T_batch = jax.tree.map(lambda a: a.value, (params, latent, T_batch))
+        if any(a.perturbed for a in leaves):
+            return energies(params, latent, T_batch), (params, latent, T_batch, None)
+        sums, grads = point_sums_and_grads(params, cfg, latent, T_batch, *args)
+        return jnp.sum(sums, axis=1) * scale, (params, latent, T_batch, grads)
 
     def bwd(res, g):
-        return jax.vjp(xla, *res)[1](g)
+        params, latent, T_batch, grads = res
+        if grads is None:
+            return jax.vjp(xla, params, latent, T_batch)[1](g)
+        posed = jax.vmap(lambda T: fused_energy.network_points(cfg, latent, T, query_pts_q))
+        g_T = jax.vjp(posed, T_batch)[1]((g * scale)[:, None, None] * grads)[0]
+        zeros = jax.tree.map(jnp.zeros_like, (params, latent))
+        return (*zeros, g_T)
 
-    energies.defvjp(fwd, bwd)
+    energies.defvjp(fwd, bwd, symbolic_zeros=True)
     return energies(params, latent, T_batch)

@@ -53,6 +53,12 @@ def test_flop_formula_and_roofline_fractions():
     assert fused_energy.flops_per_point(net, "fused", "first") == 2 * 3 * net.latent_dim
     # 10 starts x 500 iterations x 500 points: 2x forward per step, plus the final energies.
     assert bench.solve_flops(net, "fused", 500, 500, 10) == 1_313_792 * 500 * (2 * 5000 + 10)
+    # The Pallas gradient kernel: the blocks once for the norm, then with three tangents of
+    # two products each (5 x 1,310,720), z p and the folded fc_in once each (1,536 + 1,536).
+    assert fused_energy.value_and_grad_flops_per_point(net, "pallas") == 6_556_672
+    assert fused_energy.value_and_grad_flops_per_point(net, "fused") == 2 * 1_313_792
+    assert bench.solve_flops(net, "pallas", 500, 500, 10) == 500 * (6_556_672 * 5000
+                                                                    + 2_624_512 * 10)
     h100 = "NVIDIA H100 80GB HBM3"
     row = dict(variant="fused-bf16", precision="default", seconds=0.5, flops=989e12 / 4,
                xla_bytes=3.35e12 / 10)

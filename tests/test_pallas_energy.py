@@ -2,8 +2,9 @@
 fields.batched_pose_energy, on the tiny network.
 
 In float64 the kernel is the same function computed in another order (fc_in folded, pieces
-summed separately, two passes over the decoder), so energies agree to rounding; its gradient is
-the XLA fused one by construction (custom VJP), checked against the reference's. bf16 matmuls
+summed separately, two passes over the decoder), so energies agree to rounding; so do its pose
+gradients (the gradient kernel, forward mode) and, through the XLA fallback, its gradients with
+respect to the network, both checked against the reference's. bf16 matmuls
 are compared with float32 at the tolerance test_fused_energy derives from bf16's rounding.
 """
 
@@ -28,6 +29,19 @@ def _poses(dtype, n=5, seed=3):
 def _pallas(params, latent, T, query_q, target, metric, precision="float32"):
     return pallas_energy.pallas_pose_energies(params, _CFG, latent, T, query_q, target, metric,
                                               precision=precision, tile=_TILE, interpret=True)
+
+
+def _calls_of(monkeypatch, name):
+    """Counts the traced calls of pallas_energy.<name>."""
+    calls = []
+    real = getattr(pallas_energy, name)
+
+    def counted(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(pallas_energy, name, counted)
+    return calls
 
 
 @pytest.mark.parametrize("metric", fields.METRICS)
@@ -68,9 +82,12 @@ def test_pallas_refuses_other_layers():
                                            target, layers="first", interpret=True)
 
 
-def test_pallas_through_energy_config_in_the_optimiser_path():
-    """EnergyConfig(impl="pallas") under vmap and grad, as pose_opt calls it (one pose each)."""
+def test_pallas_through_energy_config_in_the_optimiser_path(monkeypatch):
+    """EnergyConfig(impl="pallas") under vmap and grad, as pose_opt calls it (one pose each):
+    the gradient comes from the gradient kernel."""
     from ndfjax import fused_energy
+
+    grads_calls = _calls_of(monkeypatch, "point_sums_and_grads")
 
     energy = fused_energy.EnergyConfig(impl="pallas", point_chunk=_TILE)
     params, latent, query_q, target, _ = _problem(jnp.float32, "all", n_query=_N_QUERY)
@@ -81,9 +98,54 @@ def test_pallas_through_energy_config_in_the_optimiser_path():
                                         energy)
 
     got = jax.vmap(jax.value_and_grad(lambda T: one(T, energy)))(T)
+    assert len(grads_calls) == 1
     ref = jax.vmap(jax.value_and_grad(lambda T: one(T, None)))(T)
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)  # float32 through ~10 layers
     np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=1e-4 * np.max(np.abs(ref[1])))
     batched = fused_energy.batched_pose_energy(params, _CFG, latent, T, query_q, target,
                                                energy=energy)
     np.testing.assert_allclose(batched, ref[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("metric", fields.METRICS)
+def test_gradient_kernel_is_the_pose_gradient_and_the_network_falls_back(metric, monkeypatch):
+    """Differentiating the poses alone runs `_grad_kernel` (forward-mode point gradients) and
+    no XLA backward; differentiating the network too takes the fused XLA backward. Both equal
+    the reference's gradients to float64 rounding (same function, another order of sums)."""
+    grads_calls = _calls_of(monkeypatch, "point_sums_and_grads")
+    with jax.enable_x64(True):
+        params, latent, query_q, target, _ = _problem(jnp.float64, "all", n_query=_N_QUERY)
+        T = _poses(jnp.float64, n=3, seed=5)
+
+        def loss(fn):
+            return lambda params, T: jnp.sum(fn(params, T) * jnp.arange(1.0, 4.0))
+
+        pallas = loss(lambda p, T: _pallas(p, latent, T, query_q, target, metric))
+        ref = loss(lambda p, T: fields.batched_pose_energy(p, _CFG, latent, T, query_q, target,
+                                                           metric, "all"))
+        g_T = jax.grad(pallas, argnums=1)(params, T)
+        assert len(grads_calls) == 1
+        g_T_ref = jax.grad(ref, argnums=1)(params, T)
+        np.testing.assert_allclose(g_T, g_T_ref, rtol=0, atol=_TOL_F64 * np.max(np.abs(g_T_ref)))
+        g_p, g_T2 = jax.grad(pallas, argnums=(0, 1))(params, T)
+        assert len(grads_calls) == 1  # the fallback, not the gradient kernel
+        g_p_ref = jax.grad(ref, argnums=0)(params, T)
+        np.testing.assert_allclose(g_T2, g_T_ref, rtol=0, atol=_TOL_F64 * np.max(np.abs(g_T_ref)))
+        for a, b in zip(jax.tree.leaves(g_p), jax.tree.leaves(g_p_ref), strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=_TOL_F64 * (np.max(np.abs(b)) + 1e-30))
+
+
+def test_gradient_kernel_bf16_close_to_float32():
+    """bf16 matmuls in the tangent products too: the pose gradient, a mean over the same Q x D
+    terms as the energy, stays within the energy's bf16 tolerance (2^-8 of its largest entry;
+    5e-4 seen with the tiny net)."""
+    params, latent, query_q, target, _ = _problem(jnp.float32, "all", n_query=_N_QUERY)
+    T = _poses(jnp.float32, n=3)
+
+    def grad(precision):
+        return np.asarray(jax.grad(lambda T: jnp.sum(_pallas(params, latent, T, query_q, target,
+                                                             "l1", precision)))(T))
+
+    g32, g16 = grad("float32"), grad("bf16")
+    np.testing.assert_allclose(g16, g32, rtol=0, atol=_TOL_BF16_REL * np.max(np.abs(g32)))
+    assert np.any(g16 != g32)
