@@ -58,8 +58,9 @@ class EnergyConfig:
 
     Attributes:
       impl: "reference" (`fields.pose_energy`, the default), "fused" (this module) or
-        "pallas" (`ndfjax.pallas_energy`: the forward pass as one kernel, the backward pass the
-        fused one; layers "all" only; interpreted, slowly, on the CPU).
+        "pallas" (`ndfjax.pallas_energy`: the energy as one kernel, and where only the poses
+        are differentiated the energy and its pose gradient as another; layers "all" only;
+        interpreted, slowly, on the CPU).
       precision: "float32": matmuls in the arrays' own dtype (float32 in use; float64 in x64
         tests), at JAX's matmul precision setting; "bf16": the decoder's d x d matmuls in
         bfloat16 with float32 accumulation ("fused" only).
