@@ -143,7 +143,8 @@ def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (>= 0)")
     p.add_argument("--pose", default="upright", choices=("upright", "arbitrary"))
     p.add_argument("--out-dir", default="results")
-    p.add_argument("--weights", default="")
+    p.add_argument("--weights", default="",
+                   help="weights folder, or a shipped name: shipped (default) or rich")
     p.add_argument("--demos-root", default="")
     p.add_argument("--no-select", action="store_true")
     compile_cache.add_argument(p)
