@@ -6,6 +6,7 @@ and experiments.eval_report (pooled tables).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -70,9 +71,11 @@ def _count(values) -> dict[str, int]:
 
 
 def object_key(record: dict) -> str:
-    """The object a record is about: the mesh file, else `test-<procedural seed>`."""
+    """The object a record is about: for an external mesh its file name and the size it was
+    drawn at (`object_name`, e.g. "mug.obj@0.122m": the same file read from another folder is
+    the same object), else `test-<procedural seed>`."""
     if record.get("mesh_path"):
-        return str(record["mesh_path"])
+        return str(record.get("object_name") or os.path.basename(str(record["mesh_path"])))
     return str(record.get("object_name", "?")).split("@")[0]
 
 

@@ -531,6 +531,23 @@ def _trial_rec(trial, ok_tele, ok_phys, seed=0, obj=None):
                 success_teleport=ok_tele, success_physical=ok_phys)
 
 
+def test_mesh_trials_pair_by_file_name_and_size_not_folder():
+    """The same mesh file read from two folders is the same object; another size or file is
+    not."""
+    from envs import eval_stats
+
+    def rec(path, name):
+        return dict(seed=0, trial=0, object_name=name, mesh_path=path, success_teleport=True,
+                    success_physical=False)
+
+    a = [rec("/tmp/real/mug/mug.obj", "mug.obj@0.122m")]
+    assert eval_stats.paired(a, [rec(".realmeshes/mug/mug.obj", "mug.obj@0.122m")])["n"] == 1
+    for other in (rec(".realmeshes/mug/mug.obj", "mug.obj@0.100m"),
+                  rec("/tmp/real/mug/cup.obj", "cup.obj@0.122m")):
+        with pytest.raises(ValueError, match="objects differ"):
+            eval_stats.paired(a, [other])
+
+
 def test_paired_counts_discordant_trials_and_refuses_other_trials(tmp_path, capsys):
     from envs import eval_stats
     from experiments import compare_runs
