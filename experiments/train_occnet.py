@@ -14,6 +14,8 @@ short for `--net-encoder` and `--sample-pose-mode`. See docs/TRAINING.md.
     python -m experiments.train_occnet --preset reference --benchmark-steps 50
     python -m experiments.train_occnet --out runs/occnet --export-weights ndfjax/weights/occnet
     python -m experiments.train_occnet --meshes DIR --category mug --out runs/my_mugs  # own meshes
+    python -m experiments.train_occnet --meshes DIR --category mug --init-weights rich \
+        --lr 3e-5 --steps 5000 --out runs/my_mugs_ft       # fine-tune a shipped network on them
     python -m experiments.train_occnet --encoder pointnet --pose-mode upright --out runs/pn_up
 """
 
@@ -107,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="time this many steps after compilation, print steps/s, exit")
     p.add_argument("--export-weights", default=None, metavar="DIR",
                    help="export OUT/ckpt as a shipped-weights folder DIR, exit")
+    p.add_argument("--init-weights", default=None, metavar="DIR",
+                   help="start a new run from these weights (a weights folder or a shipped "
+                        "name: shipped, rich) instead of random ones: fine-tuning; the network "
+                        "config is theirs")
     p.add_argument("--coordinator-address", default=None, help="HOST:PORT (multi-host)")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
@@ -174,6 +180,22 @@ def _mesh_source(args, cfg, out):
     return source, dataclasses.replace(cfg, data_source="meshes", categories=(category,))
 
 
+def _init_weights(args, cfg):
+    """(cfg with the weights' network, their parameters) for --init-weights; ValueError when a
+    --net-* flag asks for another network."""
+    from ndfjax import pretrained
+
+    net_cfg, params = pretrained.load_pretrained(args.init_weights)
+    asked = {dest[len("cfg__net__"):]: v for dest, v in vars(args).items()
+             if dest.startswith("cfg__net__") and v is not None}
+    clash = {k: (v, getattr(net_cfg, k)) for k, v in asked.items() if getattr(net_cfg, k) != v}
+    if clash:
+        raise ValueError(f"the weights' network differs from the --net-* flags given "
+                         f"(flag, weights): {clash}; drop those flags, the network is the "
+                         "weights'.")
+    return dataclasses.replace(cfg, net=net_cfg), params
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
@@ -236,6 +258,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         parser.error(str(err))  # exits with status 2, nothing written
     out = Path(args.out)
+    init = None
+    if args.init_weights:
+        try:
+            cfg, init = _init_weights(args, cfg)
+        except (OSError, ValueError) as err:
+            print(f"error: --init-weights {args.init_weights}: {err}", file=sys.stderr)
+            return 2
     if args.resume and args.cfg__steps is None and (out / "ckpt" / "state.json").is_file():
         # Resuming takes the checkpoint's config; keep its step target unless --steps is given.
         record = train.read_checkpoint_record(out / "ckpt")
@@ -273,7 +302,12 @@ def main(argv: list[str] | None = None) -> int:
         time_budget_s=args.time_budget_s,
         progress=not args.no_progress,
         eval_at_end=not args.no_final_eval,
+        init_params=init,
+        init_from=str(pretrained.resolve(args.init_weights)) if init is not None else "",
     )
+    if init is not None and args.resume and (out / "ckpt" / "state.json").is_file():
+        print(f"note: {out} has a checkpoint; resuming it, --init-weights is not used",
+              file=sys.stderr)
     state, cfg, last_eval = train.train(cfg, out, opts, source=source)
     import jax
 

@@ -278,19 +278,48 @@ def default_optimizer(cfg: TrainConfig) -> optim.Optimizer:
                       cfg.adam_eps)
 
 
-def init_state(cfg: TrainConfig, optimizer: optim.Optimizer | None = None) -> TrainState:
-    """Fresh parameters, optimiser state (None: `default_optimizer(cfg)`) and PRNG key from
-    `cfg.seed`."""
+def init_state(cfg: TrainConfig, optimizer: optim.Optimizer | None = None,
+               params: dict | None = None) -> TrainState:
+    """Step 0 of a run: parameters (fresh from `cfg.seed`, or `params`, e.g. pretrained weights
+    to fine-tune), a fresh optimiser state (None: `default_optimizer(cfg)`) and the PRNG key.
+
+    Raises:
+      ValueError: params whose structure or shapes are not `cfg.net`'s network.
+    """
     optimizer = optimizer or default_optimizer(cfg)
     key = jax.random.key(cfg.seed)
     key_init, key_run = jax.random.split(key)
-    params = occnet.init(key_init, cfg.net)
+    if params is None:
+        params = occnet.init(key_init, cfg.net)
+    else:
+        check_params_match(params, cfg.net)
+        params = jax.tree.map(jnp.asarray, params)
     return TrainState(
         params=params,
         opt_state=optimizer.init(params),
         step=jnp.zeros((), jnp.int32),
         key=jax.random.key_data(key_run),
     )
+
+
+def check_params_match(params: dict, net: occnet.OccNetConfig) -> None:
+    """Raises ValueError naming the first parameter whose path or shape differs from those of
+    `occnet.init(., net)`."""
+    def shapes(tree):
+        leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+        return {jax.tree_util.keystr(path): tuple(np.shape(a)) for path, a in leaves}
+
+    want = shapes(jax.eval_shape(lambda: occnet.init(jax.random.key(0), net)))
+    got = shapes(params)
+    missing, extra = sorted(want.keys() - got.keys()), sorted(got.keys() - want.keys())
+    if missing or extra:
+        raise ValueError(f"initial parameters do not fit the network {net}: missing "
+                         f"{missing[:3]}, unexpected {extra[:3]}; give the network flags of the "
+                         "weights (their config.json 'net').")
+    for k, shape in want.items():
+        if got[k] != shape:
+            raise ValueError(f"initial parameter {k} has shape {got[k]}, the network {net} "
+                             f"wants {shape}.")
 
 
 # --------------------------------------------------------------------------------------------
@@ -601,6 +630,10 @@ class RunOptions:
         takes from the config passed to `train` instead of the checkpoint's: a new learning-rate
         schedule (e.g. a cosine decay from the current step) or evaluation/checkpoint cadence.
         The run's `start` log event records the config in force.
+      init_params: a new run (nothing to resume) starts from these parameters instead of random
+        ones, with a fresh optimiser at step 0: fine-tuning, e.g. the shipped weights on your
+        own meshes. They must be `cfg.net`'s network (`check_params_match`).
+      init_from: where init_params came from, for the `start` log event.
     """
 
     resume: bool = False
@@ -609,6 +642,8 @@ class RunOptions:
     progress: bool = True
     eval_at_end: bool = True
     resume_overrides: tuple[str, ...] = ()
+    init_params: dict | None = None
+    init_from: str = ""
 
     def __post_init__(self):
         bad = sorted(set(self.resume_overrides) - set(RESUME_OVERRIDABLE))
@@ -637,7 +672,7 @@ def _set_up(cfg: TrainConfig, ckpt_dir: Path, opts: RunOptions, source: DataSour
                                   **{k: getattr(cfg, k) for k in opts.resume_overrides})
     mesh = make_mesh(cfg)
     if host_state is None:
-        host_state = init_state(cfg, optimizer)
+        host_state = init_state(cfg, optimizer, opts.init_params)
     state = put_replicated(host_state, mesh)
     bank, shape_fns = bank_and_fns(cfg, source)
     bank = put_replicated(bank, mesh)
@@ -701,8 +736,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, opts: RunOptions | None 
         return opts.time_budget_s - (time.monotonic() - t_start)
 
     with JsonlLog(log_path) as log:
-        log.write({"event": "start", "step": step, "end": end, "devices": mesh.devices.size,
-                   "processes": jax.process_count(), "config": cfg.to_dict()})
+        start = {"event": "start", "step": step, "end": end, "devices": mesh.devices.size,
+                 "processes": jax.process_count(), "config": cfg.to_dict()}
+        if opts.init_from and step == 0:
+            start["init_from"] = opts.init_from
+        log.write(start)
         try:
             while step < end:
                 # Leave room for a final checkpoint (and the evaluation if one is due at the end).

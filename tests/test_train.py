@@ -245,3 +245,38 @@ def test_program_flags_and_time_budget(tmp_path):
     assert "time_budget_stop" in events and events[-1] == "stop"
 
 
+
+
+def test_fine_tune_from_weights(tmp_path, capsys):
+    """--init-weights: a new run starts from exported weights, with a fresh Adam at step 0, so
+    its first step moves no parameter by more than the learning rate (Adam's first update is
+    lr * g / (|g| + eps) after bias correction); the log names where it started from."""
+    import json
+
+    from experiments import train_occnet
+
+    cfg = _tiny_cfg(steps=2, log_every=1)
+    train.train(cfg, tmp_path / "run", train.RunOptions(progress=False, eval_at_end=False))
+    weights = pretrained.export_weights(tmp_path / "run/ckpt", tmp_path / "weights")
+    _, init = pretrained.load_pretrained(weights)
+    out = tmp_path / "ft"
+    rc = train_occnet.main(["--preset", "tiny", "--init-weights", str(weights), "--steps", "1",
+                            "--log-every", "1", "--out", str(out), "--no-progress",
+                            "--no-final-eval"])
+    assert rc == 0
+    state, ft_cfg = train.load_checkpoint(out / "ckpt")
+    assert int(state.step) == 1 and ft_cfg.net == cfg.net
+    fa, fb = checkpoint.flatten_tree(init), checkpoint.flatten_tree(state.params)
+    moved = max(float(np.max(np.abs(np.asarray(fa[k]) - np.asarray(fb[k])))) for k in fa)
+    assert 0.0 < moved <= ft_cfg.lr * (1 + 1e-5)
+    start = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+    assert start["event"] == "start" and start["init_from"] == str(weights)
+    # Another network asked for by flag: refused before any work, naming the clash.
+    rc = train_occnet.main(["--preset", "tiny", "--init-weights", str(weights),
+                            "--net-hidden-dim", str(cfg.net.hidden_dim * 2), "--out",
+                            str(tmp_path / "bad")])
+    assert rc == 2 and "hidden_dim" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="shape"):
+        wide = dataclasses.replace(cfg.net, hidden_dim=cfg.net.hidden_dim * 2)
+        train.init_state(dataclasses.replace(cfg, net=wide), params=init)
