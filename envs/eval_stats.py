@@ -71,12 +71,19 @@ def _count(values) -> dict[str, int]:
 
 
 def object_key(record: dict) -> str:
-    """The object a record is about: for an external mesh its file name and the size it was
-    drawn at (`object_name`, e.g. "mug.obj@0.122m": the same file read from another folder is
-    the same object), else `test-<procedural seed>`."""
+    """The object a record is about: the mesh file, else `test-<procedural seed>`."""
+    if record.get("mesh_path"):
+        return str(record["mesh_path"])
+    return str(record.get("object_name", "?")).split("@")[0]
+
+
+def pairing_key(record: dict) -> str:
+    """What makes two runs' trials the same object: `object_key`, except that an external mesh
+    is named by its file name and the size it was drawn at (`object_name`, e.g.
+    "mug.obj@0.122m"), so the same file read from another folder is the same object."""
     if record.get("mesh_path"):
         return str(record.get("object_name") or os.path.basename(str(record["mesh_path"])))
-    return str(record.get("object_name", "?")).split("@")[0]
+    return object_key(record)
 
 
 def summarise(records: Sequence[dict]) -> dict:
@@ -159,9 +166,9 @@ def paired(records_a: Sequence[dict], records_b: Sequence[dict],
     counts = {"both": 0, "a_only": 0, "b_only": 0, "neither": 0}
     for key, ra in a.items():
         rb = b[key]
-        if object_key(ra) != object_key(rb):
-            raise ValueError(f"trial {key}: objects differ ({object_key(ra)} against "
-                             f"{object_key(rb)}): not the same trials.")
+        if pairing_key(ra) != pairing_key(rb):
+            raise ValueError(f"trial {key}: objects differ ({pairing_key(ra)} against "
+                             f"{pairing_key(rb)}): not the same trials.")
         sa, sb = bool(ra[field]), bool(rb[field])
         counts["both" if sa and sb else "a_only" if sa else "b_only" if sb else "neither"] += 1
     return {"n": len(a), "a": counts["both"] + counts["a_only"],
