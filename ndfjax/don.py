@@ -42,6 +42,7 @@ import numpy as np
 
 from ndfjax import checkpoint, optim, shapes, train_log
 from ndfjax import train as train_lib
+from ndfjax.train_loss import global_norm
 
 PyTree = Any
 _STATE_FILE = checkpoint.STATE_FILE
@@ -584,10 +585,6 @@ def correspondence_error(params, cfg: DonTrainConfig, bank: Bank, key: jax.Array
             "n": jnp.sum(ok)}
 
 
-def _global_norm(tree: PyTree) -> jax.Array:
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
-
-
 def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig,
                optimizer: optim.Optimizer | None = None) -> tuple[train_lib.TrainState, dict]:
     """One optimiser step (None: `default_optimizer(cfg)`) on cfg.batch_size pairs drawn from
@@ -606,7 +603,7 @@ def train_step(state: train_lib.TrainState, bank: Bank, cfg: DonTrainConfig,
         return jnp.mean(loss), jax.tree_util.tree_map(jnp.mean, metrics)
 
     (loss, metrics), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params)
-    gnorm = _global_norm(grads)
+    gnorm = global_norm(grads)
     scale = jnp.minimum(1.0, cfg.grad_clip_norm / jnp.maximum(gnorm, 1e-12))
     grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
     updates, opt_state = optimizer.update(grads, state.opt_state)
