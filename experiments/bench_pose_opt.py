@@ -20,17 +20,18 @@ same GPU call and puts its seconds beside the matching rows.
 
 Rooflines: each row gives its FLOP/s and bytes/s as fractions of the card's peaks (`ROOFLINES`,
 keyed by `jax.Device.device_kind`; an unknown device gets no fractions). FLOPs are counted
-analytically (`fused_energy.flops_per_point`: the matmuls, 2 per multiply-add; a value-and- gradient
+analytically (`fused_energy.flops_per_point`: the matmuls, 2 per multiply-add; a value-and-gradient
 step counts twice the forward, since the backward's input-gradient products have the forward's
 shapes and no weight gradient is formed, and for "pallas" what its gradient kernel computes, five
 times the blocks: `fused_energy.value_and_grad_flops_per_point`; remat's recomputation is not
-counted, it is overhead, not work). Bytes are XLA's own estimate (`compiled.cost_analysis()["bytes
-accessed"]`: operand and result bytes of every HLO op, cache-unaware) of one unchunked call: the
-energy call, or one value-and-gradient step of all starts times the iterations for a solve. The peak
-that applies is bf16 for "fused-bf16", TF32 for float32 at JAX's "default" matmul precision on a GPU
-and full float32 at "highest". Where both fractions exist, a row also says which resource bounds it
-at the peaks (`bound`: the larger of flops / peak FLOP/s and bytes / peak bytes/s, that time being
-`roofline_s`), a first profile of what limits it.
+counted, it is overhead, not work). Bytes are XLA's own estimate
+(`compiled.cost_analysis()["bytes accessed"]`: operand and result bytes of every HLO op,
+cache-unaware) of one unchunked call: the energy call, or one value-and-gradient step of all
+starts times the iterations for a solve. The peak that applies is bf16 for "fused-bf16", TF32
+for float32 at JAX's "default" matmul precision on a GPU and full float32 at "highest". Where
+both fractions exist, a row also says which resource bounds it at the peaks (`bound`: the larger
+of flops / peak FLOP/s and bytes / peak bytes/s, that time being `roofline_s`), a first profile
+of what limits it.
 
 The problem: an L-shaped cloud (no symmetry) P, query points at a pose T0 near it, target =
 pose_descriptor(P, T0); the cloud is then moved by a random rigid A and the optimiser must find

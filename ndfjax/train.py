@@ -301,35 +301,17 @@ def init_state(cfg: TrainConfig, optimizer: optim.Optimizer | None = None,
     key_init, key_run = jax.random.split(key)
     if params is None:
         params = occnet.init(key_init, cfg.net)
-    else:
-        check_params_match(params, cfg.net)
-        params = jax.tree.map(jnp.asarray, params)
+    else:  # the network's structure, shapes and dtypes, or a ValueError naming the first misfit
+        template = jax.eval_shape(lambda: occnet.init(key_init, cfg.net))
+        params = jax.tree.map(jnp.asarray, checkpoint.unflatten_like(
+            template, checkpoint.flatten_tree(params),
+            source=f"initial parameters for the network {cfg.net}"))
     return TrainState(
         params=params,
         opt_state=optimizer.init(params),
         step=jnp.zeros((), jnp.int32),
         key=jax.random.key_data(key_run),
     )
-
-
-def check_params_match(params: dict, net: occnet.OccNetConfig) -> None:
-    """Raises ValueError naming the first parameter whose path or shape differs from those of
-    `occnet.init(., net)`."""
-    def shapes(tree):
-        leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-        return {jax.tree_util.keystr(path): tuple(np.shape(a)) for path, a in leaves}
-
-    want = shapes(jax.eval_shape(lambda: occnet.init(jax.random.key(0), net)))
-    got = shapes(params)
-    missing, extra = sorted(want.keys() - got.keys()), sorted(got.keys() - want.keys())
-    if missing or extra:
-        raise ValueError(f"initial parameters do not fit the network {net}: missing "
-                         f"{missing[:3]}, unexpected {extra[:3]}; give the network flags of the "
-                         "weights (their config.json 'net').")
-    for k, shape in want.items():
-        if got[k] != shape:
-            raise ValueError(f"initial parameter {k} has shape {got[k]}, the network {net} "
-                             f"wants {shape}.")
 
 
 # --------------------------------------------------------------------------------------------
@@ -527,7 +509,7 @@ class RunOptions:
         The run's `start` log event records the config in force.
       init_params: a new run (nothing to resume) starts from these parameters instead of random
         ones, with a fresh optimiser at step 0: fine-tuning, e.g. the shipped weights on your
-        own meshes. They must be `cfg.net`'s network (`check_params_match`).
+        own meshes. They must be `cfg.net`'s network (structure, shapes, dtypes).
       init_from: where init_params came from, for the `start` log event.
     """
 

@@ -245,8 +245,6 @@ def test_program_flags_and_time_budget(tmp_path):
     assert "time_budget_stop" in events and events[-1] == "stop"
 
 
-
-
 def test_fine_tune_from_weights(tmp_path, capsys):
     """--init-weights: a new run starts from exported weights, with a fresh Adam at step 0, so
     its first step moves no parameter by more than the learning rate (Adam's first update is
