@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The evaluation on the GPU machine (16 CPU cores beside the GPU), files back under $OUT.
-# Usage (repo root there, carry [".whl", ".gl"]):
+# Usage (repo root there, carry [".whl", ".gl"]; WHL_DIR=DIR installs DIR/*.whl instead, e.g. a
+# copy of .whl without the wheels an evaluation does not import, to stay under the 64 MiB carry):
 #   bash scripts/gpu_eval.sh TIME_S "RUN1" ["RUN2" ...]
 # each RUN is the flags of one `python -m experiments.evaluate` call, e.g.
 #   bash scripts/gpu_eval.sh 580 "--task all --pose all --seeds 1" "--task mug --pose any --seeds 2"
@@ -15,7 +16,7 @@ if ls .gl/*.deb >/dev/null 2>&1; then  # EGL/GL loaders (docs: the device README
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
 fi
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target .site .whl/*.whl || exit 1
+  --target .site "${WHL_DIR:-.whl}"/*.whl || exit 1
 export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache  # one compilation serves every run
 total=$1; shift
