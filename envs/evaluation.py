@@ -271,6 +271,8 @@ class WorkerConfig:
       reobserve: re-observe the object in the hand after the lift and correct the place
         (envs/reobserve.py, default settings).
       sim_check: fields of envs.sim_check.SimCheckConfig; {} = the check off.
+      place_retry: retry a blocked place line from the task's retry approaches
+        (envs.policy_env.EpisodeConfig.place_retry).
     """
 
     n_cloud_points: int = 1500
@@ -283,6 +285,7 @@ class WorkerConfig:
     views_downscale: int = 0
     reobserve: bool = False
     sim_check: dict = dataclasses.field(default_factory=dict)
+    place_retry: bool = False
 
 
 def _sim_check_fields(cfg) -> dict:
@@ -367,7 +370,7 @@ def _execute(spec: TrialSpec, wcfg: WorkerConfig, obs: dict, sol, targets, rec) 
     ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(**wcfg.select),
                                     physical=wcfg.physical,
                                     reobserve=reobserve.ReobserveConfig() if wcfg.reobserve
-                                    else None)
+                                    else None, place_retry=wcfg.place_retry)
     inputs = policy_env.EpisodeInputs(
         obs["cloud"], *(None if sol is None else (sol["T_world_tcp_grasp"], sol["grasp_energy"],
                                                   sol["T_rel"], sol["place_energy"])))
@@ -533,6 +536,10 @@ class EvalConfig:
       approach_search: with sim_check, every place start is also simulated with each of the
         task's approach variants and executed with the chosen one's pre-place offset and
         release (envs/approach_search.py); off by default (the nominal approach).
+      place_retry: when the place line is blocked, back out and come in again from the task's
+        retry approaches before releasing where it stopped (envs.motions.place; tasks without
+        `place_retries` are unaffected). Result files written before this option existed ran
+        without it (`experiments.replay_trial.load_trial` reads them so).
     """
 
     task: str = "mug"
@@ -567,6 +574,7 @@ class EvalConfig:
     energy: str | None = None
     sim_check: bool = False
     approach_search: bool = False
+    place_retry: bool = False
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -761,7 +769,7 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
                         mcap_dir=cfg.log_mcap,
                         views_downscale=targets.downscale if cfg.method == "don" else 0,
                         reobserve=cfg.reobserve,
-                        sim_check=_sim_check_fields(cfg))
+                        sim_check=_sim_check_fields(cfg), place_retry=cfg.place_retry)
     with timer("observe"):
         obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     with timer("solve"):

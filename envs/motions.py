@@ -10,6 +10,7 @@ will do.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -74,10 +75,12 @@ class MotionConfig:
 
 
 class PhaseResult(NamedTuple):
-    """Outcome of one motion phase: success, and the named failure reason ("" on success)."""
+    """Outcome of one motion phase: success, the named failure reason ("" on success) and, for
+    a place with retries, each retry's (approach name, outcome) in order (`place`)."""
 
     success: bool
     reason: str
+    attempts: tuple[tuple[str, str], ...] = ()
 
 
 _OK = PhaseResult(True, "")
@@ -181,10 +184,46 @@ def lift(ex: Executor, height_m: float | None = None) -> PhaseResult:
     return _OK
 
 
+def _entry_failure(n_ok: int, q_pre: np.ndarray | None) -> str:
+    """The failure name of a place's `plan_entry` ("" when the pre-place pose and both lines,
+    place and retreat, are feasible)."""
+    if q_pre is None:
+        return "ik_preplace"
+    return "ik_place" if n_ok == 0 else "ik_retreat" if n_ok == 1 else ""
+
+
+def _line_blocked(ex: Executor, path) -> bool:
+    """Runs a planned straight line; True when the arm stopped short (tracking error)."""
+    return ex.move_joints(path.q_knots[1:], ex.cfg.line_speed_scale) > ex.cfg.track_tol_rad
+
+
+def _retry(ex: Executor, T_place: np.ndarray, T_retreat: np.ndarray, T_pre: np.ndarray,
+           offset_world: np.ndarray) -> tuple[bool, np.ndarray, str]:
+    """After a blocked place line: plan the approach from `T_place + offset_world`, and if it is
+    feasible back out along the blocked line to its pre-place pose `T_pre`, move to the new
+    pre-place pose and run the new line. Returns (still blocked, the pre-place pose now in use,
+    outcome): "placed", "place_blocked", "ik" (infeasible: nothing moved), "ik_backoff" /
+    "backoff_blocked" / "preplace_blocked" (the arm stopped on the way; the caller releases)."""
+    T_new = T_place.copy()
+    T_new[:3, 3] += offset_world
+    q_new, paths, n_ok = ex.plan_entry(T_new, [T_place, T_retreat], ex.finger_opening())
+    if _entry_failure(n_ok, q_new):
+        return True, T_pre, "ik"
+    ex.scene.data.ctrl[ex.idx.arm_ctrl] = ex.q_arm()  # stop pressing towards the blocked goal
+    r = move_line(ex, T_pre, "ik_backoff")
+    if not r.success:
+        return True, T_pre, r.reason
+    if ex.move_joints(q_new, ex.cfg.speed_scale) > ex.cfg.track_tol_rad:
+        return True, T_new, "preplace_blocked"
+    blocked = _line_blocked(ex, paths[0])
+    return blocked, T_new, "place_blocked" if blocked else "placed"
+
+
 def place(
     ex: Executor,
     T_world_tcp_place: np.ndarray,
     preplace_offset_world: np.ndarray | None = None,
+    retries: Sequence[tuple[str, np.ndarray]] = (),
 ) -> PhaseResult:
     """Go to the pre-place pose, straight line into the place pose, open, retreat.
 
@@ -193,31 +232,45 @@ def place(
         T_world_tcp_place: (4, 4) TCP pose at which the object is where the task wants it.
         preplace_offset_world: (3,) pre-place offset from the place pose (m, world); defaults to
             `cfg.preplace_offset_world`.
+        retries: (name, (3,) pre-place offset) pairs, e.g. a task's `Task.retry_approaches`:
+            when the place line is blocked (the held object met the fixture before the place
+            pose), back out along it and come in again from each of these pre-place offsets in
+            turn, until a line reaches the place pose. Each one tried is reported in
+            `PhaseResult.attempts` with its outcome (see `_retry`); one that is infeasible
+            moves nothing. Empty: no retry (the behaviour before retries existed).
 
     Failure reasons: "ik_preplace", "preplace_blocked", "ik_place", "place_blocked",
-    "ik_retreat", "retreat_blocked"; with `cfg.release_when_blocked`, a blocked place line gives
-    "place_blocked_released" (opened where it stopped, retreated) instead of "place_blocked".
+    "ik_retreat", "retreat_blocked"; with `cfg.release_when_blocked`, a place line still blocked
+    after the retries gives "place_blocked_released" (opened where it stopped, retreated)
+    instead of "place_blocked".
     """
     T_place = check_pose(T_world_tcp_place, "T_world_tcp_place")
     T_pre, (_, T_retreat) = place_waypoints(T_place, ex.cfg, preplace_offset_world)
     q_pre, paths, n_ok = ex.plan_entry(T_pre, [T_place, T_retreat], ex.finger_opening())
-    if q_pre is None:
-        return PhaseResult(False, "ik_preplace")
-    if n_ok == 0:
-        return PhaseResult(False, "ik_place")
-    if n_ok == 1:
-        return PhaseResult(False, "ik_retreat")
+    fail = _entry_failure(n_ok, q_pre)
+    if fail:
+        return PhaseResult(False, fail)
     if ex.move_joints(q_pre, ex.cfg.speed_scale) > ex.cfg.track_tol_rad:
         return PhaseResult(False, "preplace_blocked")
-    blocked = (ex.move_joints(paths[0].q_knots[1:], ex.cfg.line_speed_scale)
-               > ex.cfg.track_tol_rad)
+    blocked = _line_blocked(ex, paths[0])
+    attempts = []
+    for name, off in retries:
+        if not blocked:
+            break
+        blocked, T_pre, outcome = _retry(ex, T_place, T_retreat, T_pre, np.asarray(off))
+        attempts.append((str(name), outcome))
+        if outcome not in ("ik", "place_blocked"):
+            break  # placed, or stopped on the way back or to the new start: release there
+    attempts = tuple(attempts)
     if blocked and not ex.cfg.release_when_blocked:
-        return PhaseResult(False, "place_blocked")
+        return PhaseResult(False, "place_blocked", attempts)
     if blocked:  # hold the arm where it stopped instead of pressing on towards the goal
         ex.scene.data.ctrl[ex.idx.arm_ctrl] = ex.q_arm()
     ex.gripper(min(GRIPPER_OPEN_M, ex.finger_opening() + ex.cfg.release_extra_m))
     r = move_line(ex, offset_along_z(ex.T_world_tcp(), -ex.cfg.retreat_offset_m), "ik_retreat")
-    return PhaseResult(False, "place_blocked_released") if blocked and r.success else r
+    if blocked and r.success:
+        return PhaseResult(False, "place_blocked_released", attempts)
+    return PhaseResult(r.success, r.reason, attempts)
 
 
 class MotionResult(NamedTuple):

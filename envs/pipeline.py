@@ -108,6 +108,9 @@ class Choice(NamedTuple):
       T_world_obj_place: (4, 4) the object pose the place aims for (the teleport check's).
       preclose_m: each finger's opening of the first closing stage, metres.
       preplace_offset_world: (3,) pre-place offset from the place pose, world metres.
+      place_retries: (name, (3,) pre-place offset) pairs to come in again from when the place
+        line is blocked (envs.motions.place's `retries`; the task's `retry_approaches`); ()
+        for none.
     """
 
     T_world_tcp_grasp: np.ndarray
@@ -115,6 +118,7 @@ class Choice(NamedTuple):
     T_world_obj_place: np.ndarray
     preclose_m: float
     preplace_offset_world: np.ndarray
+    place_retries: tuple[tuple[str, np.ndarray], ...] = ()
 
 
 class ExecutionRules(NamedTuple):
@@ -219,7 +223,8 @@ def execute(scene: scene_lib.Scene, task: str | tasks.Task, choice: Choice,
     if reobserve is not None:
         choice, seen = reobserve(ex, choice)
         phase_done("reobserve")
-    p = robot.place(ex, choice.T_world_tcp_place, choice.preplace_offset_world)
+    p = robot.place(ex, choice.T_world_tcp_place, choice.preplace_offset_world,
+                    choice.place_retries)
     phase_done("place")
     unclean = rules.place_check_after_unclean_place and p.reason in _UNCLEAN_PLACE
     if not p.success and not unclean:

@@ -83,12 +83,16 @@ class EpisodeConfig:
         the scene's collision geoms).
       reobserve: the in-hand re-observation after the lift (envs/reobserve.py; physical
         episodes only); None: off, the place is executed as planned.
+      place_retry: when the place line is blocked, back out and come in again from the task's
+        retry approaches (`Task.retry_approaches`, envs.motions.place) before releasing where
+        it stopped; False: release where it stopped.
     """
 
     select: SelectConfig = dataclasses.field(default_factory=SelectConfig)
     physical: bool = True
     motion_overrides: tuple[tuple[str, Any], ...] = ()
     reobserve: reobserve.ReobserveConfig | None = None
+    place_retry: bool = False
 
     def motion(self, scene: scene_lib.Scene) -> robot.MotionConfig:
         """The episode's motion settings: `pipeline.motion_config` with POLICY_MOTION, then
@@ -170,8 +174,10 @@ def execute_and_check(scene: scene_lib.Scene, task: str, record: EpisodeRecord,
         preclose = (preclose_opening(sel.T_world_tcp_grasp, cloud_world, hand_boxes(scene.model))
                     if preclose_m is None else float(preclose_m))
         record.selection["preclose_m"] = preclose
+        retries = tasks.get(task).retry_approaches(scene.cfg) if cfg.place_retry else ()
         choice = pipeline.Choice(sel.T_world_tcp_grasp, sel.T_world_tcp_place,
-                                 sel.T_world_obj_place, preclose, _preplace(scene, task, sel))
+                                 sel.T_world_obj_place, preclose, _preplace(scene, task, sel),
+                                 retries)
         stage, truth = None, {}
         if cfg.reobserve is not None and cfg.physical:
             stage = reobserve.stage(cfg.reobserve, cloud_world,
@@ -269,6 +275,8 @@ def _record_outcome(record: EpisodeRecord, run: pipeline.Execution, teleport_rea
             if not phys.success:
                 record.failure_stage = failures.PLACE_MISS
                 record.detail = phys.reason + (" (place_blocked_released)" if released else "")
+    if run.place_motion is not None and run.place_motion.attempts:  # the place's retries
+        record.selection["place_attempts"] = [list(a) for a in run.place_motion.attempts]
     record.success_teleport = bool(record.grasp_success and record.place_success_teleport)
     record.success_teleport_lax = bool(record.grasp_success and
                                        record.place_success_teleport_lax)

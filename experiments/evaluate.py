@@ -7,7 +7,7 @@
         [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
         [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights] \
         [--policy-set grasp_opt.n_starts=16 ...] \
-        [--reobserve on|off] \
+        [--reobserve on|off] [--place-retry on|off] \
         [--energy reference|fused|fused-bf16]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
@@ -173,6 +173,9 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     p.add_argument("--reobserve", default="off", choices=("on", "off"),
                    help="after the lift, re-observe the object in the hand and correct the "
                         "place (envs/reobserve.py; default off)")
+    p.add_argument("--place-retry", default="off", choices=("on", "off"),
+                   help="when the place line is blocked, back out and come in again from the "
+                        "task's retry approaches (the mug's; envs.motions.place; default off)")
     p.add_argument("--energy", default=None, choices=("reference", "fused", "fused-bf16"),
                    help="how the solve computes pose energies (default: the preset's, the "
                         "reference; give other runs their own --tag; BENCHMARKS.md)")
@@ -221,7 +224,8 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
         up_axis=a.up_axis, method=a.method, don_weights=a.don_weights, layers=a.layers,
         query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
         policy_set=tuple(a.policy_set), reobserve=a.reobserve == "on", energy=a.energy,
-        sim_check=a.sim_check == "on", approach_search=a.approach_search == "on")
+        sim_check=a.sim_check == "on", approach_search=a.approach_search == "on",
+        place_retry=a.place_retry == "on")
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

@@ -53,6 +53,8 @@ class PickPlaceConfig:
       compile_cache: folder of JAX's persistent compilation cache, or "" / "off" to leave JAX as
         it is (`experiments.compile_cache`; the command line's default is
         `compile_cache.default_dir()`).
+      place_retry: when the place line is blocked, back out and come in again from the task's
+        retry approaches (envs.policy_env.EpisodeConfig.place_retry; the mug's).
     """
 
     tasks: tuple[str, ...] = dataclasses.field(default_factory=lambda: _paper_tasks())
@@ -65,6 +67,7 @@ class PickPlaceConfig:
     select: bool = True
     max_ik_checks: int = 24
     compile_cache: str = ""
+    place_retry: bool = False
 
     def __post_init__(self):
         from envs import tasks  # (MuJoCo: imported when a config is made, not at import time)
@@ -109,7 +112,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
         rec.timings["targets"] = t_targets
         mcap = out / f"pick_place_{task}.mcap"
         ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(
-            enabled=cfg.select, max_ik_checks=cfg.max_ik_checks))
+            enabled=cfg.select, max_ik_checks=cfg.max_ik_checks), place_retry=cfg.place_retry)
         policy_env.run_episode(scene, task, params, net_cfg, policy_cfg, targets, T0,
                                policy.trial_key(cfg.seed, 0), record=rec, episode_cfg=ecfg,
                                mcap_path=mcap)
@@ -147,12 +150,16 @@ def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
                    help="weights folder, or a shipped name: shipped (default) or rich")
     p.add_argument("--demos-root", default="")
     p.add_argument("--no-select", action="store_true")
+    p.add_argument("--place-retry", default="off", choices=("on", "off"),
+                   help="retry a blocked place line from the task's retry approaches "
+                        "(default off; docs/POLICY.md)")
     compile_cache.add_argument(p)
     a = p.parse_args(argv)
     try:
         return PickPlaceConfig(tasks=tuple(a.tasks), preset=a.preset, seed=a.seed, pose=a.pose,
                                out_dir=a.out_dir, weights=a.weights, demos_root=a.demos_root,
-                               select=not a.no_select, compile_cache=a.compile_cache)
+                               select=not a.no_select, compile_cache=a.compile_cache,
+                               place_retry=a.place_retry == "on")
     except ValueError as err:
         p.error(str(err))
 

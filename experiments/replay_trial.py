@@ -34,7 +34,8 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
     if not path.is_file():
         raise SystemExit(f"{path} does not exist; run python -m experiments.evaluate first")
     payload = evaluation.read_results(path)
-    cfg = evaluation.EvalConfig(**{**payload["config"],
+    # Files written before an option existed ran without it: read them so, whatever its default.
+    cfg = evaluation.EvalConfig(**{"place_retry": False, **payload["config"],
                                    "meshes": tuple(payload["config"].get("meshes", ()))})
     recs = {r["trial"]: r for r in payload["records"]}
     if trial not in recs:
@@ -140,7 +141,8 @@ def replay(cfg: evaluation.EvalConfig, rec: dict, mcap_path: str = "", on_phase=
 
     ecfg = policy_env.EpisodeConfig(
         physical=cfg.physical,
-        reobserve=reobserve.ReobserveConfig() if cfg.reobserve else None)
+        reobserve=reobserve.ReobserveConfig() if cfg.reobserve else None,
+        place_retry=cfg.place_retry)
     log = robot.TrajectoryLog() if mcap_path else None
     policy_env.execute_and_check(scene, cfg.task, new, sel, ecfg, T0, cloud, log,
                                  on_phase=phase,

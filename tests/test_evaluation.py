@@ -579,3 +579,26 @@ def test_paired_counts_discordant_trials_and_refuses_other_trials(tmp_path, caps
     with pytest.raises(SystemExit):  # an odd number of files is refused (argparse: status 2)
         compare_runs.main(paths[:1])
     assert "in pairs" in capsys.readouterr().err
+
+
+def test_place_retry_replays_a_blocked_dev_trial_with_its_retries():
+    """Development seed 0, upright mug, trial 1 (committed results; its handle met the peg and
+    the recorded policy released there): replayed with `place_retry` off the release happens
+    where the line stopped and no retry is recorded (the old files read as off); on, the line
+    backs out and the task's first retry approaches are tried, in order, and recorded. Asserts
+    the attempts, not the hang: physics differ in the last bits between CPUs."""
+    import dataclasses as dc
+
+    from envs import tasks as tasks_lib
+    from experiments import replay_trial
+
+    js = (pathlib.Path(__file__).resolve().parents[1] / "results" / "eval_v3_seed0"
+          / "eval_mug_upright.json")
+    cfg, rec = replay_trial.load_trial(js, 1)
+    assert cfg.place_retry is False  # written before the option existed
+    off, _ = replay_trial.replay(cfg, rec, render_frames=False)
+    assert "place_blocked_released" in off.detail and "place_attempts" not in off.selection
+    on, _ = replay_trial.replay(dc.replace(cfg, place_retry=True), rec, render_frames=False)
+    names = [a[0] for a in on.selection["place_attempts"]]
+    assert names == list(tasks_lib.get("mug").place_retries[:len(names)]) and names
+    assert all(o in ("ik", "place_blocked") for _, o in on.selection["place_attempts"][:-1])

@@ -290,3 +290,98 @@ def test_collision_limit_keeps_the_hand_above_the_table(box_scene):
             dist = mujoco.mj_geomDistance(m, d, int(a), int(b), 0.1, fromto)
             assert dist > 0.0, (a, b, dist)
     assert robot.solve_ik(m, T, idx.q_home, robot.IKConfig()).success
+
+
+def _held_box_at_shelf(box_scene, release_when_blocked=True):
+    """The box grasped from the top and lifted, and the TCP pose that sets it on the shelf."""
+    from envs import scene as scene_mod
+
+    scene_mod.reset_to_home(box_scene)
+    T_obj = scene_mod.get_object_pose(box_scene)
+    T_grasp = _top_grasp(T_obj, 0.10)
+    T_obj_place = np.eye(4)
+    T_obj_place[:3, 3] = scene_mod.SHELF_POS_WORLD
+    cfg = robot.MotionConfig(ik=robot.ik_config_for_scene(box_scene),
+                             release_when_blocked=release_when_blocked)
+    ex = robot.Executor(box_scene, cfg)
+    assert robot.grasp(ex, T_grasp).success
+    assert robot.lift(ex).success
+    return ex, T_obj_place @ np.linalg.inv(T_obj) @ T_grasp
+
+
+class _ScriptedExecutor:
+    """The executor interface `robot.place` uses, with scripted outcomes: `blocked_lines[k]` says
+    whether the k-th straight line stops short (tracking error); plans always succeed unless
+    their pre-place pose is in `infeasible`. Records every line's goal and every free move."""
+
+    def __init__(self, blocked_lines, infeasible=()):
+        self.cfg = robot.MotionConfig(release_when_blocked=True)
+        self.blocked = list(blocked_lines)
+        self.infeasible = [np.asarray(p) for p in infeasible]
+        self.calls = []
+        self.scene = type("S", (), {"data": type("D", (), {"ctrl": np.zeros(9)})()})()
+        self.idx = type("I", (), {"arm_ctrl": np.arange(7)})()
+
+    def plan_entry(self, T_start, goals, finger_m):
+        if any(np.allclose(T_start[:3, 3], p) for p in self.infeasible):
+            return None, [], 0
+        self.calls.append(("plan", T_start[:3, 3].round(3).tolist()))
+        path = type("P", (), {"q_knots": np.zeros((2, 7)), "success": True})()
+        return np.zeros(7), [path, path], 2
+
+    def line(self, T_goal):
+        self.calls.append(("line_to", T_goal[:3, 3].round(3).tolist()))
+        # three knots, so that move_joints tells these lines (back-off, retreat) from the
+        # planned place lines (two knots)
+        return type("P", (), {"q_knots": np.zeros((3, 7)), "success": True})()
+
+    def move_joints(self, q_knots, speed_scale):
+        if speed_scale == self.cfg.line_speed_scale and len(np.atleast_2d(q_knots)) == 1 \
+                and self.blocked:
+            return 1.0 if self.blocked.pop(0) else 0.0  # a planned place line
+        return 0.0
+
+    def q_arm(self):
+        return np.zeros(7)
+
+    def finger_opening(self):
+        return 0.01
+
+    def gripper(self, opening_m):
+        self.calls.append(("open", round(opening_m, 3)))
+
+    def T_world_tcp(self):
+        return np.eye(4)
+
+
+def test_place_retries_back_out_along_the_blocked_line_and_stop_at_the_first_that_places():
+    """Control flow of the retries on a scripted executor (exact: no physics): a blocked line
+    backs out to the pre-place pose it came from, the next retry is planned and run from its own
+    pre-place pose, infeasible retries move nothing, and the first line that gets through ends
+    the retries; with every line blocked the object is released where the last one stopped."""
+    T_place = np.eye(4)
+    a, b, c = np.array([0.1, 0, 0]), np.array([0, 0.1, 0]), np.array([0, 0, 0.1])
+    retries = (("a", a), ("b", b), ("c", c))
+    ex = _ScriptedExecutor([True, True, False], infeasible=[a])
+    r = robot.place(ex, T_place, np.array([0.0, 0.0, 0.2]), retries)
+    assert (r.success, r.attempts) == (True, (("a", "ik"), ("b", "place_blocked"),
+                                              ("c", "placed")))
+    lines = [x[1] for x in ex.calls if x[0] == "line_to"]
+    # back out to the nominal pre-place (0, 0, 0.2), then from b's, then the retreat
+    assert lines[:2] == [[0.0, 0.0, 0.2], [0.0, 0.1, 0.0]], ex.calls
+    ex = _ScriptedExecutor([True] * 4)
+    r = robot.place(ex, T_place, np.array([0.0, 0.0, 0.2]), retries)
+    assert (r.reason, [x[1] for x in r.attempts]) == ("place_blocked_released",
+                                                      ["place_blocked"] * 3)
+    ex = _ScriptedExecutor([True])
+    r = robot.place(ex, T_place, np.array([0.0, 0.0, 0.2]))
+    assert (r.reason, r.attempts) == ("place_blocked_released", ())
+
+
+def test_an_unblocked_place_tries_no_retry(box_scene):
+    """A place line that reaches its pose (the box on the shelf, from 10 cm above) tries none of
+    the retries it is given and reports no attempts."""
+    ex, T_place = _held_box_at_shelf(box_scene)
+    retries = (("from_side", np.array([0.0, 0.1, 0.1])),)
+    r = robot.place(ex, T_place, np.array([0.0, 0.0, 0.10]), retries)
+    assert (r.success, r.attempts) == (True, ())

@@ -158,3 +158,21 @@ def test_no_code_outside_the_task_modules_branches_on_a_task_name():
                     hits.append(f"{path.relative_to(_ROOT)}:{i}: {line.strip()}")
     assert not hits, "branch on a task outside envs/tasks/ (use the Task's attributes):\n" + \
         "\n".join(hits)
+
+
+def test_place_retries_name_pre_place_variants_of_the_task():
+    """The mug's retries resolve to its approach variants' pre-place offsets (the same arrays);
+    the shelf tasks have none; an unknown name, or a variant that moves the release, is refused
+    with a message naming the task."""
+    cfg = scene_lib.SceneConfig()
+    mug = tasks.get("mug")
+    by_name = {v.name: v for v in mug.variants(cfg)}
+    got = mug.retry_approaches(cfg)
+    assert [n for n, _ in got] == list(mug.place_retries) and got
+    for name, off in got:
+        np.testing.assert_array_equal(off, by_name[name].preplace_offset_world)
+    assert tasks.get("bowl").retry_approaches(cfg) == ()
+    with pytest.raises(ValueError, match="'mug'.*not one of its approach variants"):
+        dataclasses.replace(mug, place_retries=("sideways",)).retry_approaches(cfg)
+    with pytest.raises(ValueError, match="moves the release"):
+        dataclasses.replace(mug, place_retries=("release_lower_4mm",)).retry_approaches(cfg)

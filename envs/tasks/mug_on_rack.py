@@ -39,6 +39,11 @@ MUG_VARIANT_TILT_DEG = 20.0
 MUG_VARIANT_ABOVE_M = 0.02
 MUG_VARIANT_DEEPER_M = 0.008
 MUG_VARIANT_LOWER_M = 0.004
+# When the place line is blocked (the handle met the peg short of the place pose), come in again
+# from these approach variants in turn (envs.motions.place). Chosen on development seed 0:
+# replaying the 95 upright-mug trials of results/eval_v3_seed0 (docs/POLICY.md, "Retrying a
+# blocked place").
+MUG_PLACE_RETRIES = ("tilt_left_20deg", "tilt_down_20deg", "above_2cm")
 
 
 def mug_place_pose(params: shapes.ShapeParams, com_obj: np.ndarray | None = None,
@@ -157,4 +162,4 @@ TASK = Task(
     expert_plans=expert_plans, preplace_offset_world=preplace_offset_world,
     view=CameraView(lookat_above_fixture_m=0.2, azimuth_deg=200.0),
     start_spin_in_arbitrary=True, keypoints=keypoints.mug_keypoints,
-    approach_variants=approach_variants)
+    approach_variants=approach_variants, place_retries=MUG_PLACE_RETRIES)

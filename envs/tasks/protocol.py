@@ -117,6 +117,9 @@ class Task:
       approach_variants: approach_variants(scene_cfg) -> tuple of ApproachVariant, the first the
         nominal one (`preplace_offset_world`, no release shift): the approaches and releases that
         the simulated approach search tries (None: the nominal one only; `variants`).
+      place_retries: names of approach variants (pre-place offsets only, no release shift) to
+        come in again from, in order, when the place line is blocked (`retry_approaches`,
+        envs.motions.place); () for none.
     """
 
     name: str
@@ -131,6 +134,7 @@ class Task:
     start_spin_in_arbitrary: bool
     keypoints: Callable[[Any], tuple[tuple[str, ...], np.ndarray]]
     approach_variants: Callable[[Any], tuple[ApproachVariant, ...]] | None = None
+    place_retries: tuple[str, ...] = ()
 
     def variants(self, scene_cfg) -> tuple[ApproachVariant, ...]:
         """The approach variants of a scene: `approach_variants`, or only the nominal one.
@@ -149,3 +153,25 @@ class Task:
                              "approach (preplace_offset_world, no release shift); fix its module "
                              "in envs/tasks/")
         return out
+
+    def retry_approaches(self, scene_cfg) -> tuple[tuple[str, np.ndarray], ...]:
+        """(name, (3,) pre-place offset) of each of `place_retries`, in order (the `retries` of
+        envs.motions.place).
+
+        Raises:
+          ValueError: a name is not one of the task's variants, or names one with a release
+            shift (a retry changes only where the line comes from).
+        """
+        by_name = {v.name: v for v in self.variants(scene_cfg)}
+        out = []
+        for name in self.place_retries:
+            v = by_name.get(name)
+            if v is None:
+                raise ValueError(f"task {self.name!r}: place retry {name!r} is not one of its "
+                                 f"approach variants {sorted(by_name)}; fix its module in "
+                                 "envs/tasks/")
+            if np.any(v.release_shift_world):
+                raise ValueError(f"task {self.name!r}: place retry {name!r} moves the release; "
+                                 "retries may change only the pre-place offset")
+            out.append((name, np.asarray(v.preplace_offset_world, np.float64)))
+        return tuple(out)
