@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -44,9 +45,15 @@ def main(argv=None) -> list[dict]:
     wcfg = evaluation.WorkerConfig(n_cloud_points=_cloud_points(cfg),
                                    render_backend=cfg.render_backend)
     obs, _ = policy_env.observe(scene, evaluation._render_cfg(wcfg), evaluation._render_seed(spec))
+    t0 = time.perf_counter()
+
+    def progress(what):  # where the time goes, even if a time box stops the run
+        print(f"[{time.perf_counter() - t0:7.1f} s] {what}", file=sys.stderr, flush=True)
+
     net_cfg, params = ndfjax.load_pretrained()
     base = sim_check.SimCheckConfig(max_boxes=a.max_boxes, settle_s=a.settle_s)
     obj = sim_check.reconstruct_object(params, net_cfg, np.asarray(obs.points_world), base)
+    progress(f"reconstructed the object: {len(obj.pieces)} convex pieces")
     T_rel = np.asarray(rec["poses"]["T_world_obj_place"]) @ np.linalg.inv(T0)
     T = np.repeat((T_rel @ obj.T_world_body)[None], a.k, axis=0)
     T[1:, :3, 3] += np.random.default_rng(0).uniform(-0.01, 0.01, (a.k - 1, 3))
@@ -56,11 +63,14 @@ def main(argv=None) -> list[dict]:
         c = dataclasses.replace(base, backend=backend)
         cm = sim_check.build_model(scene.cfg, cfg.task, obj, c,
                                    c.max_boxes if backend == "mjx" else None)
+        progress(f"{backend}: model built")
         times, outs = [], None
-        for _ in range(2 if backend == "mjx" else 1):
+        for i in range(2 if backend == "mjx" else 1):
             t = time.perf_counter()
             outs = sim_check.simulate(cm, T, approach, scene.cfg, cfg.task, c)
             times.append(time.perf_counter() - t)
+            progress(f"{backend}: call {i + 1} of {a.k} candidates took {times[-1]:.1f} s"
+                     + (" (compiles)" if backend == "mjx" and i == 0 else ""))
         row = {"backend": backend, "k": a.k, "n_boxes": len(obj.pieces),
                "padded_to": c.max_boxes if backend == "mjx" else len(obj.pieces),
                "sim_s_each": c.settle_s + c.approach_s, "first_call_s": times[0],
