@@ -192,6 +192,11 @@ def _entry_failure(n_ok: int, q_pre: np.ndarray | None) -> str:
     return "ik_place" if n_ok == 0 else "ik_retreat" if n_ok == 1 else ""
 
 
+def _hold_arm(ex: Executor) -> None:
+    """Command the arm to where it is: it stops pressing towards a goal it could not reach."""
+    ex.scene.data.ctrl[ex.idx.arm_ctrl] = ex.q_arm()
+
+
 def _line_blocked(ex: Executor, path) -> bool:
     """Runs a planned straight line; True when the arm stopped short (tracking error)."""
     return ex.move_joints(path.q_knots[1:], ex.cfg.line_speed_scale) > ex.cfg.track_tol_rad
@@ -209,7 +214,7 @@ def _retry(ex: Executor, T_place: np.ndarray, T_retreat: np.ndarray, T_pre: np.n
     q_new, paths, n_ok = ex.plan_entry(T_new, [T_place, T_retreat], ex.finger_opening())
     if _entry_failure(n_ok, q_new):
         return True, T_pre, "ik"
-    ex.scene.data.ctrl[ex.idx.arm_ctrl] = ex.q_arm()  # stop pressing towards the blocked goal
+    _hold_arm(ex)
     r = move_line(ex, T_pre, "ik_backoff")
     if not r.success:
         return True, T_pre, r.reason
@@ -264,8 +269,8 @@ def place(
     attempts = tuple(attempts)
     if blocked and not ex.cfg.release_when_blocked:
         return PhaseResult(False, "place_blocked", attempts)
-    if blocked:  # hold the arm where it stopped instead of pressing on towards the goal
-        ex.scene.data.ctrl[ex.idx.arm_ctrl] = ex.q_arm()
+    if blocked:
+        _hold_arm(ex)
     ex.gripper(min(GRIPPER_OPEN_M, ex.finger_opening() + ex.cfg.release_extra_m))
     r = move_line(ex, offset_along_z(ex.T_world_tcp(), -ex.cfg.retreat_offset_m), "ik_retreat")
     if blocked and r.success:

@@ -29,8 +29,9 @@ number with less work and less memory, for the optimiser's forward and backward 
 The Pallas kernel (`ndfjax.pallas_energy`, impl "pallas") is the other route: the forward pass
 with a tile's activations on chip, at twice the matmul FLOPs (two passes over the decoder, since
 with the "l1" metric the 2c+1 + d (1 + n_blocks) activations of a point, 2049 floats, must all
-exist before the norm and a tile of them does not fit on chip); its backward pass is this
-module's. Checked on the CPU in interpret mode; not yet measured on a GPU (BENCHMARKS.md).
+exist before the norm and a tile of them does not fit on chip), and its pose gradient as a
+second kernel; any other gradient is this module's. Checked on the CPU in interpret mode; on an
+H200 (session 12, BENCHMARKS.md) float32 exceeds shared memory and bf16 is slower than "fused".
 
 `EnergyConfig` selects the implementation (`PolicyConfig.energy`); the default is the reference,
 unchanged until the GPU measurements say otherwise.

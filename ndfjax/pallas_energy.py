@@ -18,8 +18,10 @@ backward sweep; 4 x the block FLOPs of the second pass). `pallas_pose_energies` 
 that uses it whenever only the poses are differentiated (the pose optimiser), so one launch per
 iteration gives energies and gradients; differentiating the network or the latent falls back to
 the XLA fused backward pass. `interpret=True` runs the kernels on any backend (the CPU tests
-compare them with `fields.pose_energy` and its gradient); on a GPU they lower through Triton and
-have not been measured yet (`python -m experiments.bench_pose_opt --variants fused,pallas`).
+compare them with `fields.pose_energy` and its gradient); on a GPU they lower through Triton.
+Measured on an H200 (`python -m experiments.bench_pose_opt --variants fused,pallas`; BENCHMARKS.md,
+session 12): in float32 each d x d weight, staged whole, exceeds the shared memory (any tile);
+in bf16 the energy kernel runs and is 4.6 times slower than `fused_energy`'s.
 Metric "l1" or "l2", layers "all" only (the paper's and the default).
 """
 
