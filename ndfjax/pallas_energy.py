@@ -20,8 +20,10 @@ iteration gives energies and gradients; differentiating the network or the laten
 the XLA fused backward pass. `interpret=True` runs the kernels on any backend (the CPU tests
 compare them with `fields.pose_energy` and its gradient); on a GPU they lower through Triton.
 Measured on an H200 (`python -m experiments.bench_pose_opt --variants fused,pallas`; BENCHMARKS.md,
-session 12): in float32 each d x d weight, staged whole, exceeds the shared memory (any tile);
-in bf16 the energy kernel runs and is 4.6 times slower than `fused_energy`'s.
+session 12): in float32 each d x d weight, staged whole, exceeded the shared memory (any tile);
+in bf16 the energy kernel ran 4.6 times slower than `fused_energy`'s. Since then the weights
+enter in the precision's dtype and each product loads its weight in slices of at most
+WEIGHT_SLICE_BYTES (not yet measured on a GPU).
 Metric "l1" or "l2", layers "all" only (the paper's and the default).
 """
 
@@ -38,6 +40,11 @@ from ndfjax import fields, fused_energy
 from ndfjax.occnet import Latent, OccNetConfig
 
 DEFAULT_TILE = 64  # query points per program
+# The most bytes of one decoder weight a matmul loads at a time: each d x d product is split
+# along its inner dimension into power-of-two slices of at most this size (`_k_parts`). Session
+# 12 (H200, BENCHMARKS.md): a whole 256 x 256 float32 weight (262,144 bytes) exceeded the
+# 232,448 bytes of shared memory Triton may use, at every tile size.
+WEIGHT_SLICE_BYTES = 65536
 
 
 def _unpack(refs, n_blocks):
@@ -50,13 +57,31 @@ def _unpack(refs, n_blocks):
     return vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs
 
 
-def _dot_fn(bf16):
+def _k_parts(d_in: int, d_out: int, itemsize: int, slice_bytes: int) -> int:
+    """Power-of-two number of slices of a (d_in, d_out) weight along d_in, each at most
+    `slice_bytes` where d_in allows (a slice keeps at least one row)."""
+    parts = 1
+    while d_in // parts * d_out * itemsize > slice_bytes and d_in % (2 * parts) == 0:
+        parts *= 2
+    return parts
+
+
+def _dot_fn(bf16, k_parts):
+    """a (T, d_in) @ w_ref (d_in, d_out), summed over `k_parts` slices of d_in (the activation
+    split with lax.split, the weight read a slice at a time); bf16: the weights are bf16
+    already (`_launch`), the activation is cast, the products accumulate in float32."""
     def dot(a, w_ref):
-        w = w_ref[...]
         if bf16:
-            return jnp.dot(a.astype(jnp.bfloat16), w.astype(jnp.bfloat16),
-                           preferred_element_type=jnp.float32)
-        return jnp.dot(a, w)
+            a = a.astype(jnp.bfloat16)
+        out_type = jnp.float32 if bf16 else None
+        if k_parts == 1:
+            return jnp.dot(a, w_ref[...], preferred_element_type=out_type)
+        kc = w_ref.shape[0] // k_parts
+        out = None
+        for k, a_k in enumerate(jnp.split(a, k_parts, axis=1)):
+            term = jnp.dot(a_k, w_ref[k * kc:(k + 1) * kc, :], preferred_element_type=out_type)
+            out = term if out is None else out + term
+        return out
     return dot
 
 
@@ -97,7 +122,7 @@ def _term_fns(metric):
     return (lambda e: e * e), (lambda e: 2.0 * e)
 
 
-def _kernel(*refs, n_blocks, metric, bf16):
+def _kernel(*refs, n_blocks, metric, bf16, k_parts):
     """One tile. refs: x, y, z (T, 1); z rows zx, zy, zz (1, c); z_inv (1, c); w_p2 (1, d); A
     rows ax, ay, az (1, d); b_in (1, d); per block W0 (d, d), b0 (1, d), W1, b1; targets t0
     (T, 1), tz, tzi (T, c), tn_0..tn_n (T, d); then the output (T, 1) of per-point sums. Every
@@ -105,7 +130,7 @@ def _kernel(*refs, n_blocks, metric, bf16):
     vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs = _unpack(refs, n_blocks)
     x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = vals
     out_ref = refs[-1]
-    dot = _dot_fn(bf16)
+    dot = _dot_fn(bf16, k_parts)
     phi = _term_fns(metric)[0]
     p2, zp, net = _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in)
     inv = _inv_norm(p2, zp, zinv, net, blocks, dot)  # first pass: the norm
@@ -119,7 +144,7 @@ def _kernel(*refs, n_blocks, metric, bf16):
     out_ref[...] = total
 
 
-def _grad_kernel(*refs, n_blocks, metric, bf16):
+def _grad_kernel(*refs, n_blocks, metric, bf16, k_parts):
     """One tile's per-point sums S and their gradients dS/dx, dS/dy, dS/dz, in two passes.
 
     The first pass is the norm. The second carries, beside each layer's activation a, its
@@ -132,7 +157,7 @@ def _grad_kernel(*refs, n_blocks, metric, bf16):
     vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs = _unpack(refs, n_blocks)
     x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = vals
     s_ref, gx_ref, gy_ref, gz_ref = refs[-4:]
-    dot = _dot_fn(bf16)
+    dot = _dot_fn(bf16, k_parts)
     phi, dphi = _term_fns(metric)
     p2, zp, net = _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in)
     inv = _inv_norm(p2, zp, zinv, net, blocks, dot)
@@ -181,9 +206,12 @@ def _targets(target: jax.Array, cfg: OccNetConfig, q_pad: int) -> list:
 
 
 def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, metric,
-            precision, tile, interpret):
-    """Runs `kernel` over (pose, tile) programs; returns its n_out (B, Q) per-point outputs."""
-    folded = fused_energy._fold(params, cfg, latent, "float32")  # bf16: cast in the kernel
+            precision, tile, interpret, slice_bytes):
+    """Runs `kernel` over (pose, tile) programs; returns its n_out (B, Q) per-point outputs.
+    The decoder weights enter in the precision's dtype (bf16: cast here, not in the kernel)."""
+    folded = fused_energy._fold(params, cfg, latent, precision)
+    W = folded.blocks[0][0] if folded.blocks else None
+    k_parts = 1 if W is None else _k_parts(*W.shape, W.dtype.itemsize, slice_bytes)
     n_q = query_pts_q.shape[0]
     q_pad = math.ceil(n_q / tile) * tile
     p = jax.vmap(lambda T: fused_energy.network_points(cfg, latent, T, query_pts_q))(T_batch)
@@ -206,7 +234,7 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
     point_spec = pl.BlockSpec((None, tile, 1), lambda i, j: (i, j, 0))
     out = pl.pallas_call(
         functools.partial(kernel, n_blocks=cfg.n_decoder_blocks, metric=metric,
-                          bf16=precision == "bf16"),
+                          bf16=precision == "bf16", k_parts=k_parts),
         out_shape=[jax.ShapeDtypeStruct((n_b, q_pad, 1), p.dtype)] * n_out,
         grid=(n_b, q_pad // tile),
         in_specs=[point_spec] * 3 + [whole(a) for a in consts] + [per_point(a) for a in targets],
@@ -219,20 +247,22 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
 def point_sums(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
                query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
                precision: str = "float32", tile: int = DEFAULT_TILE,
-               interpret: bool = False) -> jax.Array:
+               interpret: bool = False,
+               weight_slice_bytes: int = WEIGHT_SLICE_BYTES) -> jax.Array:
     """(B, Q) per-point sums of the distance terms of B poses (the energy before its mean)."""
     return _launch(_kernel, 1, params, cfg, latent, T_batch, query_pts_q, target, metric,
-                   precision, tile, interpret)[0]
+                   precision, tile, interpret, weight_slice_bytes)[0]
 
 
 def point_sums_and_grads(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
                          query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
                          precision: str = "float32", tile: int = DEFAULT_TILE,
-                         interpret: bool = False) -> tuple[jax.Array, jax.Array]:
+                         interpret: bool = False, weight_slice_bytes: int = WEIGHT_SLICE_BYTES
+                         ) -> tuple[jax.Array, jax.Array]:
     """(B, Q) per-point sums, and (B, Q, 3) their gradients with respect to the points in the
     network's frame (`fused_energy.network_points`), from one launch of `_grad_kernel`."""
     s, gx, gy, gz = _launch(_grad_kernel, 4, params, cfg, latent, T_batch, query_pts_q, target,
-                            metric, precision, tile, interpret)
+                            metric, precision, tile, interpret, weight_slice_bytes)
     return s, jnp.stack([gx, gy, gz], axis=-1)
 
 

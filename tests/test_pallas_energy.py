@@ -149,3 +149,38 @@ def test_gradient_kernel_bf16_close_to_float32():
     g32, g16 = grad("float32"), grad("bf16")
     np.testing.assert_allclose(g16, g32, rtol=0, atol=_TOL_BF16_REL * np.max(np.abs(g32)))
     assert np.any(g16 != g32)
+
+
+def test_weight_slices_are_powers_of_two_within_the_byte_budget():
+    """A 256 x 256 float32 weight (262,144 bytes, over the H200's shared memory) loads in 4
+    slices of 64 KiB, bf16 in 2; a weight within the budget whole; a d_in that cannot be halved
+    any more stops the halving (a slice keeps at least one row)."""
+    assert pallas_energy._k_parts(256, 256, 4, pallas_energy.WEIGHT_SLICE_BYTES) == 4
+    assert pallas_energy._k_parts(256, 256, 2, pallas_energy.WEIGHT_SLICE_BYTES) == 2
+    assert pallas_energy._k_parts(16, 16, 8, 10**6) == 1
+    assert pallas_energy._k_parts(6, 1000, 4, 1) == 2  # 6 -> 3 rows, odd: no further halving
+
+
+@pytest.mark.parametrize("metric", fields.METRICS)
+def test_split_weight_matmuls_give_the_unsplit_sums_and_gradients(metric):
+    """The tiny net's 16 x 16 float64 weights (2,048 bytes) forced into 4 and 16 slices: the
+    per-point sums and pose gradients of both kernels equal the unsplit ones to float64
+    rounding (the same products summed in another order), and the sums the reference's."""
+    with jax.enable_x64(True):
+        params, latent, query_q, target, _ = _problem(jnp.float64, "all", n_query=_N_QUERY)
+        T = _poses(jnp.float64, n=3, seed=7)
+        kw = dict(metric=metric, tile=_TILE, interpret=True)
+        whole = pallas_energy.point_sums(params, _CFG, latent, T, query_q, target, **kw)
+        s0, g0 = pallas_energy.point_sums_and_grads(params, _CFG, latent, T, query_q, target,
+                                                    **kw)
+        for slice_bytes in (512, 128):  # 4 and 16 slices of the 16 rows
+            split = pallas_energy.point_sums(params, _CFG, latent, T, query_q, target,
+                                             weight_slice_bytes=slice_bytes, **kw)
+            np.testing.assert_allclose(split, whole, rtol=_TOL_F64, atol=0)
+            s, g = pallas_energy.point_sums_and_grads(params, _CFG, latent, T, query_q, target,
+                                                      weight_slice_bytes=slice_bytes, **kw)
+            np.testing.assert_allclose(s, s0, rtol=_TOL_F64, atol=0)
+            np.testing.assert_allclose(g, g0, rtol=0, atol=_TOL_F64 * np.max(np.abs(g0)))
+        ref = fields.batched_pose_energy(params, _CFG, latent, T, query_q, target, metric, "all")
+        scale = 1.0 / target.size if metric == "l1" else 1.0 / target.shape[0]
+        np.testing.assert_allclose(np.sum(whole, axis=1) * scale, ref, rtol=_TOL_F64)
