@@ -48,10 +48,24 @@ def row_label(cfg: dict) -> str:
         parts.append("simcheck")
     if cfg.get("approach_search"):
         parts.append("approach")
+    if cfg.get("place_retry") and _retries_apply(cfg["task"]):
+        parts.append("retry")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)
     return " ".join(parts)
+
+
+def _retries_apply(task: str) -> bool:
+    """Whether `place_retry` can change a run of this task: it has retry approaches
+    (`Task.place_retries`; a task not registered in this process is assumed to have some), so
+    that a bowl run is labelled and pooled as before whether the option is on or off."""
+    from envs import tasks
+
+    try:
+        return bool(tasks.get(task).place_retries)
+    except ValueError:
+        return True
 
 
 def result_path(cfg: EvalConfig, out_dir: str | pathlib.Path | None = None) -> pathlib.Path:
@@ -114,6 +128,22 @@ def read_results(path: str | pathlib.Path) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError, gzip.BadGzipFile, EOFError) as err:
         raise ValueError(f"{path} is not a valid results file ({err}); rerun that evaluation "
                          "or move the file away") from None
+
+
+# Options of EvalConfig that result files written before they existed lack, with the value those
+# runs had: a file is read as what it ran, whatever the option's default is now.
+ABSENT_OPTIONS = {"place_retry": False}
+
+
+def config_of(payload: dict) -> EvalConfig:
+    """The EvalConfig of a results file (`read_results`): its recorded fields (fields of other
+    versions left out, `meshes` as a tuple), options it predates as `ABSENT_OPTIONS`."""
+    from envs.evaluation import EvalConfig
+
+    known = EvalConfig.__dataclass_fields__
+    fields = {**ABSENT_OPTIONS, **{k: v for k, v in payload["config"].items() if k in known}}
+    fields["meshes"] = tuple(fields.get("meshes", ()))
+    return EvalConfig(**fields)
 
 
 def write_results(cfg: EvalConfig, records: list[dict], summary: dict, times: dict,

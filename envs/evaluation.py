@@ -52,6 +52,7 @@ import numpy as np
 
 from envs.eval_results import (  # noqa: F401  (re-exported: the result files)
     check_writable,
+    config_of,
     gz_path,
     read_results,
     result_path,
@@ -285,7 +286,7 @@ class WorkerConfig:
     views_downscale: int = 0
     reobserve: bool = False
     sim_check: dict = dataclasses.field(default_factory=dict)
-    place_retry: bool = False
+    place_retry: bool = True
 
 
 def _sim_check_fields(cfg) -> dict:
@@ -538,8 +539,9 @@ class EvalConfig:
         release (envs/approach_search.py); off by default (the nominal approach).
       place_retry: when the place line is blocked, back out and come in again from the task's
         retry approaches before releasing where it stopped (envs.motions.place; tasks without
-        `place_retries` are unaffected). Result files written before this option existed ran
-        without it (`experiments.replay_trial.load_trial` reads them so).
+        `place_retries` are unaffected). On by default since session 12 (chosen on the
+        development seed, docs/POLICY.md); result files written before this option existed ran
+        without it, and `config_of` reads them so.
     """
 
     task: str = "mug"
@@ -574,7 +576,7 @@ class EvalConfig:
     energy: str | None = None
     sim_check: bool = False
     approach_search: bool = False
-    place_retry: bool = False
+    place_retry: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:

@@ -85,14 +85,14 @@ class EpisodeConfig:
         episodes only); None: off, the place is executed as planned.
       place_retry: when the place line is blocked, back out and come in again from the task's
         retry approaches (`Task.retry_approaches`, envs.motions.place) before releasing where
-        it stopped; False: release where it stopped.
+        it stopped (the default; docs/POLICY.md); False: release where it stopped.
     """
 
     select: SelectConfig = dataclasses.field(default_factory=SelectConfig)
     physical: bool = True
     motion_overrides: tuple[tuple[str, Any], ...] = ()
     reobserve: reobserve.ReobserveConfig | None = None
-    place_retry: bool = False
+    place_retry: bool = True
 
     def motion(self, scene: scene_lib.Scene) -> robot.MotionConfig:
         """The episode's motion settings: `pipeline.motion_config` with POLICY_MOTION, then

@@ -173,9 +173,10 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     p.add_argument("--reobserve", default="off", choices=("on", "off"),
                    help="after the lift, re-observe the object in the hand and correct the "
                         "place (envs/reobserve.py; default off)")
-    p.add_argument("--place-retry", default="off", choices=("on", "off"),
+    p.add_argument("--place-retry", default="on", choices=("on", "off"),
                    help="when the place line is blocked, back out and come in again from the "
-                        "task's retry approaches (the mug's; envs.motions.place; default off)")
+                        "task's retry approaches (the mug's; envs.motions.place; default on; "
+                        "off: release where it stopped, as the runs before session 12)")
     p.add_argument("--energy", default=None, choices=("reference", "fused", "fused-bf16"),
                    help="how the solve computes pose energies (default: the preset's, the "
                         "reference; give other runs their own --tag; BENCHMARKS.md)")

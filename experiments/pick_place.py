@@ -67,7 +67,7 @@ class PickPlaceConfig:
     select: bool = True
     max_ik_checks: int = 24
     compile_cache: str = ""
-    place_retry: bool = False
+    place_retry: bool = True
 
     def __post_init__(self):
         from envs import tasks  # (MuJoCo: imported when a config is made, not at import time)
@@ -150,9 +150,9 @@ def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
                    help="weights folder, or a shipped name: shipped (default) or rich")
     p.add_argument("--demos-root", default="")
     p.add_argument("--no-select", action="store_true")
-    p.add_argument("--place-retry", default="off", choices=("on", "off"),
+    p.add_argument("--place-retry", default="on", choices=("on", "off"),
                    help="retry a blocked place line from the task's retry approaches "
-                        "(default off; docs/POLICY.md)")
+                        "(default on; off: release where it stopped; docs/POLICY.md)")
     compile_cache.add_argument(p)
     a = p.parse_args(argv)
     try:

@@ -10,7 +10,12 @@ For each recorded trial whose grasp held and whose place was executed and physic
 and come in again from the task's `Task.retry_approaches`, envs.motions.place). Writes the JSON
 (one row per trial: both outcomes, the retries tried) and a Markdown summary beside it: physical
 places off and on, trials rescued and lost, the exact McNemar p, how often the line was blocked
-and which retry placed. Meant for the development seed (0); nothing here looks at test seeds.
+and which retry placed, and the trials of the file (every trial outside the replayed ones
+failed either way: its grasp failed or its place was never executed, so the replayed places are
+also the cell's overall physical successes).
+
+The retry approaches are chosen on the development seed (0). A test-seed file (1, 2, 3) needs
+`--report`: it measures the fixed setting for the results tables and must not change it.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import pathlib
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-from envs import eval_stats
+from envs import eval_stats, evaluation
 from experiments import replay_trial, sim_check_agreement
 
 
@@ -59,8 +64,8 @@ def summarise(rows: list[dict]) -> dict:
 
 def markdown(s: dict, source: str, retries: tuple[str, ...]) -> str:
     return "\n".join([
-        f"Replayed {s['n']} trials of `{source}` (grasp held, place executed), retries "
-        f"{', '.join(retries) or '(none)'}:",
+        f"Replayed {s['n']} of the {s['trials_in_file']} trials of `{source}` (those whose "
+        f"grasp held and whose place was executed), retries {', '.join(retries) or '(none)'}:",
         "",
         "| physical places | recorded | replay, retry off | replay, retry on | rescued | lost | "
         "McNemar p | lines retried | placed by retry |",
@@ -80,8 +85,11 @@ def main(argv=None) -> dict:
     p.add_argument("--n", type=int, default=1000, help="eligible trials to replay")
     p.add_argument("--workers", type=int, default=1, help="replay processes")
     p.add_argument("--out", default="", help="JSON path (a .md is written beside it)")
+    p.add_argument("--report", action="store_true",
+                   help="allow a test-seed file: a report of the chosen retries, not tuning")
     a = p.parse_args(argv)
-    cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results))  # seed 0 only
+    cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results), dev_only=not a.report)
+    n_file = len(evaluation.read_results(a.results)["records"])
     retries = tasks.get(cfg.task).place_retries
     if not retries:
         p.error(f"task {cfg.task!r} has no place retries (Task.place_retries): nothing to compare")
@@ -92,7 +100,7 @@ def main(argv=None) -> dict:
             rows = list(pool.map(_replay_both, jobs))
     else:
         rows = [_replay_both(j) for j in jobs]
-    s = summarise(rows)
+    s = {**summarise(rows), "trials_in_file": n_file}
     out = {"results": a.results, "task": cfg.task, "pose": cfg.pose, "seed": cfg.seed,
            "retries": list(retries), "wall_s": time.perf_counter() - t0, **s, "rows": rows}
     md = markdown(s, a.results, retries)

@@ -34,9 +34,7 @@ def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalCon
     if not path.is_file():
         raise SystemExit(f"{path} does not exist; run python -m experiments.evaluate first")
     payload = evaluation.read_results(path)
-    # Files written before an option existed ran without it: read them so, whatever its default.
-    cfg = evaluation.EvalConfig(**{"place_retry": False, **payload["config"],
-                                   "meshes": tuple(payload["config"].get("meshes", ()))})
+    cfg = evaluation.config_of(payload)  # options the file predates: as it ran
     recs = {r["trial"]: r for r in payload["records"]}
     if trial not in recs:
         raise SystemExit(f"{path} has no trial {trial}; it has trials 0..{len(recs) - 1}")

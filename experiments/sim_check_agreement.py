@@ -25,11 +25,13 @@ import numpy as np
 from envs import evaluation, policy_env, sim_check
 
 
-def _trials(path: pathlib.Path):
+def _trials(path: pathlib.Path, dev_only: bool = True):
+    """(EvalConfig, the records whose grasp held and whose place was executed and physically
+    checked) of a results file; dev_only: refuse a file of another seed than the development
+    seed (what tunes or chooses; a report of a fixed setting may pass False)."""
     payload = evaluation.read_results(path)
-    cfg = evaluation.EvalConfig(**{k: v for k, v in payload["config"].items()
-                                   if k in evaluation.EvalConfig.__dataclass_fields__})
-    if cfg.seed != evaluation.DEV_SEED:
+    cfg = evaluation.config_of(payload)
+    if dev_only and cfg.seed != evaluation.DEV_SEED:
         raise SystemExit(f"{path} is seed {cfg.seed}: measure on the development seed "
                          f"{evaluation.DEV_SEED} only")
     recs = [r for r in payload["records"] if r.get("grasp_success")

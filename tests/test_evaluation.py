@@ -602,3 +602,30 @@ def test_place_retry_replays_a_blocked_dev_trial_with_its_retries():
     names = [a[0] for a in on.selection["place_attempts"]]
     assert names == list(tasks_lib.get("mug").place_retries[:len(names)]) and names
     assert all(o in ("ik", "place_blocked") for _, o in on.selection["place_attempts"][:-1])
+
+
+def test_place_retry_is_on_by_default_labelled_where_it_acts_and_old_files_read_as_off(tmp_path):
+    """--place-retry: on by default (parse_args and EvalConfig), off on request; the row label
+    says "retry" for a mug run (its task has retry approaches) and not for a bowl run (nothing
+    changes, so it pools with the runs before the option); a results file that predates the
+    option is read as off (`config_of`), one that records it as recorded."""
+    from envs import eval_results
+    from experiments import evaluate
+
+    cfgs = evaluate.parse_args(["--task", "all", "--seeds", "1", "--out-dir", str(tmp_path)])
+    assert cfgs and all(c.place_retry for c in cfgs)
+    off = evaluate.parse_args(["--task", "mug", "--seeds", "1", "--place-retry", "off",
+                               "--out-dir", str(tmp_path)])
+    assert [c.place_retry for c in off] == [False]
+    mug = evaluation.EvalConfig(task="mug", seed=1)
+    assert evaluation.row_label(dataclasses.asdict(mug)).split()[-1] == "retry"
+    assert "retry" not in evaluation.row_label(
+        dataclasses.asdict(dataclasses.replace(mug, place_retry=False)))
+    assert "retry" not in evaluation.row_label(dataclasses.asdict(
+        evaluation.EvalConfig(task="bowl", seed=1)))
+    payload = {"config": {k: v for k, v in dataclasses.asdict(mug).items()
+                          if k not in eval_results.ABSENT_OPTIONS}}
+    assert evaluation.config_of(payload).place_retry is False
+    payload["config"]["place_retry"] = True
+    payload["config"]["a_field_of_another_version"] = 1
+    assert evaluation.config_of(payload) == mug
