@@ -157,7 +157,9 @@ def test_evaluate_method_don_one_trial_end_to_end(tmp_path, monkeypatch):
     assert summary["n"] == 1 and summary["errors"] == 0, summary["first_error"]
     data = json.loads((out / "eval_mug_upright_don_s1.json").read_text())
     assert data["config"]["method"] == "don" and len(data["records"]) == 1
-    assert "| don mug upright gpu select | test 1 | 1 |" in (out / "RESULTS_TABLE.md").read_text()
+    # "retry": the mug's place retries are on by default (evaluation.row_label).
+    assert ("| don mug upright gpu select retry | test 1 | 1 |"
+            in (out / "RESULTS_TABLE.md").read_text())
 
 
 def _oracle_descriptors(params, net_cfg, views):
