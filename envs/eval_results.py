@@ -50,6 +50,8 @@ def row_label(cfg: dict) -> str:
         parts.append("approach")
     if cfg.get("place_retry") and _retries_apply(cfg["task"]):
         parts.append("retry")
+    if cfg.get("grasp_tilt") and cfg.get("select", True):
+        parts.append("tilt")
     tag = cfg.get("tag", "")
     if tag and tag not in parts and f"{tag}-frame" not in parts:
         parts.append(tag)
@@ -132,7 +134,7 @@ def read_results(path: str | pathlib.Path) -> dict:
 
 # Options of EvalConfig that result files written before they existed lack, with the value those
 # runs had: a file is read as what it ran, whatever the option's default is now.
-ABSENT_OPTIONS = {"place_retry": False}
+ABSENT_OPTIONS = {"place_retry": False, "grasp_tilt": False}
 
 
 def config_of(payload: dict) -> EvalConfig:

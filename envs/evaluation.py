@@ -66,6 +66,7 @@ from envs.eval_stats import (  # noqa: F401  (re-exported: the statistics)
     summarise,
     wilson_interval,
 )
+from envs.policy_overrides import policy_overrides  # noqa: F401  (re-exported)
 from envs.timing import StageTimer, Stopwatch
 from ndfjax import se3
 
@@ -542,6 +543,9 @@ class EvalConfig:
         `place_retries` are unaffected). On by default since session 12 (chosen on the
         development seed, docs/POLICY.md); result files written before this option existed ran
         without it, and `config_of` reads them so.
+      grasp_tilt: when no grasp start passes the selection as solved, try their copies tilted
+        about the closing line (`envs.selection.GRASP_TILTS_DEG`); on by default since session
+        13 (files that predate it ran without: `config_of`).
     """
 
     task: str = "mug"
@@ -577,6 +581,7 @@ class EvalConfig:
     sim_check: bool = False
     approach_search: bool = False
     place_retry: bool = True
+    grasp_tilt: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -594,55 +599,6 @@ class EvalConfig:
             raise ValueError("EvalConfig.approach_search chooses among the candidates that the "
                              "simulated place check confirms: it needs sim_check=True "
                              "(experiments.evaluate --sim-check on)")
-
-
-def _parse_value(text: str, like, where: str):
-    """`text` as the type of the current value `like` (bool, int, float or str)."""
-    try:
-        if isinstance(like, bool):
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(text)
-            return text.lower() in ("true", "1")
-        if isinstance(like, (int, float, str)):
-            return type(like)(text)
-    except ValueError:
-        raise ValueError(f"{where}: {text!r} is not of type {type(like).__name__}") from None
-    raise ValueError(f"{where}: a {type(like).__name__} field cannot be set from text")
-
-
-def policy_overrides(policy_cfg, items) -> object:
-    """`policy_cfg` (a PolicyConfig) with "field=value" / "grasp_opt.field=value" entries
-    applied, each value parsed as the type of the field's current value. The entries of one
-    settings group are applied together (so "n_starts=4 prune_to=2" may lower both).
-
-    Raises:
-      ValueError: an entry without "=", an unknown field (listing the known ones), a value
-        of the wrong type, or settings the config refuses.
-    """
-    groups: dict[str, dict] = {"": {}}
-    for item in items:
-        name, eq, text = item.partition("=")
-        if not eq:
-            raise ValueError(f"policy override {item!r}: expected FIELD=VALUE, e.g. "
-                             "grasp_opt.n_starts=16")
-        path = name.strip().split(".")
-        if len(path) > 2:
-            raise ValueError(f"policy override {item!r}: at most one dot (grasp_opt.FIELD)")
-        group = path[0] if len(path) == 2 else ""
-        inner = getattr(policy_cfg, group, None) if group else policy_cfg
-        if inner is None or not dataclasses.is_dataclass(inner):
-            raise ValueError(f"policy override {item!r}: {path[0]!r} is not a settings group; "
-                             "use grasp_opt.FIELD or place_opt.FIELD")
-        known = [f.name for f in dataclasses.fields(inner)]
-        if path[-1] not in known:
-            raise ValueError(f"policy override {item!r}: unknown field {path[-1]!r}; known: "
-                             f"{', '.join(known)}")
-        value = _parse_value(text.strip(), getattr(inner, path[-1]), f"policy override {item!r}")
-        groups.setdefault(group, {})[path[-1]] = value
-    top = groups.pop("")
-    for group, fields_ in groups.items():
-        top[group] = dataclasses.replace(getattr(policy_cfg, group), **fields_)
-    return dataclasses.replace(policy_cfg, **top)
 
 
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
@@ -742,6 +698,53 @@ def method_targets(cfg: EvalConfig, params, net_cfg, policy_cfg):
     return task_targets(cfg.task, cfg.demos, params, net_cfg, policy_cfg)
 
 
+def worker_config(cfg: EvalConfig, policy_cfg, targets) -> WorkerConfig:
+    """The workers' settings of a run (phases 1 and 3)."""
+    from envs.selection import GRASP_TILTS_DEG
+
+    return WorkerConfig(
+        n_cloud_points=policy_cfg.n_cloud_points, render_backend=cfg.render_backend,
+        render_downscale=cfg.render_downscale, keep_images=bool(cfg.log_mcap),
+        select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks,
+                "approach_tilts_deg": GRASP_TILTS_DEG if cfg.grasp_tilt else ()},
+        physical=cfg.physical, mcap_dir=cfg.log_mcap,
+        views_downscale=targets.downscale if cfg.method == "don" else 0,
+        reobserve=cfg.reobserve, sim_check=_sim_check_fields(cfg), place_retry=cfg.place_retry)
+
+
+def solve_cell(cfg: EvalConfig, params, net_cfg, policy_cfg, targets, T_world_fixture,
+               pool=None, timer=None) -> tuple[list[TrialSpec], list[dict], list]:
+    """Phases 1 and 2 of a run (and the simulated check's reconstruction): (trials,
+    observations, solutions), what `execute_cell` executes; `timer` a StageTimer or None."""
+    timer = timer or StageTimer({})
+    trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes, cfg.up_axis)
+    wcfg = worker_config(cfg, policy_cfg, targets)
+    with timer("observe"):
+        obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
+    with timer("solve"):
+        if cfg.method == "don":
+            from envs import don_policy
+
+            sols = don_policy.solve_phase(obs, targets)
+        else:
+            sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture,
+                               cfg.seed)
+    if cfg.sim_check:
+        with timer("sim_reconstruct"):
+            sim_objects_phase(obs, sols, params, net_cfg, wcfg.sim_check)
+    return trials, obs, sols
+
+
+def execute_cell(cfg: EvalConfig, wcfg: WorkerConfig, trials, obs, sols, targets,
+                 pool=None) -> list[dict]:
+    """Phase 3 of a run: every trial's record (`solve_cell`'s outputs executed with `wcfg`)."""
+    tgt = ({k: np.asarray(v) for k, v in targets._asdict().items()}
+           if cfg.log_mcap and cfg.method == "ndf" else None)
+    return _map(execute_trial, [(s, wcfg, o, p, tgt)
+                                for s, o, p in zip(trials, obs, sols, strict=True)],
+                cfg.workers, "execute", pool)
+
+
 def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, targets=None,
              T_world_fixture=None, pool=None) -> tuple[list[dict], dict, dict]:
     """Runs the three phases.
@@ -762,33 +765,9 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
             params, net_cfg, policy_cfg = load_policy(cfg)
         if targets is None:
             targets, T_world_fixture = method_targets(cfg, params, net_cfg, policy_cfg)
-    trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes, cfg.up_axis)
-    wcfg = WorkerConfig(n_cloud_points=policy_cfg.n_cloud_points,
-                        render_backend=cfg.render_backend,
-                        render_downscale=cfg.render_downscale, keep_images=bool(cfg.log_mcap),
-                        select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks},
-                        physical=cfg.physical,
-                        mcap_dir=cfg.log_mcap,
-                        views_downscale=targets.downscale if cfg.method == "don" else 0,
-                        reobserve=cfg.reobserve,
-                        sim_check=_sim_check_fields(cfg), place_retry=cfg.place_retry)
-    with timer("observe"):
-        obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
-    with timer("solve"):
-        if cfg.method == "don":
-            from envs import don_policy
-
-            sols = don_policy.solve_phase(obs, targets)
-        else:
-            sols = solve_phase(obs, params, net_cfg, policy_cfg, targets, T_world_fixture,
-                               cfg.seed)
-    if cfg.sim_check:
-        with timer("sim_reconstruct"):
-            sim_objects_phase(obs, sols, params, net_cfg, wcfg.sim_check)
-    tgt = ({k: np.asarray(v) for k, v in targets._asdict().items()}
-           if cfg.log_mcap and cfg.method == "ndf" else None)
+    trials, obs, sols = solve_cell(cfg, params, net_cfg, policy_cfg, targets,
+                                   T_world_fixture, pool, timer)
     with timer("execute"):
-        records = _map(execute_trial, [(s, wcfg, o, p, tgt)
-                                       for s, o, p in zip(trials, obs, sols, strict=True)],
-                       cfg.workers, "execute", pool)
+        records = execute_cell(cfg, worker_config(cfg, policy_cfg, targets), trials, obs, sols,
+                               targets, pool)
     return records, summarise(records), times

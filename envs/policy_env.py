@@ -66,7 +66,14 @@ from envs.policy_log import (  # noqa: F401
     open_writer,
 )
 from envs.query_points import gripper_query_points  # noqa: F401
-from envs.selection import SelectConfig, Selection, pregrasp_pose, select_candidates  # noqa: F401
+from envs.selection import (  # noqa: F401
+    GRASP_TILTS_DEG,
+    SelectConfig,
+    Selection,
+    grasp_variants,
+    pregrasp_pose,
+    select_candidates,
+)
 from envs.timing import StageTimer
 
 
@@ -376,6 +383,8 @@ def _record_selection(record: EpisodeRecord, sel: Selection, ge: np.ndarray, pe:
     if sel.preplace_offset_world is not None:
         record.selection["preplace_offset_world"] = np.asarray(sel.preplace_offset_world
                                                                ).tolist()
+    if sel.grasp_variant:  # absent: the grasp start as solved
+        record.selection["grasp_variant"] = sel.grasp_variant
 
 
 def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, targets,

@@ -11,8 +11,12 @@ grasp, place starts in order of energy, the first that passes (d) the observed c
 T_rel stays above the table (no point below z = -`table_penetration_m`) and has at most
 `max_points_in_fixture` points deeper than `fixture_penetration_m` inside a fixture geom; (c) the
 place motion is planned (pre-place from the lift's end, straight place line, retreat). If no
-place start passes for a grasp, the next grasp is tried. If no pair passes, the lowest-energy
-pair is used (`fallback` in the record), so selection never makes an episode fail by itself.
+place start passes for a grasp, the next grasp is tried. If no grasp start passes as solved, a
+second pass tries each start's tilted copies (`grasp_variants`: the hand turned about its
+closing line, pinching the same two points; `approach_tilts_deg`, `--grasp-tilt on|off`; the
+first pass is unchanged by them). If no pair
+passes, the lowest-energy pair is used (`fallback` in the record), so selection never makes an
+episode fail by itself.
 With selection off, the lowest-energy start of each stage is used, as in the reference. With
 the simulated place check on (envs/sim_check.py, `place_rank`), place starts are ordered by its
 rank (passed, not simulated, failed) before energy; with its approach search
@@ -35,6 +39,11 @@ import numpy as np
 from envs import hand_geometry, robot, tasks
 from envs import scene as scene_lib
 from envs.hand_geometry import HandBox, Primitive
+from ndfjax import se3
+
+# The second pass's tilts about the closing line (degrees; `grasp_variants`), on by default:
+# chosen on the development seed, mug "any" poses (docs/POLICY.md "Tilted grasps").
+GRASP_TILTS_DEG = (-30.0, 30.0, -60.0, 60.0)
 
 _REJECTION_REASONS = ("nonfinite", "hand_env", "hand_cloud", "hand_empty", "ik_grasp",
                       "place_table", "place_fixture", "ik_place")
@@ -64,6 +73,12 @@ class SelectConfig:
       max_points_in_fixture: deep points allowed (noise, contact).
       max_ik_checks: at most this many IK feasibility checks per episode (bounds time).
       ik_restarts: random IK restarts in the checks (the deterministic seeds are always tried).
+      approach_tilts_deg: tilts of a grasp about its closing line (tcp y, through the tcp) that
+        the second pass tries (`grasp_variants`). The pads pinch the same two points of a thin
+        feature (a rim, a handle, a neck) and only the approach direction changes, so that a
+        grasp whose hand would meet the table (a mug lying on its side, grasped by the rim
+        point the upright demonstrations chose) can come in at a slant instead. () turns
+        the second pass off.
     """
 
     enabled: bool = True
@@ -79,6 +94,7 @@ class SelectConfig:
     max_points_in_fixture: int = 5
     max_ik_checks: int = 12
     ik_restarts: int = 0
+    approach_tilts_deg: tuple[float, ...] = GRASP_TILTS_DEG
 
 
 class Selection(NamedTuple):
@@ -93,6 +109,8 @@ class Selection(NamedTuple):
       ik_checks: IK checks run.
       preplace_offset_world: (3,) the chosen place start's own pre-place offset (world, m) when
         the place starts have their own (`preplace_offsets_world`), else None (the task's).
+      grasp_variant: "" for the grasp start as solved, else the name of its tilted copy that
+        was chosen (`grasp_variants`, e.g. "tilt-30").
     """
 
     grasp_index: int
@@ -105,6 +123,22 @@ class Selection(NamedTuple):
     rejected: dict
     ik_checks: int
     preplace_offset_world: np.ndarray | None = None
+    grasp_variant: str = ""
+
+
+def grasp_variants(T_world_tcp: np.ndarray, cfg: SelectConfig) -> list[tuple[str, np.ndarray]]:
+    """[(name, (4, 4) T_world_tcp)] of the grasp's tilted copies that the second pass tries:
+    the grasp turned by each of `cfg.approach_tilts_deg` about its closing line (tcp y) through
+    the tcp (the point between the pads). The pads' centres stay where they were, so each copy
+    pinches what the grasp pinched; only the approach direction (tcp z) turns."""
+    T = np.asarray(T_world_tcp, np.float64)
+    out = []
+    for tilt in cfg.approach_tilts_deg:
+        if tilt:
+            V = T.copy()
+            V[:3, :3] = T[:3, :3] @ se3.rot_y(np.deg2rad(tilt), xp=np)
+            out.append((f"tilt{tilt:+.0f}", V))
+    return out
 
 
 def pregrasp_pose(T_world_tcp_grasp: np.ndarray, offset_m: float) -> np.ndarray:
@@ -239,16 +273,18 @@ class _Planner:
         return q is not None and n_ok == 2
 
 
-def _first_feasible_pair(g_order, ge, T_world_tcp_grasp_all, T_rel_all, places, cloud_world,
-                         boxes, env, cfg: SelectConfig, planner: _Planner | None,
-                         pregrasp_offset_m: float, rejected: dict, preplace_offsets=None):
-    """(grasp index, place index) of the first pair passing every test, or None (counts the
-    rejections in `rejected`)."""
-    for gi in g_order:
-        if not np.isfinite(ge[gi]) or not np.all(np.isfinite(T_world_tcp_grasp_all[gi])):
+def _first_feasible_pair(grasps, ge, T_rel_all, places, cloud_world, boxes, env,
+                         cfg: SelectConfig, planner: _Planner | None, pregrasp_offset_m: float,
+                         rejected: dict, preplace_offsets=None):
+    """(grasp index, place index, grasp pose as given, variant name) of the first pair passing
+    every test, or None (counts the rejections in `rejected`).
+
+    `grasps`: (index, variant name, T_world_tcp) in the order to try."""
+    for gi, name, T in grasps:
+        if not np.isfinite(ge[gi]) or not np.all(np.isfinite(T)):
             rejected["nonfinite"] += 1
             continue
-        Tg = _orthonormal(T_world_tcp_grasp_all[gi])
+        Tg = _orthonormal(T)
         T_pre = pregrasp_pose(Tg, pregrasp_offset_m)
         why = grasp_rejection(Tg, T_pre, cloud_world, boxes, env, cfg)
         if why:
@@ -264,12 +300,12 @@ def _first_feasible_pair(g_order, ge, T_world_tcp_grasp_all, T_rel_all, places, 
                 continue
         for pi in places:
             if not cfg.check_ik:
-                return gi, pi
+                return gi, pi, T, name
             if planner.exhausted(1):
                 break
             if planner.place(_orthonormal(_orthonormal(T_rel_all[pi]) @ Tg), q_lifted, finger_m,
                              None if preplace_offsets is None else preplace_offsets[pi]):
-                return gi, pi
+                return gi, pi, T, name
             rejected["ik_place"] += 1
         if cfg.check_ik and planner.n >= cfg.max_ik_checks:
             return None
@@ -327,13 +363,14 @@ def select_candidates(
         p_order = np.lexsort((pe, np.asarray(place_rank)))  # rank first, then energy
     rejected = {k: 0 for k in _REJECTION_REASONS}
 
-    def result(gi, pi, fallback, n_ik):
-        Tg = _orthonormal(T_world_tcp_grasp_all[gi])
+    def result(gi, pi, fallback, n_ik, T_grasp=None, variant=""):
+        Tg = _orthonormal(T_world_tcp_grasp_all[gi] if T_grasp is None else T_grasp)
         Tr = _orthonormal(T_rel_all[pi])
         off = (None if preplace_offsets_world is None
                else np.asarray(preplace_offsets_world[pi], np.float64))
         return Selection(int(gi), int(pi), Tg, _orthonormal(Tr @ Tg), Tr,
-                         _orthonormal(Tr @ T_world_obj_now), fallback, rejected, n_ik, off)
+                         _orthonormal(Tr @ T_world_obj_now), fallback, rejected, n_ik, off,
+                         variant)
 
     if not cfg.enabled:
         return result(g_order[0], p_order[0], False, 0)
@@ -349,9 +386,17 @@ def select_candidates(
             rejected[why] += 1
         else:
             places.append(pi)
-    pair = _first_feasible_pair(g_order, ge, T_world_tcp_grasp_all, T_rel_all, places,
-                                cloud_world, boxes, env, cfg, planner, pregrasp_offset_m,
-                                rejected, preplace_offsets_world)
-    if pair is not None:
-        return result(*pair, False, planner.n)
+    as_solved = [(gi, "", T_world_tcp_grasp_all[gi]) for gi in g_order]
+    tilted = [(gi, name, T) for gi in g_order
+              if np.all(np.isfinite(T_world_tcp_grasp_all[gi]))
+              for name, T in grasp_variants(T_world_tcp_grasp_all[gi], cfg)]
+    for grasps in (as_solved, tilted):
+        pair = _first_feasible_pair(grasps, ge, T_rel_all, places, cloud_world, boxes, env, cfg,
+                                    planner, pregrasp_offset_m, rejected,
+                                    preplace_offsets_world)
+        if pair is not None:
+            gi, pi, T, name = pair
+            return result(gi, pi, False, planner.n, T, name)
+        if cfg.check_ik and planner.exhausted(planner.grasp_cost):
+            break
     return result(g_order[0], p_order[0], True, planner.n)

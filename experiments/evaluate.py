@@ -7,7 +7,7 @@
         [--weights DIR] [--teleport-only] [--tag NAME] [--method ndf|don --don-weights DIR] \
         [--layers all|first|last] [--query-scale S] [--n-demos N] [--random-weights] \
         [--policy-set grasp_opt.n_starts=16 ...] \
-        [--reobserve on|off] [--place-retry on|off] \
+        [--reobserve on|off] [--place-retry on|off] [--grasp-tilt on|off] \
         [--energy reference|fused|fused-bf16]
     python -m experiments.evaluate --task all --pose all --trials 100 --seeds 1 2 3 --workers 15
 
@@ -177,6 +177,10 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
                    help="when the place line is blocked, back out and come in again from the "
                         "task's retry approaches (the mug's; envs.motions.place; default on; "
                         "off: release where it stopped, as the runs before session 12)")
+    p.add_argument("--grasp-tilt", default="on", choices=("on", "off"),
+                   help="when no grasp start passes the selection, try their copies tilted "
+                        "about the closing line (envs.selection.GRASP_TILTS_DEG; default on; "
+                        "off: the fallback, as the runs before session 13)")
     p.add_argument("--energy", default=None, choices=("reference", "fused", "fused-bf16"),
                    help="how the solve computes pose energies (default: the preset's, the "
                         "reference; give other runs their own --tag; BENCHMARKS.md)")
@@ -226,7 +230,7 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
         query_scale=a.query_scale, n_demos=a.n_demos, random_weights=a.random_weights,
         policy_set=tuple(a.policy_set), reobserve=a.reobserve == "on", energy=a.energy,
         sim_check=a.sim_check == "on", approach_search=a.approach_search == "on",
-        place_retry=a.place_retry == "on")
+        place_retry=a.place_retry == "on", grasp_tilt=a.grasp_tilt == "on")
     cfgs = expand(cfg, a.task, a.pose, seeds)
     for c in cfgs:
         try:

@@ -4,7 +4,7 @@
         [--preset auto|cpu-bf16|cpu|cpu-fast|gpu|reference]
         [--seed 0]
         [--pose upright|arbitrary] [--out-dir results] [--weights DIR] [--demos-root DIR]
-        [--compile-cache DIR|off]
+        [--place-retry on|off] [--grasp-tilt on|off] [--compile-cache DIR|off]
 
 For each task: targets from demos/<task>/, one unseen test instance at a random pose, observe
 (4 depth cameras), solve (jitted; preset "auto" by default: "cpu-bf16", sized for 2 CPU cores, on a
@@ -55,6 +55,8 @@ class PickPlaceConfig:
         `compile_cache.default_dir()`).
       place_retry: when the place line is blocked, back out and come in again from the task's
         retry approaches (envs.policy_env.EpisodeConfig.place_retry; the mug's).
+      grasp_tilt: when no grasp start passes the selection, try their tilted copies
+        (envs.selection.GRASP_TILTS_DEG; off: the lowest-energy fallback).
     """
 
     tasks: tuple[str, ...] = dataclasses.field(default_factory=lambda: _paper_tasks())
@@ -68,6 +70,7 @@ class PickPlaceConfig:
     max_ik_checks: int = 24
     compile_cache: str = ""
     place_retry: bool = True
+    grasp_tilt: bool = True
 
     def __post_init__(self):
         from envs import tasks  # (MuJoCo: imported when a config is made, not at import time)
@@ -86,7 +89,7 @@ class PickPlaceConfig:
 
 
 def main(cfg: PickPlaceConfig) -> list[dict]:
-    from envs import episode_log, evaluation, policy_env
+    from envs import episode_log, evaluation, policy_env, selection
     from experiments import compile_cache, render_episode
     from ndfjax import policy, pretrained
 
@@ -112,7 +115,9 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
         rec.timings["targets"] = t_targets
         mcap = out / f"pick_place_{task}.mcap"
         ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(
-            enabled=cfg.select, max_ik_checks=cfg.max_ik_checks), place_retry=cfg.place_retry)
+            enabled=cfg.select, max_ik_checks=cfg.max_ik_checks,
+            approach_tilts_deg=selection.GRASP_TILTS_DEG if cfg.grasp_tilt else ()),
+            place_retry=cfg.place_retry)
         policy_env.run_episode(scene, task, params, net_cfg, policy_cfg, targets, T0,
                                policy.trial_key(cfg.seed, 0), record=rec, episode_cfg=ecfg,
                                mcap_path=mcap)
@@ -153,13 +158,17 @@ def parse_args(argv: list[str] | None = None) -> PickPlaceConfig:
     p.add_argument("--place-retry", default="on", choices=("on", "off"),
                    help="retry a blocked place line from the task's retry approaches "
                         "(default on; off: release where it stopped; docs/POLICY.md)")
+    p.add_argument("--grasp-tilt", default="on", choices=("on", "off"),
+                   help="when no grasp start passes the selection, try their copies tilted "
+                        "about the closing line (default on; docs/POLICY.md)")
     compile_cache.add_argument(p)
     a = p.parse_args(argv)
     try:
         return PickPlaceConfig(tasks=tuple(a.tasks), preset=a.preset, seed=a.seed, pose=a.pose,
                                out_dir=a.out_dir, weights=a.weights, demos_root=a.demos_root,
                                select=not a.no_select, compile_cache=a.compile_cache,
-                               place_retry=a.place_retry == "on")
+                               place_retry=a.place_retry == "on",
+                               grasp_tilt=a.grasp_tilt == "on")
     except ValueError as err:
         p.error(str(err))
 

@@ -157,8 +157,8 @@ def test_evaluate_method_don_one_trial_end_to_end(tmp_path, monkeypatch):
     assert summary["n"] == 1 and summary["errors"] == 0, summary["first_error"]
     data = json.loads((out / "eval_mug_upright_don_s1.json").read_text())
     assert data["config"]["method"] == "don" and len(data["records"]) == 1
-    # "retry": the mug's place retries are on by default (evaluation.row_label).
-    assert ("| don mug upright gpu select retry | test 1 | 1 |"
+    # "retry tilt": the mug's place retries and the grasp tilts are on by default (row_label).
+    assert ("| don mug upright gpu select retry tilt | test 1 | 1 |"
             in (out / "RESULTS_TABLE.md").read_text())
 
 

@@ -182,9 +182,9 @@ def test_results_per_seed_and_the_pooled_report(tmp_path):
     evaluation.write_results(other, recs, evaluation.summarise(recs), {}, out_dir=tmp_path)
     groups = eval_report.group_runs(eval_report.load_runs(tmp_path))
     by = {(g.label, g.kind): g for g in groups}
-    test = by[("bowl upright cpu select", "test")]
+    test = by[("bowl upright cpu select tilt", "test")]
     assert sorted(test.seeds) == [1, 2] and test.summary["n"] == 4
-    assert by[("bowl upright cpu select", "dev")].seeds == [0]  # never pooled with test seeds
+    assert by[("bowl upright cpu select tilt", "dev")].seeds == [0]  # never pooled with test seeds
     assert by[("bowl upright cpu noselect", "test")].summary["n"] == 2  # tag = its own word
     written = eval_report.write_report(tmp_path)
     assert {p.name for p in written} == {"RESULTS_TABLE.md", "eval_summary.png",
@@ -423,7 +423,7 @@ def test_run_cells_evaluates_every_cell_with_one_pool(tmp_path):
         assert all(r["instance_seed"] >= 1_000_000 for r in data["records"])
     table = (tmp_path / "RESULTS_TABLE.md").read_text()
     for pose in ("upright", "arbitrary", "any"):
-        assert f"| bottle {pose} gpu select | test 1 | 2 |" in table
+        assert f"| bottle {pose} gpu select tilt | test 1 | 2 |" in table
     assert (tmp_path / "eval_summary.png").is_file()
     assert not list(tmp_path.glob(".*.partial"))
     # Replay: the recorded poses executed again give the recorded outcome (deterministic physics).
@@ -618,7 +618,7 @@ def test_place_retry_is_on_by_default_labelled_where_it_acts_and_old_files_read_
                                "--out-dir", str(tmp_path)])
     assert [c.place_retry for c in off] == [False]
     mug = evaluation.EvalConfig(task="mug", seed=1)
-    assert evaluation.row_label(dataclasses.asdict(mug)).split()[-1] == "retry"
+    assert "retry" in evaluation.row_label(dataclasses.asdict(mug)).split()
     assert "retry" not in evaluation.row_label(
         dataclasses.asdict(dataclasses.replace(mug, place_retry=False)))
     assert "retry" not in evaluation.row_label(dataclasses.asdict(
@@ -626,6 +626,87 @@ def test_place_retry_is_on_by_default_labelled_where_it_acts_and_old_files_read_
     payload = {"config": {k: v for k, v in dataclasses.asdict(mug).items()
                           if k not in eval_results.ABSENT_OPTIONS}}
     assert evaluation.config_of(payload).place_retry is False
-    payload["config"]["place_retry"] = True
+    payload["config"].update(place_retry=True, grasp_tilt=True)
     payload["config"]["a_field_of_another_version"] = 1
     assert evaluation.config_of(payload) == mug
+
+
+def test_grasp_tilt_is_on_by_default_reaches_the_selection_and_is_labelled(tmp_path,
+                                                                           monkeypatch):
+    """--grasp-tilt: on by default, off on request; an "on" run hands the selection
+    `GRASP_TILTS_DEG` (captured where the workers get their config), an "off" run no tilts;
+    the row label says "tilt" only when on; files that predate the option read as off."""
+    import types
+
+    from envs import selection
+    from experiments import evaluate
+
+    base = ["--task", "mug", "--seeds", "0", "--out-dir", str(tmp_path)]
+    (on,) = evaluate.parse_args(base)
+    (off,) = evaluate.parse_args(base + ["--grasp-tilt", "off"])
+    assert not off.grasp_tilt and on.grasp_tilt and evaluation.EvalConfig().grasp_tilt
+    assert "tilt" in evaluation.row_label(dataclasses.asdict(on)).split()
+    assert "tilt" not in evaluation.row_label(dataclasses.asdict(off)).split()
+    payload = {"config": {k: v for k, v in dataclasses.asdict(on).items() if k != "grasp_tilt"}}
+    assert evaluation.config_of(payload).grasp_tilt is False
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def first_phase(fn, items, workers, desc, pool=None):
+        seen.append(items[0][1].select)
+        raise Stop
+
+    monkeypatch.setattr(evaluation, "_map", first_phase)
+    policy_cfg = types.SimpleNamespace(n_cloud_points=64)
+    for cfg in (off, on):
+        with pytest.raises(Stop):
+            evaluation.evaluate(dataclasses.replace(cfg, trials=1), object(), None, policy_cfg,
+                                object(), None)
+    assert [s["approach_tilts_deg"] for s in seen] == [(), selection.GRASP_TILTS_DEG]
+    assert selection.SelectConfig(**seen[1]).approach_tilts_deg == selection.GRASP_TILTS_DEG
+
+
+def test_execution_ab_gives_the_records_of_two_evaluate_runs(tmp_path):
+    """experiments.execution_ab executes one observation and solve with settings A and B; B's
+    records equal those of `run_cells` evaluating B on its own (independent phases 1-2), all
+    fields but the timings; B may change only fields that act after the solve."""
+    import jax
+
+    from experiments import evaluate as evaluate_cli
+    from experiments import execution_ab
+    from ndfjax import occnet, policy
+    from ndfjax.pose_opt import PoseOptConfig
+
+    net = occnet.OccNetConfig.tiny()
+    pcfg = policy.PolicyConfig(grasp_opt=PoseOptConfig(n_starts=2, n_iters=2),
+                               place_opt=PoseOptConfig(n_starts=2, n_iters=2),
+                               n_query_points=16, n_cloud_points=64, solve_chunk=2)
+    pol = (occnet.init(jax.random.key(0), net), net, pcfg)
+    (cell,) = evaluate_cli.parse_args(["--task", "mug", "--pose", "upright", "--trials", "2",
+                                       "--render-backend", "raycast", "--max-ik-checks", "2",
+                                       "--seeds", "0", "--out-dir", str(tmp_path / "ab")])
+    cell = dataclasses.replace(cell, render_downscale=8)
+    changes = ["grasp_tilt=off", "place_retry=false"]
+    [(file_a, file_b)] = execution_ab.run([cell], changes, policy=pol)
+    b = execution_ab.setting_b(cell, changes)
+    assert (b.grasp_tilt, b.place_retry, b.tag) == (False, False,
+                                                    "grasp_tilt-false_place_retry-false")
+    assert file_b.endswith("eval_mug_upright_grasp_tilt-false_place_retry-false_s0.json")
+    evaluate_cli.run_cells([dataclasses.replace(b, out_dir=str(tmp_path / "ref"))], pol,
+                           report=False)
+    ref = evaluation.read_results(tmp_path / "ref" / pathlib.Path(file_b).name)
+    got = evaluation.read_results(file_b)
+    assert evaluation.config_of(got) == dataclasses.replace(evaluation.config_of(ref),
+                                                            out_dir=str(tmp_path / "ab"))
+
+    def strip(records):
+        return [{k: v for k, v in r.items() if k != "timings"} for r in records]
+
+    assert strip(got["records"]) == strip(ref["records"])
+    assert evaluation.config_of(evaluation.read_results(file_a)).grasp_tilt
+    for bad in ([], ["seed=3"], ["grasp_tilt"], ["max_ik_checks=many"]):
+        with pytest.raises(ValueError):
+            execution_ab.setting_b(cell, bad)

@@ -453,6 +453,55 @@ def test_selection_rejects_grasps_that_close_on_air(mug_scene):
     assert sel.grasp_index == 1 and sel.rejected["hand_empty"] == 1
 
 
+def test_grasp_variants_pinch_the_same_points():
+    """A tilt about the closing line keeps the tcp, the closing line and so the pads' centres
+    (tcp -+ w y: closed form, to float64 rounding); the approach turns by the tilt."""
+    from envs import policy_env
+
+    T = _down_grasp([0.1, -0.2, 0.05])
+    cfg = policy_env.SelectConfig(approach_tilts_deg=(30.0, -60.0, 0.0))
+    named = dict(policy_env.grasp_variants(T, cfg))
+    assert set(named) == {"tilt+30", "tilt-60"}  # a zero tilt is the grasp itself: not listed
+    assert policy_env.grasp_variants(T, policy_env.SelectConfig(approach_tilts_deg=())) == []
+    assert [n for n, _ in policy_env.grasp_variants(T, policy_env.SelectConfig())] == [
+        f"tilt{t:+.0f}" for t in policy_env.GRASP_TILTS_DEG]  # the default's
+    for name, V in named.items():
+        np.testing.assert_allclose(V[:3, :3] @ V[:3, :3].T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(V[:3, 3], T[:3, 3], atol=1e-15)
+        np.testing.assert_allclose(V[:3, 1], T[:3, 1], atol=1e-12)
+        tilt = np.deg2rad(float(name[4:]))
+        np.testing.assert_allclose(V[:3, 2] @ T[:3, 2], np.cos(tilt), atol=1e-12)
+        # the sign: +tilt turns z towards +x of the grasp frame (right-handed about y)
+        np.testing.assert_allclose(V[:3, 2] @ T[:3, 0], np.sin(tilt), atol=1e-12)
+
+
+def test_selection_tilts_a_grasp_whose_hand_meets_the_table(mug_scene):
+    """A side grasp low over the table: as solved its palm (behind the fingers) is in the
+    table; tilted down about the closing line the palm rises and the grasp passes. The first
+    pass is unchanged: without tilts (approach_tilts_deg=()) the same call falls back."""
+    from envs import policy_env, robot
+
+    scene, _ = mug_scene
+    T = np.eye(4)  # approach along world +x, closing line world y, tcp x = world -z
+    T[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    T[:3, 3] = [0.0, -0.15, 0.025]
+    cloud = np.random.default_rng(5).normal(size=(50, 3)) * 0.01 + [0.3, 0.3, 0.3]
+    args = (scene, "mug", T[None], np.zeros(1), np.eye(4)[None], np.zeros(1), cloud, np.eye(4))
+    ik = robot.ik_config_for_scene(scene)
+    base = policy_env.SelectConfig(check_ik=False, min_cloud_between_pads=0,
+                                   approach_tilts_deg=())
+    plain = policy_env.select_candidates(*args, base, ik)
+    assert plain.fallback and plain.rejected["hand_env"] == 1 and plain.grasp_variant == ""
+    cfg = policy_env.SelectConfig(check_ik=False, min_cloud_between_pads=0,
+                                  approach_tilts_deg=(-50.0, 50.0))
+    tilted = policy_env.select_candidates(*args, cfg, ik)
+    assert not tilted.fallback and tilted.grasp_variant in ("tilt-50", "tilt+50")
+    variants = dict(policy_env.grasp_variants(T, cfg))
+    np.testing.assert_allclose(tilted.T_world_tcp_grasp, variants[tilted.grasp_variant],
+                               atol=1e-12)  # the returned grasp is the variant's pose
+    assert tilted.T_world_tcp_grasp[2, 2] < 0  # it comes in from above: the palm rose
+
+
 def _synthetic_demo(task, seed, render_cfg):
     """A demonstration without execution: the expert's first plan and the rendered cloud."""
     from envs import demonstrator, policy_env, tasks
