@@ -207,9 +207,10 @@ def test_the_stage_keeps_the_planned_place_when_it_cannot_do_better(mug_surface)
 def test_the_flag_is_recorded_labelled_and_parsed(tmp_path):
     from experiments import evaluate
 
-    # place_retry off: its own label word ("retry", a mug's default) would sit between these
+    # place_retry and grasp_tilt off: their own label words ("retry", a mug's default, and
+    # "tilt") would sit between these
     off = evaluation.EvalConfig(task="mug", pose="upright", seed=0, preset="cpu",
-                                place_retry=False)
+                                place_retry=False, grasp_tilt=False)
     on = dataclasses.replace(off, reobserve=True, tag="reobs")
     assert not off.reobserve  # off by default: earlier result files stay comparable
     assert "reobserve" not in eval_results.row_label(dataclasses.asdict(off))
