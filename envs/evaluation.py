@@ -700,25 +700,24 @@ def method_targets(cfg: EvalConfig, params, net_cfg, policy_cfg):
 
 def worker_config(cfg: EvalConfig, policy_cfg, targets) -> WorkerConfig:
     """The workers' settings of a run (phases 1 and 3)."""
-    from envs.selection import GRASP_TILTS_DEG
+    from envs.selection import run_select_fields
 
     return WorkerConfig(
         n_cloud_points=policy_cfg.n_cloud_points, render_backend=cfg.render_backend,
         render_downscale=cfg.render_downscale, keep_images=bool(cfg.log_mcap),
-        select={"enabled": cfg.select, "max_ik_checks": cfg.max_ik_checks,
-                "approach_tilts_deg": GRASP_TILTS_DEG if cfg.grasp_tilt else ()},
+        select=run_select_fields(cfg.select, cfg.max_ik_checks, cfg.grasp_tilt),
         physical=cfg.physical, mcap_dir=cfg.log_mcap,
         views_downscale=targets.downscale if cfg.method == "don" else 0,
         reobserve=cfg.reobserve, sim_check=_sim_check_fields(cfg), place_retry=cfg.place_retry)
 
 
-def solve_cell(cfg: EvalConfig, params, net_cfg, policy_cfg, targets, T_world_fixture,
-               pool=None, timer=None) -> tuple[list[TrialSpec], list[dict], list]:
-    """Phases 1 and 2 of a run (and the simulated check's reconstruction): (trials,
-    observations, solutions), what `execute_cell` executes; `timer` a StageTimer or None."""
+def solve_cell(cfg: EvalConfig, wcfg: WorkerConfig, params, net_cfg, policy_cfg, targets,
+               T_world_fixture, pool=None, timer=None) -> tuple[list[TrialSpec], list[dict], list]:
+    """Phases 1 and 2 of a run with its `worker_config` (and the simulated check's
+    reconstruction): (trials, observations, solutions), what `execute_cell` executes; `timer` a
+    StageTimer or None."""
     timer = timer or StageTimer({})
     trials = make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes, cfg.up_axis)
-    wcfg = worker_config(cfg, policy_cfg, targets)
     with timer("observe"):
         obs = _map(observe_trial, [(s, wcfg) for s in trials], cfg.workers, "observe", pool)
     with timer("solve"):
@@ -765,9 +764,9 @@ def evaluate(cfg: EvalConfig, params=None, net_cfg=None, policy_cfg=None, target
             params, net_cfg, policy_cfg = load_policy(cfg)
         if targets is None:
             targets, T_world_fixture = method_targets(cfg, params, net_cfg, policy_cfg)
-    trials, obs, sols = solve_cell(cfg, params, net_cfg, policy_cfg, targets,
+    wcfg = worker_config(cfg, policy_cfg, targets)
+    trials, obs, sols = solve_cell(cfg, wcfg, params, net_cfg, policy_cfg, targets,
                                    T_world_fixture, pool, timer)
     with timer("execute"):
-        records = execute_cell(cfg, worker_config(cfg, policy_cfg, targets), trials, obs, sols,
-                               targets, pool)
+        records = execute_cell(cfg, wcfg, trials, obs, sols, targets, pool)
     return records, summarise(records), times

@@ -141,6 +141,13 @@ def grasp_variants(T_world_tcp: np.ndarray, cfg: SelectConfig) -> list[tuple[str
     return out
 
 
+def run_select_fields(enabled: bool, max_ik_checks: int, grasp_tilt: bool) -> dict:
+    """The SelectConfig fields of a run's flags (`experiments.evaluate`'s workers,
+    `experiments.pick_place`): selection on or off, its IK budget, the tilted pass on or off."""
+    return {"enabled": enabled, "max_ik_checks": max_ik_checks,
+            "approach_tilts_deg": GRASP_TILTS_DEG if grasp_tilt else ()}
+
+
 def pregrasp_pose(T_world_tcp_grasp: np.ndarray, offset_m: float) -> np.ndarray:
     """The grasp pose moved back by offset_m along its approach axis (tcp z)."""
     T = np.array(T_world_tcp_grasp, np.float64)
@@ -387,9 +394,9 @@ def select_candidates(
         else:
             places.append(pi)
     as_solved = [(gi, "", T_world_tcp_grasp_all[gi]) for gi in g_order]
-    tilted = [(gi, name, T) for gi in g_order
+    tilted = ((gi, name, T) for gi in g_order  # built only if the first pass finds nothing
               if np.all(np.isfinite(T_world_tcp_grasp_all[gi]))
-              for name, T in grasp_variants(T_world_tcp_grasp_all[gi], cfg)]
+              for name, T in grasp_variants(T_world_tcp_grasp_all[gi], cfg))
     for grasps in (as_solved, tilted):
         pair = _first_feasible_pair(grasps, ge, T_rel_all, places, cloud_world, boxes, env, cfg,
                                     planner, pregrasp_offset_m, rejected,

@@ -73,8 +73,9 @@ def run(cells_a: list[evaluation.EvalConfig], changes: list[str], tag: str = "",
                 cached[key] = evaluation.method_targets(a, params, net_cfg, policy_cfg)
             targets, T_fix = cached[key]
             watch = Stopwatch()
-            trials, obs, sols = evaluation.solve_cell(a, params, net_cfg, policy_cfg, targets,
-                                                      T_fix, pool)
+            trials, obs, sols = evaluation.solve_cell(
+                a, evaluation.worker_config(a, policy_cfg, targets), params, net_cfg, policy_cfg,
+                targets, T_fix, pool)
             shared_s = watch.elapsed()
             files = []
             for cfg in (a, b):

@@ -115,8 +115,7 @@ def main(cfg: PickPlaceConfig) -> list[dict]:
         rec.timings["targets"] = t_targets
         mcap = out / f"pick_place_{task}.mcap"
         ecfg = policy_env.EpisodeConfig(select=policy_env.SelectConfig(
-            enabled=cfg.select, max_ik_checks=cfg.max_ik_checks,
-            approach_tilts_deg=selection.GRASP_TILTS_DEG if cfg.grasp_tilt else ()),
+            **selection.run_select_fields(cfg.select, cfg.max_ik_checks, cfg.grasp_tilt)),
             place_retry=cfg.place_retry)
         policy_env.run_episode(scene, task, params, net_cfg, policy_cfg, targets, T0,
                                policy.trial_key(cfg.seed, 0), record=rec, episode_cfg=ecfg,
