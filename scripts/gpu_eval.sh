@@ -5,6 +5,7 @@
 #   bash scripts/gpu_eval.sh TIME_S "RUN1" ["RUN2" ...]
 # each RUN is the flags of one `python -m experiments.evaluate` call, e.g.
 #   bash scripts/gpu_eval.sh 580 "--task all --pose all --seeds 1" "--task mug --pose any --seeds 2"
+#   PAR=2 bash scripts/gpu_eval.sh 580 RUN1 RUN2 RUN3 RUN4   (two runs at a time)
 # The runs share TIME_S; a run still going when the time is up is stopped, and the cells it
 # finished are kept (each (cell, seed) writes its own JSON). Results go to $OUT/results.tar.gz
 # (eval_*_s<seed>.json: at most 8 files come back, so they travel as one) and the log to
@@ -23,18 +24,31 @@ total=$1; shift
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); \
 r = mujoco.Renderer(m, 48, 64); print('EGL rendering works')" || echo "EGL failed: ray casting"
-workers=$(( $(nproc) - 1 ))
-mkdir -p "$OUT/results"
+# PAR=N runs N evaluations at once (the GPU is far from busy during one run's solve, so two
+# share it well); each gets 1/N of the CPU cores for its workers and of the GPU memory.
+par=${PAR:-1}
+workers=$(( ($(nproc) - 1) / par )); [ "$workers" -ge 1 ] || workers=1
+if [ "$par" -gt 1 ]; then
+  export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $par, 2))")
+fi
+mkdir -p "$OUT/results" "$OUT/logs"
+i=0
 for run in "$@"; do
+  while [ "$(jobs -rp | wc -l)" -ge "$par" ]; do wait -n; done
   left=$(( total - ($(date +%s) - t0) - 15 ))
   if [ "$left" -lt 30 ]; then echo "no time left for: $run"; continue; fi
-  echo "evaluate $run with $workers workers for at most $left s"
+  i=$(( i + 1 ))
+  echo "evaluate $run with $workers workers for at most $left s (log $i)"
   # shellcheck disable=SC2086
-  timeout "$left" python -m experiments.evaluate $run --workers "$workers" \
-    --out-dir "$OUT/results" >> "$OUT/eval_log.txt" 2>&1
-  echo "rc $?, $(( $(date +%s) - t0 )) s so far"
-  tar -czf "$OUT/results.tar.gz" -C "$OUT" results
+  ( timeout "$left" python -m experiments.evaluate $run --workers "$workers" \
+      --out-dir "$OUT/results" > "$OUT/logs/run_$i.txt" 2>&1
+    echo "rc $? of run $i ($run), $(( $(date +%s) - t0 )) s so far"
+    tar -czf "$OUT/results.tar.gz.$i" -C "$OUT" results && mv -f "$OUT/results.tar.gz.$i" "$OUT/results.tar.gz"
+  ) &
 done
+wait
+cat "$OUT"/logs/run_*.txt > "$OUT/eval_log.txt"; rm -rf "$OUT/logs"
+tar -czf "$OUT/results.tar.gz" -C "$OUT" results
 tr "\r" "\n" < "$OUT/eval_log.txt" | grep -v "it/s\]\|s/it\]" | grep -v '^ \|^{\|^}' | \
   grep "seed\|wrote\|Error\|error\|all \|s wall" | tail -n 60
 rm -rf "$OUT/results"
