@@ -5,7 +5,7 @@
 #   bash scripts/gpu_eval.sh TIME_S "RUN1" ["RUN2" ...]
 # each RUN is the flags of one `python -m experiments.evaluate` call, e.g.
 #   bash scripts/gpu_eval.sh 580 "--task all --pose all --seeds 1" "--task mug --pose any --seeds 2"
-#   PAR=2 bash scripts/gpu_eval.sh 580 RUN1 RUN2 RUN3 RUN4   (two runs at a time)
+#   PAR=2 bash scripts/gpu_eval.sh 580 RUN1 RUN2 RUN3 RUN4   (two runs at a time; see below)
 # The runs share TIME_S; a run still going when the time is up is stopped, and the cells it
 # finished are kept (each (cell, seed) writes its own JSON). Results go to $OUT/results.tar.gz
 # (eval_*_s<seed>.json: at most 8 files come back, so they travel as one) and the log to
@@ -24,8 +24,10 @@ total=$1; shift
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); \
 r = mujoco.Renderer(m, 48, 64); print('EGL rendering works')" || echo "EGL failed: ray casting"
-# PAR=N runs N evaluations at once (the GPU is far from busy during one run's solve, so two
-# share it well); each gets 1/N of the CPU cores for its workers and of the GPU memory.
+# PAR=N runs N evaluations at once, each with 1/N of the CPU cores for its workers and of the
+# GPU memory. Measured on an H100 (session 14): no faster for the gpu preset, whose solves keep
+# the GPU at 100 % (two 3-cell runs side by side 330 s, one alone 133-140 s); it can pay for the
+# cpu presets or CPU-bound cells.
 par=${PAR:-1}
 workers=$(( ($(nproc) - 1) / par )); [ "$workers" -ge 1 ] || workers=1
 if [ "$par" -gt 1 ]; then
