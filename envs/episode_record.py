@@ -8,6 +8,9 @@ scripts/replay_check.py. Failure names: envs/failures.py.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+
+import numpy as np
 
 
 @dataclasses.dataclass
@@ -36,6 +39,10 @@ class EpisodeRecord:
         "measured": the in-hand pose errors without and with it; docs/POLICY.md).
       teleport_reason, physical_reason: the place checks' reasons ("" on success).
       timings: seconds per step ("render", "solve", "select", "teleport", "execute", ...).
+      digests: `array_digest`s of what the host side was given, "cloud" (the observed cloud)
+        and "solve" (every start's grasp pose and energy, place motion and energy): two runs of
+        one trial whose records differ tell from these whether the observation, the solve or
+        only the execution differed (empty where no solve reached the host side).
       poses: 4x4 nested lists, world frame: "T_world_obj_start", the chosen "T_world_tcp_grasp",
         "T_world_tcp_place" and "T_world_obj_place", and the object's pose at the end of the
         episode, "T_world_obj_final" (enough to replay the execution:
@@ -70,6 +77,7 @@ class EpisodeRecord:
     teleport_reason: str = ""
     physical_reason: str = ""
     timings: dict = dataclasses.field(default_factory=dict)
+    digests: dict = dataclasses.field(default_factory=dict)
     poses: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -96,3 +104,15 @@ def outcome_dict(record: EpisodeRecord) -> dict:
                          "teleport_reason": record.teleport_reason,
                          "physical_reason": record.physical_reason,
                          "detail": record.detail}}
+
+
+def array_digest(*arrays) -> str:
+    """The first 16 hex digits of the SHA-256 of the arrays' float32 values and shapes: equal
+    for bitwise-equal float32 data, whatever the arrays' dtype (float32 is the precision the
+    cloud and the solve have)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a, np.float32))
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]

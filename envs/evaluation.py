@@ -339,7 +339,9 @@ def observe_trial(args) -> dict:
 
 
 def _render_seed(spec: TrialSpec) -> int:
-    return int(np.random.SeedSequence([spec.seed, spec.index, 1]).generate_state(1)[0])
+    from envs import policy_env
+
+    return policy_env.render_seed(spec.seed, spec.index)
 
 
 def execute_trial(args) -> dict:

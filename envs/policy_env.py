@@ -42,7 +42,7 @@ from envs.demo_set import (  # noqa: F401  (re-exported: the policy's public API
     load_demo_set,
     targets_from_demos,
 )
-from envs.episode_record import EpisodeRecord, outcome_dict  # noqa: F401
+from envs.episode_record import EpisodeRecord, array_digest, outcome_dict  # noqa: F401
 from envs.failures import FAILURE_STAGES  # noqa: F401
 from envs.hand_geometry import (  # noqa: F401
     HandBox,
@@ -144,6 +144,13 @@ def fixture_query_points(scene: scene_lib.Scene, task: str, n: int = query_point
     frame."""
     return query_points.fixture_query_points(scene, task, n, seed,
                                              box=query_points.FIXTURE_BOX_FUNCTIONAL)
+
+
+def render_seed(seed: int, trial: int) -> int:
+    """The render draw's seed of trial `trial` of seed `seed`: one definition for the main job
+    (`run_episode`) and the evaluation (`evaluation.observe_trial`), so that both sample the
+    same cloud from the same scene (and, with the same key, solve the same poses)."""
+    return int(np.random.SeedSequence([int(seed), int(trial), 1]).generate_state(1)[0])
 
 
 def observe(scene: scene_lib.Scene, render_cfg, seed: int):
@@ -311,6 +318,9 @@ def run_host_episode(scene: scene_lib.Scene, task: str, inputs: EpisodeInputs,
     """
     if record.failure_stage:
         return record
+    record.digests = {"cloud": array_digest(inputs.cloud_world),
+                      "solve": array_digest(inputs.T_world_tcp_grasp, inputs.grasp_energy,
+                                            inputs.T_rel, inputs.place_energy)}
     ge = np.asarray(inputs.grasp_energy, np.float64)
     pe = np.asarray(inputs.place_energy, np.float64)
     if not (np.any(np.isfinite(ge)) and np.any(np.isfinite(pe))):
@@ -394,7 +404,9 @@ def run_episode(scene: scene_lib.Scene, task: str, params, net_cfg, policy_cfg, 
     """One whole episode in-process: observe, solve, select, execute, check, log.
 
     The solve is `ndfjax.policy.solve_trial`, i.e. the evaluation's `solve_trials` with one
-    trial: for the same cloud, key and policy config the poses equal the evaluation's.
+    trial: for the same cloud, key and policy config the poses equal the evaluation's. The
+    cloud is sampled with `render_seed(record.seed, record.trial)`, the evaluation's draw, so an
+    episode of the scene and key of an evaluation trial observes that trial's cloud.
 
     Args:
       scene: the scene, reset with the object held at T_world_obj_start.
@@ -439,7 +451,7 @@ def _observe_solve_execute(scene, task, params, net_cfg, policy_cfg, targets, T_
 
     timer = StageTimer(record.timings)
     with timer("render"):
-        obs, why = observe(scene, render_cfg, int(record.seed) * 100_003 + int(record.trial))
+        obs, why = observe(scene, render_cfg, render_seed(record.seed, record.trial))
     cloud = None if obs is None else obs.points_world
     if writer is not None:
         log_observation(writer, scene, None if obs is None else obs.images, cloud)

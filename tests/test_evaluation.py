@@ -382,6 +382,54 @@ def test_records_do_not_depend_on_worker_count():
                for r in recs1)
 
 
+def test_array_digest_is_sha256_of_float32_values_and_shapes():
+    """envs.episode_record.array_digest against hashlib directly: float64 data hashes as its
+    float32 values, a reshape or a one-ulp change gives another digest."""
+    import hashlib
+
+    from envs.episode_record import array_digest
+
+    a = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    h = hashlib.sha256(repr((5, 3)).encode() + a.tobytes()).hexdigest()[:16]
+    assert array_digest(a) == h == array_digest(a.astype(np.float64))
+    assert array_digest(a.reshape(3, 5)) != h
+    b = a.copy()
+    b[0, 0] = np.nextafter(b[0, 0], np.float32(np.inf))
+    assert array_digest(b) != h
+    assert array_digest(a, a) != h
+
+
+def test_main_job_episode_observes_the_evaluation_trials_cloud(monkeypatch):
+    """`policy_env.run_episode` (the main job, `pick_place --seed S`) on trial 0 of seed S's
+    scene samples the cloud that `evaluation.observe_trial` samples for that trial (one render
+    seed, `policy_env.render_seed`): bitwise, since both render the same scene and draw with the
+    same generator. The episode is stopped after the observation (the solve is compared with
+    the evaluation's in tests/test_policy.py)."""
+    from envs import policy_env
+
+    spec = evaluation.make_trials("bottle", "upright", 1, seed=3)[0]
+    wcfg = evaluation.WorkerConfig(n_cloud_points=64, render_backend="raycast",
+                                   render_downscale=8)
+    want = evaluation.observe_trial((spec, wcfg))["cloud"]
+    assert want is not None and want.shape == (64, 3)
+    seen = []
+
+    def spy(scene, render_cfg, seed):
+        obs, _ = policy_env.pipeline.observe(scene, render_cfg, np.random.default_rng(seed))
+        seen.append((seed, np.asarray(obs.points_world, np.float32)))
+        return None, "stopped by the test after the observation"
+
+    monkeypatch.setattr(policy_env, "observe", spy)
+    scene, T0, name = evaluation.build_trial_scene(spec)
+    rec = policy_env.EpisodeRecord(trial=0, seed=3, task="bottle", pose_mode="upright",
+                                   object_name=name)
+    policy_env.run_episode(scene, "bottle", None, None, None, None, T0, None, record=rec,
+                           render_cfg=evaluation._render_cfg(wcfg))
+    assert rec.failure_stage == "no_cloud" and len(seen) == 1
+    assert seen[0][0] == evaluation._render_seed(spec)
+    np.testing.assert_array_equal(seen[0][1], want)
+
+
 def test_a_broken_trial_is_recorded_as_error_and_the_run_goes_on(tmp_path):
     bad = tmp_path / "not_a_mesh.obj"
     bad.write_text("this is not a mesh\n")

@@ -583,6 +583,12 @@ def test_small_episode_runs_to_a_well_formed_record(tmp_path, monkeypatch):
                                        targets, tasks.T_world_fixture(scene, "mug"), seed=0)[0]
     assert rec.grasp_energy == float(evaluated["grasp_energy"][rec.grasp_index])
     assert rec.place_energy == float(evaluated["place_energy"][rec.place_index])
+    # The record's digests name that cloud and that solve (the solve bitwise the evaluation's,
+    # test_main_job_and_evaluation_return_the_same_poses).
+    assert d["digests"]["cloud"] == policy_env.array_digest(ep.cloud)
+    assert d["digests"]["solve"] == policy_env.array_digest(
+        evaluated["T_world_tcp_grasp"], evaluated["grasp_energy"], evaluated["T_rel"],
+        evaluated["place_energy"])
 
 
 def test_bench_solve_times_the_main_jobs_solve(tmp_path):
