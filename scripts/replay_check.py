@@ -34,7 +34,9 @@ CELLS = [(t, p) for t in tasks.PAPER_TASKS for p in evaluation.POSE_MODES]
 
 
 def _digest(record: dict) -> str:
-    kept = {k: v for k, v in record.items() if k != "timings"}
+    # Wall-clock timings vary run to run; "digests" (the record's own digests of the cloud and
+    # solve it was given, added in session 14) would make every older digest file mismatch.
+    kept = {k: v for k, v in record.items() if k not in ("timings", "digests")}
     text = json.dumps(kept, sort_keys=True, default=lambda a: getattr(a, "tolist", lambda: a)())
     return hashlib.sha256(text.encode()).hexdigest()
 
