@@ -72,17 +72,15 @@ def run(cells_a: list[evaluation.EvalConfig], changes: list[str], tag: str = "",
             if key not in cached:
                 cached[key] = evaluation.method_targets(a, params, net_cfg, policy_cfg)
             targets, T_fix = cached[key]
+            wcfgs = [evaluation.worker_config(c, policy_cfg, targets) for c in (a, b)]
             watch = Stopwatch()
-            trials, obs, sols = evaluation.solve_cell(
-                a, evaluation.worker_config(a, policy_cfg, targets), params, net_cfg, policy_cfg,
-                targets, T_fix, pool)
+            trials, obs, sols = evaluation.solve_cell(a, wcfgs[0], params, net_cfg, policy_cfg,
+                                                      targets, T_fix, pool)
             shared_s = watch.elapsed()
             files = []
-            for cfg in (a, b):
+            for cfg, wcfg in zip((a, b), wcfgs, strict=True):
                 watch = Stopwatch()
-                records = evaluation.execute_cell(
-                    cfg, evaluation.worker_config(cfg, policy_cfg, targets), trials, obs, sols,
-                    targets, pool)
+                records = evaluation.execute_cell(cfg, wcfg, trials, obs, sols, targets, pool)
                 times = {"observe_and_solve_shared": shared_s, "execute": watch.elapsed()}
                 files.append(str(evaluation.write_results(cfg, records,
                                                           evaluation.summarise(records), times)))
