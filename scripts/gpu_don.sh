@@ -14,11 +14,14 @@
 # default size), don_runs.tar.gz (train_log.jsonl, summary.json per category), results.tar.gz (eval
 # JSONs), log.txt. The training state (float32 params + Adam, 35 MB a category, over the 16 MB a
 # file may have) does not come back, so training does not resume across calls.
+# DON_CATS (default "mug bowl bottle"): the categories this call trains (and ships), e.g.
+# DON_CATS=mug with "--task mug ..." runs: one category a call, so no weights need carrying
+# (the tracked tree + .whl_eval leave no room for them under the 64 MiB a call may send).
 set -uo pipefail
 t0=$(date +%s)
 if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target .site .whl/*.whl || exit 1
+  --target .site "${WHL_DIR:-.whl}"/*.whl || exit 1
 export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 total=$1; train_s=$2; train_flags=$3; shift 3
@@ -26,7 +29,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 workers=$(nproc)
 runs=/tmp/don_runs; ship=/tmp/don_ship/weights; mkdir -p "$runs" "$ship" "$OUT/results"
 log="$OUT/log.txt"
-for cat in mug bowl bottle; do
+cats=${DON_CATS:-"mug bowl bottle"}
+for cat in $cats; do
   if [ -d "carry_don/$cat" ]; then cp -r "carry_don/$cat" "$ship/$cat"; fi
   if [ "$train_s" -gt 0 ]; then
     echo "train $cat for $train_s s: $train_flags" | tee -a "$log"
@@ -48,7 +52,7 @@ for run in "$@"; do
   echo "rc $?, $(( $(date +%s) - t0 )) s so far" | tee -a "$log"
 done
 tar -czf "$OUT/results.tar.gz" -C "$OUT" results && rm -rf "$OUT/results"
-for cat in mug bowl bottle; do  # one file each: a file back is at most 16 MB
+for cat in $cats; do  # one file each: a file back is at most 16 MB
   [ -d "$ship/$cat" ] && tar -cf "$OUT/don_weights_$cat.tar" -C /tmp/don_ship "weights/$cat"
 done
 tar -czf "$OUT/don_runs.tar.gz" -C "$runs" --exclude='*.npz' .

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import don_data
+from envs import don_data, don_policy
 from envs import scene as scene_lib
 from ndfjax import cameras, don
 
@@ -207,3 +207,29 @@ def test_don_policy_with_perfect_descriptors_carries_the_demo_to_the_moved_objec
     np.testing.assert_allclose(T_obj_tcp[:3, 3], T_obj_tcp_demo[:3, 3], atol=0.015)
     T_place = sol["T_rel"][0] @ T_test
     np.testing.assert_allclose(T_place[:3, 3], demo.T_world_obj_place[:3, 3], atol=0.015)
+
+
+def test_shipped_networks_load_and_find_correspondences_on_unseen_instances():
+    """The shipped DON weights (ndfjax/weights/don/, trained on the GPU in session 15): each
+    category's network loads as float32 with its own category, and the mug's finds true
+    correspondences between renders of two training-split instances it never saw (after the
+    training bank and the held-out check's instances). The reference is geometry, not the
+    network: the true match of each sampled pixel comes from depth and the known object motion
+    (`don.correspondence_error`). Measured on this draw of pairs: 31.5 % of the 219 true matches
+    within 5 px for the shipped network (median 8.0 px), 9.6 % for a random one (12.1 px); the
+    bar, twice the random network's fraction, lies 3.9 binomial standard deviations (0.031)
+    below the shipped value."""
+    for cat in ("mug", "bowl", "bottle"):
+        params, cfg = don_policy.load_weights("", cat)
+        assert cfg.category == cat
+        assert all(a.dtype == np.float32 for a in jax.tree_util.tree_leaves(params))
+    params, cfg = don_policy.load_weights("", "mug")
+    unseen = dataclasses.replace(cfg, n_instances=2, n_poses=2,
+                                 instance_start=cfg.n_instances + cfg.n_val_instances)
+    bank = jax.tree_util.tree_map(jnp.asarray, don_data.make_bank(unseen, progress=False))
+    err = jax.jit(lambda p: don.correspondence_error(p, unseen, bank, jax.random.key(0),
+                                                     n_pairs=4, n_samples=128))
+    shipped, rand = err(params), err(don.init(jax.random.key(0), cfg.net))
+    assert int(shipped["n"]) > 100  # enough true matches for the fractions to mean something
+    assert float(shipped["within_5px"]) > 2.0 * float(rand["within_5px"]), (shipped, rand)
+    assert float(shipped["median_px"]) < float(rand["median_px"]), (shipped, rand)
