@@ -1,6 +1,6 @@
 """Does choosing the approach by simulation help? Recorded trials replayed physically (seed 0).
 
-    python -m experiments.approach_replay results/eval_v3_seed0/eval_mug_upright.json \
+    python -m experiments.approach_replay results/eval_v3_seed0/eval_mug_upright.json.gz \
         [--first 0 --n 25] [--only all|failed|hung] [--all-variants] [--search-robust-m 0.005] \
         [--carry weld|rigid] [--block-mm 0] [--reobserve] [--cache DIR] [--out F.json]
 

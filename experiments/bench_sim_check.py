@@ -1,6 +1,6 @@
 """Throughput of the simulated place check: candidates per second, C MuJoCo and MJX.
 
-    python -m experiments.bench_sim_check results/eval_v3_seed0/eval_mug_upright.json \
+    python -m experiments.bench_sim_check results/eval_v3_seed0/eval_mug_upright.json.gz \
         [--trial 2] [--k 8] [--max-boxes 64] [--settle-s 1.5] [--backends c mjx]
 
 One recorded trial (development seed) is rebuilt and its cloud rendered as in the evaluation;

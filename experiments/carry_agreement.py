@@ -1,6 +1,6 @@
 """Which simulation of the carried approach predicts the physical outcome? (seed 0, diagnostic)
 
-    python -m experiments.carry_agreement results/eval_v3_seed0/eval_mug_upright.json \
+    python -m experiments.carry_agreement results/eval_v3_seed0/eval_mug_upright.json.gz \
         --phys results/approach_search_dev/replay_failed_all.json \
                results/approach_search_dev/replay_hung_all.json \
         --cache /tmp/hang/cache [--block-mm 3 6 10] [--inhand F.json] [--true-shape] \

@@ -1,6 +1,6 @@
 """Does retrying a blocked place line help? Recorded trials replayed with retries off and on.
 
-    python -m experiments.place_retry_replay results/eval_v3_seed0/eval_mug_upright.json \
+    python -m experiments.place_retry_replay results/eval_v3_seed0/eval_mug_upright.json.gz \
         [--first 0 --n 1000] [--workers 2] [--out results/place_retry_dev/mug_upright.json]
 
 For each recorded trial whose grasp held and whose place was executed and physically checked

@@ -1,6 +1,6 @@
 """How often does the simulated place check agree with the physical outcome? (recorded trials)
 
-    python -m experiments.sim_check_agreement results/eval_v3_seed0/eval_mug_upright.json \
+    python -m experiments.sim_check_agreement results/eval_v3_seed0/eval_mug_upright.json.gz \
         [--first 0 --n 20] [--level 0.2] [--approach-m 0.04 0.12] [--backend c|mjx] [--out F.json]
 
 For each recorded trial (development seed only) whose place was executed and physically checked,

@@ -23,7 +23,7 @@ from envs import evaluation, tasks
 
 
 def rescore_file(path: pathlib.Path) -> dict:
-    payload = json.loads(path.read_text())
+    payload = evaluation.read_results(path)
     cfg = payload["config"]
     specs = evaluation.make_trials(cfg["task"], cfg["pose"], cfg["trials"], cfg["seed"],
                                    tuple(cfg.get("meshes", ())))
@@ -56,8 +56,8 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     folder = pathlib.Path(a.folder)
-    res = {f.stem: rescore_file(f) for f in sorted(folder.glob("eval_*.json"))
-           if "noselect" not in f.stem}
+    files = sorted(folder.glob("eval_*.json")) + sorted(folder.glob("eval_*.json.gz"))
+    res = {f.name.split(".")[0]: rescore_file(f) for f in files if "noselect" not in f.name}
     for name, r in res.items():
         print(f"{name}: n {r['n']} grasp {r['grasp']} overall teleport recorded "
               f"{r['overall_recorded']} / strict {r['overall_strict']} / lax {r['overall_lax']}; "

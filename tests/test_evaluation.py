@@ -641,7 +641,7 @@ def test_place_retry_replays_a_blocked_dev_trial_with_its_retries():
     from experiments import replay_trial
 
     js = (pathlib.Path(__file__).resolve().parents[1] / "results" / "eval_v3_seed0"
-          / "eval_mug_upright.json")
+          / "eval_mug_upright.json.gz")
     cfg, rec = replay_trial.load_trial(js, 1)
     assert cfg.place_retry is False  # written before the option existed
     off, _ = replay_trial.replay(cfg, rec, render_frames=False)
