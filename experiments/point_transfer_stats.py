@@ -3,7 +3,7 @@
     python -m experiments.point_transfer_stats [--seed 1] [--n-pairs 100] [--n-sources 10]
         [--categories mug,bowl,bottle] [--poses upright,arbitrary] [--out-dir results]
         [--chunk 10] [--n-starts 4] [--n-iters 100] [--n-rays-per-cam 1024] [--weights DIR]
-        [--random-weights] [--tag SUFFIX] [--from-json results/point_transfer_stats.json]
+        [--random-weights] [--tag SUFFIX] [--from-json results/point_transfer_stats.json.gz]
 
 For each category, pair i couples source instance i mod n_sources from the training split
 (`split_seeds("train", n_sources, start=seed * n_sources)`, upright at a random yaw: a
@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.evaluation import write_atomic
+from envs.evaluation import read_results, write_atomic
 from experiments import point_transfer as pt
 from ndfjax import occnet, shapes
 
@@ -412,8 +412,9 @@ def write_outputs(cfg: StatsConfig, payload: dict) -> None:
 
 
 def rewrite_from_json(path: str, out_dir: str | None = None) -> dict:
-    """Re-derives the summary, table and histograms of a saved run (no recomputation)."""
-    payload = json.loads(Path(path).read_text())
+    """Re-derives the summary, table and histograms of a saved run (no recomputation); the
+    JSON plain or gzip-compressed (the committed one is `results/point_transfer_stats.json.gz`)."""
+    payload = read_results(path)
     fields = {f.name for f in dataclasses.fields(StatsConfig)}
     saved = {k: v for k, v in payload["config"].items() if k in fields}
     cfg = StatsConfig(**{**saved, "out_dir": out_dir or saved["out_dir"], "from_json": None})

@@ -4,9 +4,7 @@
 # Usage (repo root on the GPU machine): bash scripts/gpu_all.sh TOTAL_S [train flags]
 set -uo pipefail
 t0=$(date +%s)
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target .site .whl/*.whl || exit 1
-export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1
+GPU_NEEDS_PACKAGES=1 source scripts/gpu_setup.sh || exit 1
 total=$1; shift
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 
 mkdir -p "$OUT/run"

@@ -20,12 +20,7 @@ set -uo pipefail
 t0=$(date +%s)
 budget=${1:?usage: bash scripts/gpu_bench.sh BUDGET_S}
 : "${OUT:?OUT must name the output folder}"
-if ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target .site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1
-export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+source scripts/gpu_setup.sh || exit 1  # packages are optional here
 log="$OUT/log.txt"
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 quick=()

@@ -19,11 +19,7 @@
 # (the tracked tree + .whl_eval leave no room for them under the 64 MiB a call may send).
 set -uo pipefail
 t0=$(date +%s)
-if ls .gl/*.deb >/dev/null 2>&1; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target .site "${WHL_DIR:-.whl}"/*.whl || exit 1
-export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
-export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+GPU_NEEDS_PACKAGES=1 source scripts/gpu_setup.sh || exit 1  # GL, packages, environment
 total=$1; train_s=$2; train_flags=$3; shift 3
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 workers=$(nproc)

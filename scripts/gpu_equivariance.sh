@@ -33,15 +33,7 @@ pt_pairs=${EQ_PT_PAIRS:-100}
 measures=${EQ_MEASURES:-"equivariance evaluate transfer"}
 wants() { case " $measures " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 left() { echo $(( budget - ($(date +%s) - t0) )); }
-if ls .gl/*.deb >/dev/null 2>&1; then  # EGL/GL loaders, only for the evaluation's rendering
-  for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
-fi
-if ls .whl/*.whl >/dev/null 2>&1; then  # MuJoCo and friends, only for experiments.evaluate
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target .site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
-export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+source scripts/gpu_setup.sh || exit 1  # MuJoCo (packages, GL) only for experiments.evaluate
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 mkdir -p "$OUT/results" "$OUT/logs"
 # The VN model's training settings (README, "Shipped weights"); only encoder and poses differ.

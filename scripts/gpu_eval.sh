@@ -13,13 +13,7 @@
 # `python -m experiments.eval_report` pools them.
 set -uo pipefail
 t0=$(date +%s)
-if ls .gl/*.deb >/dev/null 2>&1; then  # EGL/GL loaders (docs: the device README)
-  for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
-fi
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target .site "${WHL_DIR:-.whl}"/*.whl || exit 1
-export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
-export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache  # one compilation serves every run
+GPU_NEEDS_PACKAGES=1 source scripts/gpu_setup.sh || exit 1  # GL, packages, environment
 total=$1; shift
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); \

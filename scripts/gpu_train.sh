@@ -4,11 +4,7 @@
 # Resumes from carry_ckpt/ (a copy of the previous chunk's $OUT/run, carried with the call) and
 # leaves the run folder (ckpt/, train_log.jsonl, curves.png) under $OUT/run.
 set -uo pipefail
-if ls .whl/*.whl >/dev/null 2>&1; then  # training imports only jax and numpy: .whl is optional
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target .site .whl/*.whl || exit 1
-fi
-export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1
+source scripts/gpu_setup.sh || exit 1  # training imports only jax and numpy: optional
 budget=$1; shift
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 mkdir -p "$OUT/run"
