@@ -13,7 +13,7 @@
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
 exclude=.git/info/exclude
-mark="# gpu_tree.sh hide"
+hidden=.git/gpu_tree_hidden  # the paths hidden, one a line (gitignore has no trailing comments)
 case "${1:-}" in
   size)
     shift
@@ -28,12 +28,13 @@ case "${1:-}" in
     shift
     [ "$#" -gt 0 ] || { echo "hide what? name the paths" >&2; exit 2; }
     git rm -r -q --cached -- "$@"
-    for p in "$@"; do echo "/${p%/} $mark" >> "$exclude"; done
+    for p in "$@"; do echo "/${p%/}" >> "$exclude"; echo "${p%/}" >> "$hidden"; done
     echo "hidden from the next call: $*; afterwards: bash scripts/gpu_tree.sh restore" ;;
   restore)
-    paths=$(grep " $mark\$" "$exclude" | sed "s| $mark\$||; s|^/||" || true)
-    if [ -z "$paths" ]; then echo "nothing hidden"; exit 0; fi
-    sed -i "/ $mark\$/d" "$exclude"
+    [ -s "$hidden" ] || { echo "nothing hidden"; exit 0; }
+    paths=$(cat "$hidden")
+    for p in $paths; do grep -vxF "/$p" "$exclude" > "$exclude.tmp" || true; mv "$exclude.tmp" "$exclude"; done
+    rm -f "$hidden"
     # shellcheck disable=SC2086
     git reset -q HEAD -- $paths
     echo "tracked again: $paths" ;;
