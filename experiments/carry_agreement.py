@@ -4,7 +4,7 @@
         --phys results/approach_search_dev/replay_failed_all.json \
                results/approach_search_dev/replay_hung_all.json \
         --cache /tmp/hang/cache [--block-mm 3 6 10] [--inhand F.json] [--true-shape] \
-        [--out F.json]
+        [--twin [--only-twin]] [--out F.json]
 
 `experiments.approach_replay --all-variants` replayed every approach variant of the mug
 physically on the development seed's recorded upright places (the true outcome of each
@@ -22,6 +22,11 @@ counts how often the simulated verdict agrees with the physical one:
   after the lift, read in a physical replay: a stand-in for the in-hand re-observation, whose
   error on mugs is 1.1 mm / 1.2 deg, results/in_hand_motion_reobserve_s0.md). "lift" uses the
   true pose, so it is a diagnostic of what a re-observed check could see, not a policy.
+
+With `--twin` the policy's own execution is also simulated on the reconstruction (envs/twin.py:
+the robot grasps, lifts and places the reconstructed object as the physical episode does, from
+the recorded grasp, the variant's place and pre-place offset; model key "twin/planned");
+`--only-twin` skips the carrier models (and the penetration depths).
 
 With `--true-shape` the simulated object is the TRUE object's collision pieces (the scene's, at
 its true start pose) instead of the reconstruction: privileged, a diagnostic of whether the
@@ -45,7 +50,7 @@ import time
 import mujoco
 import numpy as np
 
-from envs import approach_search, evaluation, robot, sim_check, tasks
+from envs import approach_search, evaluation, pipeline, robot, sim_check, tasks, twin
 from envs import scene as scene_lib
 from experiments import replay_trial, sim_check_agreement
 
@@ -114,6 +119,35 @@ def line_depth(cm: sim_check.CheckModel, q_start: np.ndarray, q_place: np.ndarra
     return deepest
 
 
+def twin_verdicts(scene_cfg, task: str, grid, obj: sim_check.SimObject, level: float,
+                  rec: dict, T_rel: np.ndarray, variants) -> tuple[dict, dict, str]:
+    """({variant: twin success}, {variant: failure "stage/reason"}, mass source) of one trial:
+    the recorded grasp and place with each variant's release shift and pre-place offset,
+    executed on the reconstruction's twin (envs/twin.py)."""
+    tw = twin.twin_from_grid(grid, obj, level)
+    scene = twin.build(scene_cfg, tw)
+    T_obj_place = T_rel @ tw.T_world_obj
+    ok, why = {}, {}
+    for v in variants:
+        r = approach_replay_variant(rec, v)
+        P = {k: np.asarray(x, np.float64) for k, x in r["poses"].items()}
+        shift = np.eye(4)
+        shift[:3, 3] = v.release_shift_world
+        choice = pipeline.Choice(P["T_world_tcp_grasp"], P["T_world_tcp_place"],
+                                 shift @ T_obj_place, float(r["selection"]["preclose_m"]),
+                                 np.asarray(r["selection"]["preplace_offset_world"], np.float64))
+        out = twin.execute(scene, task, tw, choice)
+        ok[v.name] = bool(out.success)
+        why[v.name] = f"{out.stage}/{out.reason}" if out.stage else ""
+    return ok, why, tw.mass_from
+
+
+def approach_replay_variant(rec: dict, v) -> dict:
+    from experiments import approach_replay
+
+    return approach_replay.variant_record(rec, v)
+
+
 def models(block_mm, voxel_m: float = sim_check.SimCheckConfig.voxel_m,
            max_boxes: int = sim_check.SimCheckConfig.max_boxes
            ) -> dict[str, tuple[sim_check.SimCheckConfig, bool]]:
@@ -170,6 +204,11 @@ def main(argv=None) -> dict:
     p.add_argument("--voxel-mm", type=float, default=1e3 * sim_check.SimCheckConfig.voxel_m,
                    help="box voxel of the reconstruction, mm")
     p.add_argument("--max-boxes", type=int, default=sim_check.SimCheckConfig.max_boxes)
+    p.add_argument("--twin", action="store_true",
+                   help="also execute each (trial, variant) on the reconstruction's twin "
+                        "(envs/twin.py)")
+    p.add_argument("--only-twin", action="store_true",
+                   help="with --twin: skip the carrier models and the depths")
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--out", default="")
@@ -181,22 +220,37 @@ def main(argv=None) -> dict:
     recs = [r for r in recs if r["trial"] in phys][a.first:a.first + a.n]
     specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
                                    cfg.up_axis)
+    if a.only_twin and not a.twin:
+        raise SystemExit("--only-twin needs --twin")
+    if a.twin and a.true_shape:
+        raise SystemExit("--twin simulates the reconstruction; leave out --true-shape")
+    if a.only_twin:
+        a.poses = ["planned"]
     inhand_path = pathlib.Path(a.inhand) if a.inhand else None
     inhand = (json.loads(inhand_path.read_text()) if inhand_path and inhand_path.is_file()
               else {})
     n_cached = len(inhand)
     mods = models(a.block_mm, 1e-3 * a.voxel_mm, a.max_boxes)
+    base = next(iter(mods.values()))[0]
+    import ndfjax
+
+    net_cfg, params = ndfjax.load_pretrained(cfg.weights or None)
+    wcfg = evaluation.WorkerConfig(n_cloud_points=sim_check_agreement._cloud_points(cfg),
+                                   render_backend=cfg.render_backend)
+    if a.only_twin:
+        mods = {}
     rows, t0 = [], time.perf_counter()
     for rec in recs:
         spec = specs[rec["trial"]]
         scene, T0, _ = evaluation.build_trial_scene(spec)
-        z = np.load(pathlib.Path(a.cache) / f"trial{spec.index:04d}_level0.2.npz")
-        from ndfjax import reconstruct
-
-        grid = reconstruct.Grid(z["occ"], z["lo"], float(z["spacing"]))
-        base = next(iter(mods.values()))[0]
+        # The cloud and the network's grid: from --cache, else observed and cached there.
+        cloud, grid, why = sim_check_agreement._cloud_and_grid(a, spec, scene, wcfg, params,
+                                                               net_cfg, base)
+        if cloud is None:
+            raise SystemExit(f"trial {rec['trial']}: the object is not seen ({why})")
+        grid = sim_check.with_cloud(grid, cloud, base.cloud_min_points)
         obj = (true_object(evaluation.trial_asset(spec)[0], T0) if a.true_shape else
-               sim_check.object_from_grid(sim_check.with_cloud(grid, z["cloud"], 1), base))
+               sim_check.object_from_grid(grid, base))
         variants = tasks.get(cfg.task).variants(scene.cfg)
         P = {k: np.asarray(v, np.float64) for k, v in rec["poses"].items()}
         T_rel = {"planned": P["T_world_obj_place"] @ np.linalg.inv(T0)}
@@ -206,7 +260,11 @@ def main(argv=None) -> dict:
                 inhand[key] = lift_pose(cfg, rec)
             T_rel["lift"] = P["T_world_tcp_place"] @ np.asarray(inhand[key]) @ np.linalg.inv(T0)
         row = {"trial": rec["trial"], "phys": phys[rec["trial"]], "sim": {}, "depth_mm": {}}
-        for pose in a.poses:
+        if a.twin:
+            row["sim"]["twin/planned"], row["twin_failure"], row["twin_mass_from"] = \
+                twin_verdicts(scene.cfg, cfg.task, grid, obj, base.level, rec, T_rel["planned"],
+                              variants)
+        for pose in (a.poses if mods else ()):
             T_place = (T_rel[pose] @ obj.T_world_body)[None]
             T_runs, offs = approach_search.variant_runs(T_place, variants, np.zeros((1, 3)))
             for name, (mcfg, stiff) in mods.items():
@@ -228,7 +286,8 @@ def main(argv=None) -> dict:
         evaluation.write_atomic(inhand_path, json.dumps(inhand))
     names = [v.name for v in variants]
     out = {"results": a.results, "config": vars(a), "n": len(rows),
-           "summary": summarise(rows, list(mods), names), "rows": rows}
+           "summary": summarise(rows, list(mods), names), "rows": rows,
+           "wall_s": time.perf_counter() - t0}
     for key, s in out["summary"].items():
         c = s["all"]
         print(f"{key:24s} agree {c['agree']}/{c['n']}  hung: passed {c['hung_passed']} failed "
