@@ -48,11 +48,14 @@ class Twin(NamedTuple):
 
 class TwinOutcome(NamedTuple):
     """One twin execution: success (the physical check passed), the failure stage ("" when it
-    passed: grasp, grasp_check, place, place_check) and its reason."""
+    passed: grasp, grasp_check, place, place_check), its reason, and the place motion's own
+    reason ("" when the place ran cleanly or was not reached; e.g. "place_blocked_released":
+    the line was blocked and the object released there, then checked)."""
 
     success: bool
     stage: str
     reason: str
+    place_reason: str = ""
 
 
 def _box_union(pieces) -> tuple[np.ndarray, np.ndarray]:
@@ -119,7 +122,8 @@ def execute(scene: scene_lib.Scene, task: str, twin: Twin, choice: pipeline.Choi
         return TwinOutcome(False, "grasp", run.grasp_motion.reason)
     if not run.grasp_check.success:
         return TwinOutcome(False, "grasp_check", run.grasp_check.reason)
+    place_reason = run.place_motion.reason if run.place_motion is not None else ""
     if run.place_check is None:
-        return TwinOutcome(False, "place", run.place_motion.reason)
+        return TwinOutcome(False, "place", place_reason, place_reason)
     ok = bool(run.place_check.success)
-    return TwinOutcome(ok, "" if ok else "place_check", run.place_check.reason)
+    return TwinOutcome(ok, "" if ok else "place_check", run.place_check.reason, place_reason)

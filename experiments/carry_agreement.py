@@ -138,7 +138,8 @@ def twin_verdicts(scene_cfg, task: str, grid, obj: sim_check.SimObject, level: f
                                  np.asarray(r["selection"]["preplace_offset_world"], np.float64))
         out = twin.execute(scene, task, tw, choice)
         ok[v.name] = bool(out.success)
-        why[v.name] = f"{out.stage}/{out.reason}" if out.stage else ""
+        why[v.name] = "/".join(x for x in (out.stage, out.reason, out.place_reason
+                                           if out.place_reason != out.reason else "") if x)
     return ok, why, tw.mass_from
 
 

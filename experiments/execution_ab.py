@@ -24,9 +24,12 @@ import sys
 from envs import evaluation
 from envs.timing import Stopwatch
 
-# EvalConfig fields that change only phase 3 (the solve does not read them).
+# EvalConfig fields that change only phase 3 (the solve does not read them). The simulated check
+# (and its approach search) ranks the solved candidates in phase 3 on a reconstruction made at
+# the end of phase 2: the cell's solve makes it when either setting checks, and a setting with
+# the check off ignores it.
 EXECUTION_FIELDS = ("select", "max_ik_checks", "physical", "place_retry", "grasp_tilt",
-                    "reobserve")
+                    "reobserve", "sim_check", "approach_search")
 
 
 def setting_b(cfg: evaluation.EvalConfig, changes: list[str],
@@ -74,8 +77,11 @@ def run(cells_a: list[evaluation.EvalConfig], changes: list[str], tag: str = "",
             targets, T_fix = cached[key]
             wcfgs = [evaluation.worker_config(c, policy_cfg, targets) for c in (a, b)]
             watch = Stopwatch()
-            trials, obs, sols = evaluation.solve_cell(a, wcfgs[0], params, net_cfg, policy_cfg,
-                                                      targets, T_fix, pool)
+            # The solve of the setting that runs the simulated check, if one does (its
+            # reconstruction is then made); phases 1 and 2 are otherwise the same for both.
+            k = 1 if b.sim_check and not a.sim_check else 0
+            trials, obs, sols = evaluation.solve_cell((a, b)[k], wcfgs[k], params, net_cfg,
+                                                      policy_cfg, targets, T_fix, pool)
             shared_s = watch.elapsed()
             files = []
             for cfg, wcfg in zip((a, b), wcfgs, strict=True):

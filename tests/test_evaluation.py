@@ -717,10 +717,15 @@ def test_grasp_tilt_is_on_by_default_reaches_the_selection_and_is_labelled(tmp_p
     assert selection.SelectConfig(**seen[1]).approach_tilts_deg == selection.GRASP_TILTS_DEG
 
 
-def test_execution_ab_gives_the_records_of_two_evaluate_runs(tmp_path):
+@pytest.mark.parametrize("changes,tag", [
+    (["grasp_tilt=off", "place_retry=false"], "grasp_tilt-false_place_retry-false"),
+    (["sim_check=true"], "sim_check-true")])
+def test_execution_ab_gives_the_records_of_two_evaluate_runs(tmp_path, changes, tag):
     """experiments.execution_ab executes one observation and solve with settings A and B; B's
     records equal those of `run_cells` evaluating B on its own (independent phases 1-2), all
-    fields but the timings; B may change only fields that act after the solve."""
+    fields but the timings; B may change only fields that act after the solve. With B's
+    simulated check on, the shared solve makes B's reconstruction (B's records hold the check's
+    summary, A's none)."""
     import jax
 
     from experiments import evaluate as evaluate_cli
@@ -737,12 +742,10 @@ def test_execution_ab_gives_the_records_of_two_evaluate_runs(tmp_path):
                                        "--render-backend", "raycast", "--max-ik-checks", "2",
                                        "--seeds", "0", "--out-dir", str(tmp_path / "ab")])
     cell = dataclasses.replace(cell, render_downscale=8)
-    changes = ["grasp_tilt=off", "place_retry=false"]
     [(file_a, file_b)] = execution_ab.run([cell], changes, policy=pol)
     b = execution_ab.setting_b(cell, changes)
-    assert (b.grasp_tilt, b.place_retry, b.tag) == (False, False,
-                                                    "grasp_tilt-false_place_retry-false")
-    assert file_b.endswith("eval_mug_upright_grasp_tilt-false_place_retry-false_s0.json")
+    assert b.tag == tag
+    assert file_b.endswith(f"eval_mug_upright_{tag}_s0.json")
     evaluate_cli.run_cells([dataclasses.replace(b, out_dir=str(tmp_path / "ref"))], pol,
                            report=False)
     ref = evaluation.read_results(tmp_path / "ref" / pathlib.Path(file_b).name)
@@ -754,7 +757,13 @@ def test_execution_ab_gives_the_records_of_two_evaluate_runs(tmp_path):
         return [{k: v for k, v in r.items() if k != "timings"} for r in records]
 
     assert strip(got["records"]) == strip(ref["records"])
-    assert evaluation.config_of(evaluation.read_results(file_a)).grasp_tilt
+    cfg_a = evaluation.config_of(evaluation.read_results(file_a))
+    assert (cfg_a.grasp_tilt, cfg_a.sim_check) == (True, False)
+    if b.sim_check:
+        recs_a = evaluation.read_results(file_a)["records"]
+        solved = [r for r in got["records"] if r.get("failure_stage") != "no_cloud"]
+        assert solved and all("sim_check" in r["selection"] for r in solved)
+        assert not any("sim_check" in r.get("selection", {}) for r in recs_a)
     for bad in ([], ["seed=3"], ["grasp_tilt"], ["max_ik_checks=many"]):
         with pytest.raises(ValueError):
             execution_ab.setting_b(cell, bad)
