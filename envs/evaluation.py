@@ -603,6 +603,14 @@ class EvalConfig:
                              "(experiments.evaluate --sim-check on)")
 
 
+def solve_memory_hint(policy_cfg, error: str) -> str:
+    """What to change when the batched solve runs out of memory (the error's first line kept)."""
+    return (f"the batched solve ran out of memory ({error.splitlines()[0][:200]}) solving "
+            f"{policy_cfg.solve_chunk} trials per call: pass a smaller --solve-chunk (e.g. "
+            f"{max(1, policy_cfg.solve_chunk // 4)}), or on a CPU --preset auto (the default "
+            "preset, gpu, is the tables' and is sized for a GPU's memory)")
+
+
 def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, T_world_fixture,
                 seed: int) -> list[dict | None]:
     """Phase 2: the batched jitted solve of every trial with a cloud (None for the others)."""
@@ -625,9 +633,15 @@ def solve_phase(observations: list[dict], params, net_cfg, policy_cfg, targets, 
     keys = policy.trial_keys(seed, [o["index"] for o in have])
     bar = tqdm(total=len(have), desc="solve")
     watch = Stopwatch()
-    sol = policy.solve_trials(params, net_cfg, policy_cfg, targets, clouds, T_world_fixture,
-                              keys, progress=lambda n: bar.update(n - bar.n))
-    bar.close()
+    try:
+        sol = policy.solve_trials(params, net_cfg, policy_cfg, targets, clouds, T_world_fixture,
+                                  keys, progress=lambda n: bar.update(n - bar.n))
+    except Exception as err:  # XLA's out-of-memory error names bytes, not what to change
+        if "RESOURCE_EXHAUSTED" not in str(err):
+            raise
+        raise MemoryError(solve_memory_hint(policy_cfg, str(err))) from err
+    finally:
+        bar.close()
     per_trial = watch.elapsed() / len(have)
     pos = {o["index"]: j for j, o in enumerate(have)}
     for i, o in enumerate(observations):

@@ -767,3 +767,31 @@ def test_execution_ab_gives_the_records_of_two_evaluate_runs(tmp_path, changes, 
     for bad in ([], ["seed=3"], ["grasp_tilt"], ["max_ik_checks=many"]):
         with pytest.raises(ValueError):
             execution_ab.setting_b(cell, bad)
+
+
+def test_solve_out_of_memory_says_what_to_change(monkeypatch):
+    """XLA's RESOURCE_EXHAUSTED from the batched solve becomes a MemoryError naming the chunk
+    and the flags that bound it (--solve-chunk, --preset auto); other errors pass unchanged."""
+    import types
+
+    from ndfjax import policy
+
+    obs = [{"index": 0, "cloud": np.zeros((8, 3), np.float32)}]
+    monkeypatch.setattr(policy, "check_solve_inputs", lambda *a, **k: None)
+    pcfg = types.SimpleNamespace(solve_chunk=25)
+
+    def oom(*a, **k):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 48372485224 bytes.")
+
+    monkeypatch.setattr(policy, "solve_trials", oom)
+    with pytest.raises(MemoryError, match=r"25 trials per call.*--solve-chunk \(e\.g\. 6\).*"
+                                          r"--preset auto") as info:
+        evaluation.solve_phase(obs, None, None, pcfg, None, None, 0)
+    assert "48372485224 bytes" in str(info.value)
+
+    def other(*a, **k):
+        raise RuntimeError("something else")
+
+    monkeypatch.setattr(policy, "solve_trials", other)
+    with pytest.raises(RuntimeError, match="something else"):
+        evaluation.solve_phase(obs, None, None, pcfg, None, None, 0)
