@@ -13,7 +13,9 @@ robot, whose object is the reconstruction:
 * mass and inertia: the `level` iso-surface of the same occupancy grid
   (`ndfjax.reconstruct.mesh_from_grid`, PyMCubes) at the task's density; where that surface is
   not watertight, the union of the boxes (trimesh with manifold3d) instead;
-* the object frame: the boxes' body frame at observation (world-aligned, at their centre).
+* the object frame: the boxes' body frame at observation (world-aligned, at their centre), so
+  the physical check's upright condition (bowl, bottle) means something only for objects
+  observed upright.
 
 Nothing of the true object is used: the grid comes from the observed cloud, the poses are the
 policy's (gripper poses, the object motion it predicted, the pre-place offset, the first
