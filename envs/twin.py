@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from envs import pipeline, sim_check
+from envs import pipeline, policy_env, sim_check
 from envs import scene as scene_lib
 
 
@@ -115,8 +115,6 @@ def execute(scene: scene_lib.Scene, task: str, twin: Twin, choice: pipeline.Choi
     `choice.T_world_obj_place` is not used (the twin's teleport check is not run); its gripper
     poses, pre-place offset, opening and retries are executed as the physical episode would.
     """
-    from envs import policy_env
-
     scene_lib.reset_to_home(scene, twin.T_world_obj)
     motion = policy_env.EpisodeConfig(motion_overrides=motion_overrides).motion(scene)
     run = pipeline.execute(scene, task, choice, twin.T_world_obj, motion, pipeline.POLICY_RULES)

@@ -52,7 +52,7 @@ import numpy as np
 
 from envs import approach_search, evaluation, pipeline, robot, sim_check, tasks, twin
 from envs import scene as scene_lib
-from experiments import replay_trial, sim_check_agreement
+from experiments import approach_replay, replay_trial, sim_check_agreement
 
 # The scene's grip weld impedance (envs/scene.py hold_object): the stiff-weld model.
 STIFF_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
@@ -129,7 +129,7 @@ def twin_verdicts(scene_cfg, task: str, grid, obj: sim_check.SimObject, level: f
     T_obj_place = T_rel @ tw.T_world_obj
     ok, why = {}, {}
     for v in variants:
-        r = approach_replay_variant(rec, v)
+        r = approach_replay.variant_record(rec, v)
         P = {k: np.asarray(x, np.float64) for k, x in r["poses"].items()}
         shift = np.eye(4)
         shift[:3, 3] = v.release_shift_world
@@ -141,12 +141,6 @@ def twin_verdicts(scene_cfg, task: str, grid, obj: sim_check.SimObject, level: f
         why[v.name] = "/".join(x for x in (out.stage, out.reason, out.place_reason
                                            if out.place_reason != out.reason else "") if x)
     return ok, why, tw.mass_from
-
-
-def approach_replay_variant(rec: dict, v) -> dict:
-    from experiments import approach_replay
-
-    return approach_replay.variant_record(rec, v)
 
 
 def models(block_mm, voxel_m: float = sim_check.SimCheckConfig.voxel_m,

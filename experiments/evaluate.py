@@ -219,9 +219,9 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     preset, why = policy.resolve_preset(a.preset)
     if a.preset == policy.AUTO:
         print(f"preset {preset!r} ({why})")
-    elif preset == "gpu" and a.solve_chunk is None and policy.auto_preset()[0] != "gpu":
+    elif preset == "gpu" and a.solve_chunk is None and (here := policy.auto_preset()[0]) != "gpu":
         print(f"note: preset 'gpu' (the default, the tables') on a CPU: slow, and its batched "
-              f"solve may need tens of GB; --preset auto picks {policy.auto_preset()[0]!r} here, "
+              f"solve may need tens of GB; --preset auto picks {here!r} here, "
               "--solve-chunk N bounds the memory", file=sys.stderr)
     cfg = evaluation.EvalConfig(
         task=tasks_lib.PAPER_TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials,
