@@ -15,7 +15,7 @@
 set -uo pipefail
 [ "$#" -gt 0 ] || { echo "usage: bash scripts/gpu_side_by_side.sh \"COMMAND\" [\"COMMAND\" ...]" >&2; exit 2; }
 t0=$(date +%s)
-frac=${SIDE_MEM:-$(python3 -c "print(round(0.9 / $#, 3))")}
+frac=${SIDE_MEM:-$(awk -v n="$#" 'BEGIN { printf "%.3g", 0.9 / n }')}
 top=$OUT
 pids=()
 n=0
