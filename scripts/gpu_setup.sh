@@ -9,12 +9,25 @@
 # then exports PYTHONPATH, MUJOCO_GL and the JAX compilation cache.
 # GPU_NEEDS_PACKAGES=1 before sourcing: return 1 when neither was carried (the evaluation
 # needs MuJoCo); otherwise a call without them goes on with what the machine has.
+# What was carried is unpacked once per machine: a later sourcing (another script of the same
+# call, or a side-by-side job, scripts/gpu_side_by_side.sh) finds the stamp of the same files
+# (names, sizes, modification times) and skips it.
+_gl_stamp=/tmp/ndfjax_gl.stamp
 if ls .gl/*.deb >/dev/null 2>&1; then
-  for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+  _gl_sig=$(stat -c '%n %s %Y' .gl/*.deb)
+  if [ "$(cat "$_gl_stamp" 2>/dev/null)" != "$_gl_sig" ]; then
+    for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+    echo "$_gl_sig" > "$_gl_stamp"
+  fi
 fi
 _site_tar=${SITE_TAR:-.site_eval.tar.xz}
 if [ -f "$_site_tar" ]; then
-  mkdir -p .site && tar -xJf "$_site_tar" -C .site || return 1
+  _site_sig=$(stat -c '%n %s %Y' "$_site_tar")
+  if [ "$(cat .site/.unpacked_from 2>/dev/null)" != "$_site_sig" ]; then
+    rm -f .site/.unpacked_from
+    mkdir -p .site && tar -xJf "$_site_tar" -C .site || return 1
+    echo "$_site_sig" > .site/.unpacked_from
+  fi
   echo "packages from $_site_tar"
 elif ls "${WHL_DIR:-.whl}"/*.whl >/dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \

@@ -15,6 +15,9 @@
 set -uo pipefail
 [ "$#" -gt 0 ] || { echo "usage: bash scripts/gpu_side_by_side.sh \"COMMAND\" [\"COMMAND\" ...]" >&2; exit 2; }
 t0=$(date +%s)
+# The call's set-up (unpacking what was carried) once, here, before the jobs start: each job's
+# own sourcing of gpu_setup.sh then finds it done instead of unpacking into the same paths.
+source "$(dirname "$0")/gpu_setup.sh" || exit 1
 frac=${SIDE_MEM:-$(awk -v n="$#" 'BEGIN { printf "%.3g", 0.9 / n }')}
 top=$OUT
 pids=()
@@ -25,7 +28,6 @@ for cmd in "$@"; do
   echo "job$n (memory fraction $frac): $cmd"
   OUT="$top/job$n" XLA_PYTHON_CLIENT_MEM_FRACTION=$frac bash -c "$cmd" > "$top/job$n/side.log" 2>&1 &
   pids+=($!)
-  sleep 2  # the jobs' set-up (unpacking what was carried) does not overlap on the same paths
 done
 for i in "${!pids[@]}"; do
   wait "${pids[$i]}"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import shutil
 import subprocess
 import tarfile
 
@@ -24,7 +25,7 @@ def test_side_by_side_runs_jobs_apart_and_packs_them_into_pieces(tmp_path):
             "echo $XLA_PYTHON_CLIENT_MEM_FRACTION > $OUT/frac",
             "echo two > $OUT/small.txt; exit 3"]
     res = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_side_by_side.sh"), *jobs],
-                         env={**os.environ, "OUT": str(out)}, cwd=ROOT,
+                         env={**os.environ, "OUT": str(out)}, cwd=tmp_path,
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "job2: rc 3" in res.stdout  # a failing job is reported, the others still packed
@@ -45,9 +46,37 @@ def test_side_by_side_runs_jobs_apart_and_packs_them_into_pieces(tmp_path):
 
 def test_side_by_side_without_jobs_says_how_to_call_it(tmp_path):
     res = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_side_by_side.sh")],
-                         env={**os.environ, "OUT": str(tmp_path)}, cwd=ROOT,
+                         env={**os.environ, "OUT": str(tmp_path)}, cwd=tmp_path,
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "usage" in res.stderr
+
+
+@pytest.mark.skipif(shutil.which("xz") is None, reason="tar -J needs xz")
+def test_setup_unpacks_the_carried_packages_once(tmp_path):
+    """gpu_setup.sh sourced twice with the same archive unpacks it once (a file removed from
+    .site in between stays removed); a different archive is unpacked again."""
+    src = tmp_path / "src"
+    src.mkdir()
+
+    def pack(text):
+        (src / "pkg.txt").write_text(text)
+        with tarfile.open(tmp_path / ".site_eval.tar.xz", "w:xz") as tf:
+            tf.add(src / "pkg.txt", arcname="pkg.txt")
+
+    def source():
+        res = subprocess.run(["bash", "-c", f"source {ROOT / 'scripts' / 'gpu_setup.sh'}"],
+                             cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0 and "packages from .site_eval.tar.xz" in res.stdout, res
+
+    pack("one")
+    source()
+    assert (tmp_path / ".site" / "pkg.txt").read_text() == "one"
+    (tmp_path / ".site" / "pkg.txt").unlink()
+    source()
+    assert not (tmp_path / ".site" / "pkg.txt").exists()
+    pack("two, a longer file")  # another size: another stamp
+    source()
+    assert (tmp_path / ".site" / "pkg.txt").read_text() == "two, a longer file"
 
 
 if __name__ == "__main__":
