@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Issue 19's kernel rows in one call, each part in its own process and time box, so that a
+# kernel that compiles for minutes (session 12: the Pallas pose gradient) or fails to lower
+# cannot take the other rows with it:
+#   1. the original PyTorch loop, 10 starts fp32 (the reference beside the JAX rows);
+#   2. fused and fused-bf16: energy, 10 and 1000 full starts, the pruned rows;
+#   3. pallas and pallas-bf16 (ndfjax/pallas_energy.py): energy and 10 starts;
+#   4. the Pallas tile sweep (16, 32, 128 query points per program; 64 is part 3);
+#   5. fused-bf16 with the energy in chunks of 100 query points (--point-chunk);
+# Usage (repo root on the GPU machine; carry [".anchor"], made here with
+#   mkdir -p .anchor && cp -r ../shared/anchor/. .anchor/ ):
+#   bash scripts/gpu_bench_kernels.sh BUDGET_S
+# Each part gets a fixed share of BUDGET_S (<= 560 for one 600-s call). Files under $OUT:
+# reference_pytorch.jsonl, fused.json, pallas.json, tiles.json (one row list per tile, merged),
+# chunk.json, the Markdown of parts 2-3, log.txt. GPU_BENCH_QUICK=1 runs the tiny CPU configs
+# (a test of this script, not a measurement).
+set -uo pipefail
+t0=$(date +%s)
+budget=${1:?usage: bash scripts/gpu_bench_kernels.sh BUDGET_S}
+: "${OUT:?OUT must name the output folder}"
+source scripts/gpu_setup.sh || exit 1  # packages are optional: the benchmarks need jax, numpy
+log="$OUT/log.txt"
+quick=(); iters=500
+if [ "${GPU_BENCH_QUICK:-0}" = 1 ]; then quick=(--quick); iters=3; fi
+share() { echo $(( budget * $1 / 100 )); }
+since() { echo "$(( $(date +%s) - t0 )) s so far" | tee -a "$log"; }
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1 | tee -a "$log"
+bench() {  # bench SHARE_PERCENT NAME ARGS...: one bench_pose_opt process in its box
+  local box; box=$(share "$1"); local name=$2; shift 2
+  echo "== $name: at most $box s: $*" | tee -a "$log"
+  timeout "$box" python -m experiments.bench_pose_opt "${quick[@]}" --precision default \
+    --repeats 2 --time-budget-s $(( box * 3 / 4 )) --reference-json "$ref" \
+    --json "$OUT/$name.json" "$@" >> "$log" 2>&1
+  echo "$name rc $?" | tee -a "$log"; since
+}
+
+anchor=""
+for d in "${ANCHOR_DIR:-}" .anchor shared/anchor ../shared/anchor; do
+  if [ -n "$d" ] && [ -f "$d/bench_ndf_robot.py" ]; then anchor=$d; break; fi
+done
+ref="$OUT/reference_pytorch.jsonl"
+: > "$ref"
+if [ -n "$anchor" ] && python -c "import torch" 2>/dev/null; then
+  n=10; if [ ${#quick[@]} -gt 0 ]; then n=2; fi
+  timeout "$(share 10)" python "$anchor/bench_ndf_robot.py" --n-inits $n --iters $iters \
+    --rescale-latent >> "$ref" 2>> "$log"
+  echo "PyTorch loop rc $?" | tee -a "$log"; since
+else
+  echo "no anchor or no PyTorch: the reference loop is not run" | tee -a "$log"
+fi
+cat "$ref"
+
+bench 28 fused --variants fused,fused-bf16 --starts 10,1000 --md "$OUT/fused.md"
+bench 25 pallas --variants pallas,pallas-bf16 --starts 10 --no-pruned --md "$OUT/pallas.md"
+for t in 16 32 128; do
+  bench 7 "tile_$t" --variants pallas,pallas-bf16 --pallas-tile "$t" --starts 10 --no-pruned \
+    --no-cost-analysis
+done
+bench 14 chunk --variants fused-bf16 --point-chunk 100 --starts 10,1000 --no-pruned
+python - "$OUT" <<'EOF' >> "$log" 2>&1
+import json, pathlib, sys
+out = pathlib.Path(sys.argv[1]); rows = {}
+for t in (16, 32, 128):
+    p = out / f"tile_{t}.json"
+    rows[t] = json.loads(p.read_text()) if p.exists() else None
+(out / "tiles.json").write_text(json.dumps(rows, indent=1))
+for t in (16, 32, 128):
+    (out / f"tile_{t}.json").unlink(missing_ok=True)
+EOF
+for f in fused pallas; do cat "$OUT/$f.md" 2>/dev/null; done
+grep -v "^ *$" "$log" | tail -n 30
+rm -f "$OUT"/*.tmp
+echo "done, $(( $(date +%s) - t0 )) s in all"
