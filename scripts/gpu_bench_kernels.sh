@@ -3,16 +3,17 @@
 # kernel that compiles for minutes (session 12: the Pallas pose gradient) or fails to lower
 # cannot take the other rows with it:
 #   1. the original PyTorch loop, 10 starts fp32 (the reference beside the JAX rows);
-#   2. fused and fused-bf16: energy, 10 and 1000 full starts, the pruned rows;
-#   3. pallas and pallas-bf16 (ndfjax/pallas_energy.py): energy and 10 starts;
-#   4. the Pallas tile sweep (16, 32, 128 query points per program; 64 is part 3);
-#   5. fused-bf16 with the energy in chunks of 100 query points (--point-chunk);
+#   2. fused and fused-bf16: energy, 10 and 1000 full starts; 3. their pruned rows;
+#   4. pallas-bf16 (ndfjax/pallas_energy.py): energy and 10 starts, then its tile sweep
+#      (16, 32, 128 query points per program; 64 is the default);
+#   5. pallas in float32 last: in session 18 (H100) its energy compiled for over 136 s
+#      ("Very slow compile") and took the box that bf16 shared with it.
 # Usage (repo root on the GPU machine; carry [".anchor"], made here with
 #   mkdir -p .anchor && cp -r ../shared/anchor/. .anchor/ ):
 #   bash scripts/gpu_bench_kernels.sh BUDGET_S
 # Each part gets a fixed share of BUDGET_S (<= 560 for one 600-s call). Files under $OUT:
-# reference_pytorch.jsonl, fused.json, pallas.json, tiles.json (one row list per tile, merged),
-# chunk.json, the Markdown of parts 2-3, log.txt. GPU_BENCH_QUICK=1 runs the tiny CPU configs
+# reference_pytorch.jsonl, fused.json, pruned.json, pallas.json, tiles.json (the tile runs,
+# merged), pallas_f32.json, fused.md, log.txt. GPU_BENCH_QUICK=1 runs the tiny CPU configs
 # (a test of this script, not a measurement).
 set -uo pipefail
 t0=$(date +%s)
@@ -50,13 +51,14 @@ else
 fi
 cat "$ref"
 
-bench 28 fused --variants fused,fused-bf16 --starts 10,1000 --md "$OUT/fused.md"
-bench 25 pallas --variants pallas,pallas-bf16 --starts 10 --no-pruned --md "$OUT/pallas.md"
+bench 22 fused --variants fused,fused-bf16 --starts 10,1000 --no-pruned --md "$OUT/fused.md"
+bench 12 pruned --variants fused,fused-bf16 --starts 10 --no-cost-analysis
+bench 22 pallas --variants pallas-bf16 --starts 10 --no-pruned
 for t in 16 32 128; do
-  bench 7 "tile_$t" --variants pallas,pallas-bf16 --pallas-tile "$t" --starts 10 --no-pruned \
+  bench 7 "tile_$t" --variants pallas-bf16 --pallas-tile "$t" --starts 10 --no-pruned \
     --no-cost-analysis
 done
-bench 14 chunk --variants fused-bf16 --point-chunk 100 --starts 10,1000 --no-pruned
+bench 12 pallas_f32 --variants pallas --starts 10 --no-pruned
 python - "$OUT" <<'EOF' >> "$log" 2>&1
 import json, pathlib, sys
 out = pathlib.Path(sys.argv[1]); rows = {}
@@ -67,7 +69,7 @@ for t in (16, 32, 128):
 for t in (16, 32, 128):
     (out / f"tile_{t}.json").unlink(missing_ok=True)
 EOF
-for f in fused pallas; do cat "$OUT/$f.md" 2>/dev/null; done
+for f in fused; do cat "$OUT/$f.md" 2>/dev/null; done
 grep -v "^ *$" "$log" | tail -n 30
 rm -f "$OUT"/*.tmp
 echo "done, $(( $(date +%s) - t0 )) s in all"
