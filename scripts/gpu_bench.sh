@@ -29,10 +29,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 
 # 1. The PyTorch reference loop: a quarter of the budget, fp32 first (10, 1000, 100 starts:
 #    the 1000-start call runs out of memory quickly on an 80 GB card), then TF32.
-anchor=""
-for d in "${ANCHOR_DIR:-}" .anchor shared/anchor ../shared/anchor; do
-  if [ -n "$d" ] && [ -f "$d/bench_ndf_robot.py" ]; then anchor=$d; break; fi
-done
+anchor=$(gpu_anchor)
 ref="$OUT/reference_pytorch.jsonl"
 : > "$ref"
 if [ -z "$anchor" ]; then

@@ -35,10 +35,7 @@ bench() {  # bench SHARE_PERCENT NAME ARGS...: one bench_pose_opt process in its
   echo "$name rc $?" | tee -a "$log"; since
 }
 
-anchor=""
-for d in "${ANCHOR_DIR:-}" .anchor shared/anchor ../shared/anchor; do
-  if [ -n "$d" ] && [ -f "$d/bench_ndf_robot.py" ]; then anchor=$d; break; fi
-done
+anchor=$(gpu_anchor)
 ref="$OUT/reference_pytorch.jsonl"
 : > "$ref"
 if [ -n "$anchor" ] && python -c "import torch" 2>/dev/null; then

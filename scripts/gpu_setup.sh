@@ -12,6 +12,13 @@
 # What was carried is unpacked once per machine: a later sourcing (another script of the same
 # call, or a side-by-side job, scripts/gpu_side_by_side.sh) finds the stamp of the same files
 # (names, sizes, modification times) and skips it.
+# The PyTorch harness of the shared anchor (bench_ndf_robot.py): its folder, or nothing.
+gpu_anchor() {
+  local d
+  for d in "${ANCHOR_DIR:-}" .anchor shared/anchor ../shared/anchor; do
+    if [ -n "$d" ] && [ -f "$d/bench_ndf_robot.py" ]; then echo "$d"; return; fi
+  done
+}
 _gl_stamp=/tmp/ndfjax_gl.stamp
 if ls .gl/*.deb >/dev/null 2>&1; then
   _gl_sig=$(stat -c '%n %s %Y' .gl/*.deb)
