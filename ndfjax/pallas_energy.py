@@ -23,7 +23,9 @@ Measured on an H200 (`python -m experiments.bench_pose_opt --variants fused,pall
 session 12): in float32 each d x d weight, staged whole, exceeded the shared memory (any tile);
 in bf16 the energy kernel ran 4.6 times slower than `fused_energy`'s. Since then the weights
 enter in the precision's dtype and each product loads its weight in slices of at most
-WEIGHT_SLICE_BYTES (not yet measured on a GPU).
+WEIGHT_SLICE_BYTES; with every block unrolled that kernel did not finish compiling in 136 s on
+an H100 (session 18), so the decoder blocks are now a `fori_loop` over stacked weights (one
+block's code in the program, not five; not yet measured on a GPU).
 Metric "l1" or "l2", layers "all" only (the paper's and the default).
 """
 
@@ -47,14 +49,12 @@ DEFAULT_TILE = 64  # query points per program
 WEIGHT_SLICE_BYTES = 65536
 
 
-def _unpack(refs, n_blocks):
-    """The kernel's inputs: the point coordinates and constants as values, the per-block weight
-    refs, and the target refs (t0, tz, tzi, then one per decoder layer)."""
+def _unpack(refs):
+    """The kernel's inputs: the point coordinates and constants as values, the four stacked
+    block refs (W0 (n, d, d), b0 (n, 1, d), W1, b1) and the target refs (t0, tz, tzi, and tn
+    (n + 1, T, d), one piece per decoder layer)."""
     vals = tuple(r[...] for r in refs[:12])
-    blocks = [refs[12 + 4 * k : 16 + 4 * k] for k in range(n_blocks)]
-    t0_ref, tz_ref, tzi_ref = refs[12 + 4 * n_blocks : 15 + 4 * n_blocks]
-    tn_refs = refs[15 + 4 * n_blocks : 16 + 5 * n_blocks]
-    return vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs
+    return vals, tuple(refs[12:16]), tuple(refs[16:20])
 
 
 def _k_parts(d_in: int, d_out: int, itemsize: int, slice_bytes: int) -> int:
@@ -67,19 +67,20 @@ def _k_parts(d_in: int, d_out: int, itemsize: int, slice_bytes: int) -> int:
 
 
 def _dot_fn(bf16, k_parts):
-    """a (T, d_in) @ w_ref (d_in, d_out), summed over `k_parts` slices of d_in (the activation
-    split with lax.split, the weight read a slice at a time); bf16: the weights are bf16
-    already (`_launch`), the activation is cast, the products accumulate in float32."""
-    def dot(a, w_ref):
+    """a (T, d_in) @ w_ref[k] (block k's (d_in, d_out) weight, k traced), summed over
+    `k_parts` slices of d_in (the activation split with lax.split, the weight read a slice at
+    a time); bf16: the weights are bf16 already (`_launch`), the activation is cast, the
+    products accumulate in float32."""
+    def dot(a, w_ref, k):
         if bf16:
             a = a.astype(jnp.bfloat16)
         out_type = jnp.float32 if bf16 else None
         if k_parts == 1:
-            return jnp.dot(a, w_ref[...], preferred_element_type=out_type)
-        kc = w_ref.shape[0] // k_parts
+            return jnp.dot(a, w_ref[k], preferred_element_type=out_type)
+        kc = w_ref.shape[1] // k_parts
         out = None
-        for k, a_k in enumerate(jnp.split(a, k_parts, axis=1)):
-            term = jnp.dot(a_k, w_ref[k * kc:(k + 1) * kc, :], preferred_element_type=out_type)
+        for j, a_j in enumerate(jnp.split(a, k_parts, axis=1)):
+            term = jnp.dot(a_j, w_ref[k, j * kc:(j + 1) * kc, :], preferred_element_type=out_type)
             out = term if out is None else out + term
         return out
     return dot
@@ -89,22 +90,26 @@ def _rowsum(a):
     return jnp.sum(a, axis=1, keepdims=True)  # (T, 1)
 
 
-def _block(net, w0, b0, w1, b1, dot):
-    """One residual block: (the new activation, the ReLU masks of its input and hidden layer)."""
+def _block(net, blocks, k, dot):
+    """Residual block k (traced): (the new activation, the ReLU masks of its input and hidden
+    layer)."""
+    w0, b0, w1, b1 = blocks
     mask_n = net > 0.0
-    h = dot(jnp.where(mask_n, net, 0.0), w0) + b0[...]
+    h = dot(jnp.where(mask_n, net, 0.0), w0, k) + b0[k]
     mask_h = h > 0.0
-    return net + dot(jnp.where(mask_h, h, 0.0), w1) + b1[...], mask_n, mask_h
+    return net + dot(jnp.where(mask_h, h, 0.0), w1, k) + b1[k], mask_n, mask_h
 
 
-def _inv_norm(p2, zp, zinv, net0, blocks, dot):
+def _inv_norm(p2, zp, zinv, net0, blocks, n_blocks, dot):
     """First pass over the decoder: 1 / |descriptor| per point (T, 1), 0 for a zero one."""
-    sq = p2 * p2 + _rowsum(zp * zp) + jnp.sum(zinv * zinv)
-    net = net0
-    sq = sq + _rowsum(net * net)
-    for w0, b0, w1, b1 in blocks:
-        net = _block(net, w0, b0, w1, b1, dot)[0]
-        sq = sq + _rowsum(net * net)
+    sq = p2 * p2 + _rowsum(zp * zp) + jnp.sum(zinv * zinv) + _rowsum(net0 * net0)
+
+    def layer(k, carry):
+        net, sq = carry
+        net = _block(net, blocks, k, dot)[0]
+        return net, sq + _rowsum(net * net)
+
+    sq = jax.lax.fori_loop(0, n_blocks, layer, (net0, sq))[1]
     return jnp.where(sq > 0.0, jax.lax.rsqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
 
 
@@ -124,24 +129,29 @@ def _term_fns(metric):
 
 def _kernel(*refs, n_blocks, metric, bf16, k_parts):
     """One tile. refs: x, y, z (T, 1); z rows zx, zy, zz (1, c); z_inv (1, c); w_p2 (1, d); A
-    rows ax, ay, az (1, d); b_in (1, d); per block W0 (d, d), b0 (1, d), W1, b1; targets t0
-    (T, 1), tz, tzi (T, c), tn_0..tn_n (T, d); then the output (T, 1) of per-point sums. Every
-    block dimension is a power of two or the array's own (what the Triton lowering needs)."""
-    vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs = _unpack(refs, n_blocks)
+    rows ax, ay, az (1, d); b_in (1, d); the blocks stacked, W0 (n, d, d), b0 (n, 1, d), W1, b1;
+    targets t0 (T, 1), tz, tzi (T, c), tn (n + 1, T, d); then the output (T, 1) of per-point
+    sums. Every block dimension is a power of two or the array's own (what the Triton lowering
+    needs). The decoder blocks are a loop (`fori_loop`, an scf.for in Triton), not unrolled:
+    session 18's unrolled kernels did not finish compiling in minutes on an H100."""
+    vals, blocks, (t0_ref, tz_ref, tzi_ref, tn_ref) = _unpack(refs)
     x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = vals
     out_ref = refs[-1]
     dot = _dot_fn(bf16, k_parts)
     phi = _term_fns(metric)[0]
     p2, zp, net = _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in)
-    inv = _inv_norm(p2, zp, zinv, net, blocks, dot)  # first pass: the norm
+    inv = _inv_norm(p2, zp, zinv, net, blocks, n_blocks, dot)  # first pass: the norm
     # Second pass: the layers again, each term against its target piece.
     total = phi(p2 * inv - t0_ref[...]) + _rowsum(phi(zp * inv - tz_ref[...]))
     total = total + _rowsum(phi(zinv * inv - tzi_ref[...]))
-    total = total + _rowsum(phi(net * inv - tn_refs[0][...]))
-    for k, (w0, b0, w1, b1) in enumerate(blocks):
-        net = _block(net, w0, b0, w1, b1, dot)[0]
-        total = total + _rowsum(phi(net * inv - tn_refs[k + 1][...]))
-    out_ref[...] = total
+    total = total + _rowsum(phi(net * inv - tn_ref[0]))
+
+    def layer(k, carry):
+        net, total = carry
+        net = _block(net, blocks, k, dot)[0]
+        return net, total + _rowsum(phi(net * inv - tn_ref[k + 1]))
+
+    out_ref[...] = jax.lax.fori_loop(0, n_blocks, layer, (net, total))[1]
 
 
 def _grad_kernel(*refs, n_blocks, metric, bf16, k_parts):
@@ -154,41 +164,45 @@ def _grad_kernel(*refs, n_blocks, metric, bf16, k_parts):
     three more products per matmul: 4 d x d products per layer and point instead of 1.
     Inputs as `_kernel`; outputs four (T, 1) refs: S, dS/dx, dS/dy, dS/dz.
     """
-    vals, blocks, (t0_ref, tz_ref, tzi_ref), tn_refs = _unpack(refs, n_blocks)
+    vals, blocks, (t0_ref, tz_ref, tzi_ref, tn_ref) = _unpack(refs)
     x, y, z, zx, zy, zz, zinv, wp2, ax, ay, az, b_in = vals
     s_ref, gx_ref, gy_ref, gz_ref = refs[-4:]
     dot = _dot_fn(bf16, k_parts)
     phi, dphi = _term_fns(metric)
     p2, zp, net = _first_layer(x, y, z, zx, zy, zz, wp2, ax, ay, az, b_in)
-    inv = _inv_norm(p2, zp, zinv, net, blocks, dot)
+    inv = _inv_norm(p2, zp, zinv, net, blocks, n_blocks, dot)
     coords, zrows = (x, y, z), (zx, zy, zz)
     e = p2 * inv - t0_ref[...]  # p2's derivative along coordinate i is 2 p_i
     total, w = phi(e), dphi(e)
     u = w * p2
-    G = [w * 2.0 * c for c in coords]
-    H = [p2 * 2.0 * c for c in coords]
+    G = tuple(w * 2.0 * c for c in coords)
+    H = tuple(p2 * 2.0 * c for c in coords)
     e = zp * inv - tz_ref[...]  # z p's derivative along coordinate i is z's row i
     total, w = total + _rowsum(phi(e)), dphi(e)
     u = u + _rowsum(w * zp)
-    G = [g + _rowsum(w * r) for g, r in zip(G, zrows, strict=True)]
-    H = [h + _rowsum(zp * r) for h, r in zip(H, zrows, strict=True)]
+    G = tuple(g + _rowsum(w * r) for g, r in zip(G, zrows, strict=True))
+    H = tuple(h + _rowsum(zp * r) for h, r in zip(H, zrows, strict=True))
     e = zinv * inv - tzi_ref[...]  # independent of the point: only in the norm's term u
     total, u = total + _rowsum(phi(e)), u + _rowsum(dphi(e) * zinv)
-    tans = [2.0 * c * wp2 + a for c, a in zip(coords, (ax, ay, az), strict=True)]
+    tans = tuple(2.0 * c * wp2 + a for c, a in zip(coords, (ax, ay, az), strict=True))
 
-    def visit(total, u, G, H, net, tans, t_ref):
-        e = net * inv - t_ref[...]
+    def visit(total, u, G, H, net, tans, t):
+        e = net * inv - t
         w = dphi(e)
         return (total + _rowsum(phi(e)), u + _rowsum(w * net),
-                [g + _rowsum(w * t) for g, t in zip(G, tans, strict=True)],
-                [h + _rowsum(net * t) for h, t in zip(H, tans, strict=True)])
+                tuple(g + _rowsum(w * t) for g, t in zip(G, tans, strict=True)),
+                tuple(h + _rowsum(net * t) for h, t in zip(H, tans, strict=True)))
 
-    total, u, G, H = visit(total, u, G, H, net, tans, tn_refs[0])
-    for k, (w0, b0, w1, b1) in enumerate(blocks):
-        net, mask_n, mask_h = _block(net, w0, b0, w1, b1, dot)
-        tans = [t + dot(jnp.where(mask_h, dot(jnp.where(mask_n, t, 0.0), w0), 0.0), w1)
-                for t in tans]
-        total, u, G, H = visit(total, u, G, H, net, tans, tn_refs[k + 1])
+    def layer(k, carry):
+        net, tans, total, u, G, H = carry
+        net, mask_n, mask_h = _block(net, blocks, k, dot)
+        w0, _, w1, _ = blocks
+        tans = tuple(t + dot(jnp.where(mask_h, dot(jnp.where(mask_n, t, 0.0), w0, k), 0.0),
+                             w1, k) for t in tans)
+        return (net, tans, *visit(total, u, G, H, net, tans, tn_ref[k + 1]))
+
+    carry = (net, tans, *visit(total, u, G, H, net, tans, tn_ref[0]))
+    _, _, total, u, G, H = jax.lax.fori_loop(0, n_blocks, layer, carry)
     inv3_u = inv * inv * inv * u
     s_ref[...] = total
     for out, g, h in zip((gx_ref, gy_ref, gz_ref), G, H, strict=True):
@@ -197,21 +211,24 @@ def _grad_kernel(*refs, n_blocks, metric, bf16, k_parts):
 
 def _targets(target: jax.Array, cfg: OccNetConfig, q_pad: int) -> list:
     """The (Q, D) target split into the kernel's pieces, padded to q_pad points: t0 (Qp, 1),
-    tz and tzi (Qp, c), then one (Qp, d) per decoder layer."""
+    tz and tzi (Qp, c), then tn (n + 1, Qp, d), one piece per decoder layer."""
     c, d, n = cfg.latent_dim, cfg.decoder_hidden, cfg.n_decoder_blocks
     t = jnp.pad(target, ((0, q_pad - target.shape[0]), (0, 0)))
     base = 1 + 2 * c
-    return [t[:, 0:1], t[:, 1 : 1 + c], t[:, 1 + c : base]] + [
-        t[:, base + k * d : base + (k + 1) * d] for k in range(n + 1)]
+    tn = jnp.stack([t[:, base + k * d : base + (k + 1) * d] for k in range(n + 1)])
+    return [t[:, 0:1], t[:, 1 : 1 + c], t[:, 1 + c : base], tn]
 
 
 def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, metric,
             precision, tile, interpret, slice_bytes):
     """Runs `kernel` over (pose, tile) programs; returns its n_out (B, Q) per-point outputs.
     The decoder weights enter in the precision's dtype (bf16: cast here, not in the kernel)."""
+    if not cfg.n_decoder_blocks:
+        raise ValueError("the Pallas energy needs at least one decoder block; use "
+                         "fused_energy for a network without any.")
     folded = fused_energy._fold(params, cfg, latent, precision)
-    W = folded.blocks[0][0] if folded.blocks else None
-    k_parts = 1 if W is None else _k_parts(*W.shape, W.dtype.itemsize, slice_bytes)
+    W = folded.blocks[0][0]
+    k_parts = _k_parts(*W.shape, W.dtype.itemsize, slice_bytes)
     n_q = query_pts_q.shape[0]
     q_pad = math.ceil(n_q / tile) * tile
     p = jax.vmap(lambda T: fused_energy.network_points(cfg, latent, T, query_pts_q))(T_batch)
@@ -220,15 +237,17 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
     rows = [folded.z_t[i][None, :] for i in range(3)]  # (1, c) each
     a_rows = [folded.A_t[i][None, :] for i in range(3)]  # (1, d) each
     consts = [*rows, folded.z_inv[None, :], folded.w_p2[None, :], *a_rows, folded.b_in[None, :]]
-    for W0_t, b0, W1_t, b1 in folded.blocks:
-        consts += [W0_t, b0[None, :], W1_t, b1[None, :]]
+    W0, b0, W1, b1 = (jnp.stack(a) for a in zip(*folded.blocks, strict=True))
+    consts += [W0, b0[:, None, :], W1, b1[:, None, :]]  # (n, d, d), (n, 1, d), ...
     targets = _targets(target, cfg, q_pad)
     n_b = T_batch.shape[0]
 
     def whole(a):
-        return pl.BlockSpec(a.shape, lambda i, j: (0, 0))
+        return pl.BlockSpec(a.shape, lambda i, j: (0,) * a.ndim)
 
-    def per_point(a):  # target pieces: the tile's points, every column
+    def per_point(a):  # target pieces: the tile's points, every column (and layer)
+        if a.ndim == 3:
+            return pl.BlockSpec((a.shape[0], tile, a.shape[2]), lambda i, j: (0, j, 0))
         return pl.BlockSpec((tile, a.shape[1]), lambda i, j: (j, 0))
 
     point_spec = pl.BlockSpec((None, tile, 1), lambda i, j: (i, j, 0))
