@@ -223,12 +223,13 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
             precision, tile, interpret, slice_bytes):
     """Runs `kernel` over (pose, tile) programs; returns its n_out (B, Q) per-point outputs.
     The decoder weights enter in the precision's dtype (bf16: cast here, not in the kernel)."""
-    if not cfg.n_decoder_blocks:
-        raise ValueError("the Pallas energy needs at least one decoder block; use "
-                         "fused_energy for a network without any.")
     folded = fused_energy._fold(params, cfg, latent, precision)
-    W = folded.blocks[0][0]
-    k_parts = _k_parts(*W.shape, W.dtype.itemsize, slice_bytes)
+    d = cfg.decoder_hidden
+    w_dtype = jnp.bfloat16 if precision == "bf16" else folded.w_p2.dtype
+    # A network without blocks still passes one (zero) block: the kernels' loop runs 0 times.
+    blocks = folded.blocks or ((jnp.zeros((d, d), w_dtype), jnp.zeros(d, folded.b_in.dtype)) * 2,)
+    W0, b0, W1, b1 = (jnp.stack(a) for a in zip(*blocks, strict=True))
+    k_parts = _k_parts(*W0.shape[1:], W0.dtype.itemsize, slice_bytes)
     n_q = query_pts_q.shape[0]
     q_pad = math.ceil(n_q / tile) * tile
     p = jax.vmap(lambda T: fused_energy.network_points(cfg, latent, T, query_pts_q))(T_batch)
@@ -237,7 +238,6 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
     rows = [folded.z_t[i][None, :] for i in range(3)]  # (1, c) each
     a_rows = [folded.A_t[i][None, :] for i in range(3)]  # (1, d) each
     consts = [*rows, folded.z_inv[None, :], folded.w_p2[None, :], *a_rows, folded.b_in[None, :]]
-    W0, b0, W1, b1 = (jnp.stack(a) for a in zip(*folded.blocks, strict=True))
     consts += [W0, b0[:, None, :], W1, b1[:, None, :]]  # (n, d, d), (n, 1, d), ...
     targets = _targets(target, cfg, q_pad)
     n_b = T_batch.shape[0]

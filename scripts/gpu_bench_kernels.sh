@@ -51,22 +51,22 @@ cat "$ref"
 bench 22 fused --variants fused,fused-bf16 --starts 10,1000 --no-pruned --md "$OUT/fused.md"
 bench 12 pruned --variants fused,fused-bf16 --starts 10 --no-cost-analysis
 bench 22 pallas --variants pallas-bf16 --starts 10 --no-pruned
-for t in 16 32 128; do
+tiles=(16 32 128)
+for t in "${tiles[@]}"; do
   bench 7 "tile_$t" --variants pallas-bf16 --pallas-tile "$t" --starts 10 --no-pruned \
     --no-cost-analysis
 done
 bench 12 pallas_f32 --variants pallas --starts 10 --no-pruned
-python - "$OUT" <<'EOF' >> "$log" 2>&1
+python - "$OUT" "${tiles[@]}" <<'EOF' >> "$log" 2>&1
 import json, pathlib, sys
-out = pathlib.Path(sys.argv[1]); rows = {}
-for t in (16, 32, 128):
+out, rows = pathlib.Path(sys.argv[1]), {}
+for t in sys.argv[2:]:  # one file per tile merged into one: at most 8 files come back
     p = out / f"tile_{t}.json"
     rows[t] = json.loads(p.read_text()) if p.exists() else None
+    p.unlink(missing_ok=True)
 (out / "tiles.json").write_text(json.dumps(rows, indent=1))
-for t in (16, 32, 128):
-    (out / f"tile_{t}.json").unlink(missing_ok=True)
 EOF
-for f in fused; do cat "$OUT/$f.md" 2>/dev/null; done
+cat "$OUT/fused.md" 2>/dev/null
 grep -v "^ *$" "$log" | tail -n 30
 rm -f "$OUT"/*.tmp
 echo "done, $(( $(date +%s) - t0 )) s in all"

@@ -9,9 +9,7 @@
 # then exports PYTHONPATH, MUJOCO_GL and the JAX compilation cache.
 # GPU_NEEDS_PACKAGES=1 before sourcing: return 1 when neither was carried (the evaluation
 # needs MuJoCo); otherwise a call without them goes on with what the machine has.
-# What was carried is unpacked once per machine: a later sourcing (another script of the same
-# call, or a side-by-side job, scripts/gpu_side_by_side.sh) finds the stamp of the same files
-# (names, sizes, modification times) and skips it.
+
 # The PyTorch harness of the shared anchor (bench_ndf_robot.py): its folder, or nothing.
 gpu_anchor() {
   local d
@@ -19,6 +17,10 @@ gpu_anchor() {
     if [ -n "$d" ] && [ -f "$d/bench_ndf_robot.py" ]; then echo "$d"; return; fi
   done
 }
+
+# What was carried is unpacked once per machine: a later sourcing (another script of the same
+# call, or a side-by-side job, scripts/gpu_side_by_side.sh) finds the stamp of the same files
+# (names, sizes, modification times) and skips it.
 _gl_stamp=/tmp/ndfjax_gl.stamp
 if ls .gl/*.deb >/dev/null 2>&1; then
   _gl_sig=$(stat -c '%n %s %Y' .gl/*.deb)

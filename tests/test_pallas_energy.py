@@ -8,12 +8,14 @@ respect to the network, both checked against the reference's. bf16 matmuls
 are compared with float32 at the tolerance test_fused_energy derives from bf16's rounding.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ndfjax import fields, pallas_energy
+from ndfjax import fields, occnet, pallas_energy
 from tests.test_fused_energy import _CFG, _TOL_BF16_REL, _TOL_F64, _make_T, _problem, _rot
 
 _N_QUERY = 37  # not a multiple of the tile: the padded points must not count
@@ -61,6 +63,20 @@ def test_pallas_equals_reference_float64(metric):
         g_ref = total(lambda T: fields.batched_pose_energy(params, _CFG, latent, T, query_q,
                                                            target, metric, "all"))
         np.testing.assert_allclose(g, g_ref, rtol=0, atol=_TOL_F64 * np.max(np.abs(g_ref)))
+
+
+def test_pallas_without_decoder_blocks_equals_reference():
+    """n_decoder_blocks = 0 is a valid network: the kernels' block loop runs no iteration."""
+    cfg = dataclasses.replace(_CFG, n_decoder_blocks=0)
+    with jax.enable_x64(True):
+        params = occnet.init(jax.random.PRNGKey(0), cfg)
+        params, latent, query_q, target, _ = _problem(jnp.float64, "all", params, cfg)
+        T = _poses(jnp.float64)
+        ref = np.asarray(fields.batched_pose_energy(params, cfg, latent, T, query_q, target,
+                                                    "l1", "all"))
+        got = np.asarray(pallas_energy.pallas_pose_energies(
+            params, cfg, latent, T, query_q, target, "l1", tile=_TILE, interpret=True))
+        np.testing.assert_allclose(got, ref, rtol=_TOL_F64, atol=0)
 
 
 def test_pallas_bf16_close_to_float32():
