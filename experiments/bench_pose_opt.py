@@ -93,6 +93,8 @@ class BenchConfig:
       variants: energy implementations, keys of VARIANTS.
       point_chunk: EnergyConfig.point_chunk of the fused variants (None: unchunked).
       pallas_tile: query points per kernel program of the pallas variants (None: the default).
+      pallas_stages, pallas_slice_bytes: EnergyConfig's fields of the same names for the pallas
+        variants (None: EnergyConfig's defaults).
       lr: Adam learning rate.
       time_budget_s: rows not started within this many seconds are recorded as skipped.
       cost_analysis: also compile each row's unchunked step for XLA's byte (and FLOP) counts.
@@ -113,6 +115,8 @@ class BenchConfig:
     variants: tuple[str, ...] = ("reference", "fused", "fused-bf16")
     point_chunk: int | None = None
     pallas_tile: int | None = None
+    pallas_stages: int | None = None
+    pallas_slice_bytes: int | None = None
     lr: float = 1e-2
     time_budget_s: float | None = None
     cost_analysis: bool = True
@@ -140,12 +144,23 @@ class BenchConfig:
 
 
 def energy_config(variant: str, point_chunk: int | None = None,
-                  pallas_tile: int | None = None) -> EnergyConfig:
+                  pallas_tile: int | None = None, pallas_stages: int | None = None,
+                  pallas_slice_bytes: int | None = None) -> EnergyConfig:
     """The EnergyConfig of a variant; point_chunk applies to the fused ones, pallas_tile (as
-    EnergyConfig.point_chunk) to the pallas ones."""
+    EnergyConfig.point_chunk), pallas_stages and pallas_slice_bytes to the pallas ones."""
     cfg = VARIANTS[variant]
-    chunk = {"fused": point_chunk, "pallas": pallas_tile}.get(cfg.impl)
-    return dataclasses.replace(cfg, point_chunk=chunk) if cfg.impl != "reference" else cfg
+    if cfg.impl == "reference":
+        return cfg
+    if cfg.impl == "fused":
+        return dataclasses.replace(cfg, point_chunk=point_chunk)
+    kernel = {k: v for k, v in (("pallas_stages", pallas_stages),
+                                ("pallas_slice_bytes", pallas_slice_bytes)) if v is not None}
+    return dataclasses.replace(cfg, point_chunk=pallas_tile, **kernel)
+
+
+def _energy(variant: str, cfg: BenchConfig) -> EnergyConfig:
+    return energy_config(variant, cfg.point_chunk, cfg.pallas_tile, cfg.pallas_stages,
+                         cfg.pallas_slice_bytes)
 
 
 def peak_flops(device_kind: str, variant: str, precision: str, platform: str) -> float | None:
@@ -369,7 +384,7 @@ def _step_cost(params, net, latent, query_pts_q, target, energy: EnergyConfig, n
 
 def _energy_row(cfg, prob, latent, variant, precision) -> dict:
     params, cloud_world, query_pts_q, target, _ = prob
-    energy = energy_config(variant, cfg.point_chunk, cfg.pallas_tile)
+    energy = _energy(variant, cfg)
     B = cfg.n_energy_poses
     T_batch = random_poses(jnp.mean(cloud_world, 0), B)
 
@@ -394,7 +409,7 @@ def _energy_row(cfg, prob, latent, variant, precision) -> dict:
 
 def _solve_row(cfg, prob, latent, variant, m, prune_to, prune_after) -> dict:
     params, cloud_world, query_pts_q, target, T_true = prob
-    energy = energy_config(variant, cfg.point_chunk, cfg.pallas_tile)
+    energy = _energy(variant, cfg)
     opt_cfg = pose_opt.PoseOptConfig(n_starts=m, n_iters=cfg.n_iters, lr=cfg.lr,
                                      prune_to=prune_to, prune_after=prune_after or 50)
     solve = _solve_fn(params, cfg.net, opt_cfg, energy)
@@ -465,10 +480,12 @@ def main(cfg: BenchConfig, json_path: str | None = None, md_path: str | None = N
                    config=dataclasses.asdict(cfg), rooflines=ROOFLINES, targets_s=TARGETS_S,
                    rows=rows)
     for precision, variant, kind, size in _jobs(cfg):
-        base = dict(variant=variant, impl=VARIANTS[variant].impl,
-                    dtype=VARIANTS[variant].precision, precision=precision,
-                    point_chunk=energy_config(variant, cfg.point_chunk,
-                                              cfg.pallas_tile).point_chunk)
+        energy = _energy(variant, cfg)
+        base = dict(variant=variant, impl=energy.impl, dtype=energy.precision,
+                    precision=precision, point_chunk=energy.point_chunk)
+        if energy.impl == "pallas":
+            base.update(pallas_stages=energy.pallas_stages,
+                        pallas_slice_bytes=energy.pallas_slice_bytes)
         if kind == "solve":
             base.update(kind="solve", n_starts=size[0], prune_to=size[1], prune_after=size[2])
         else:
@@ -584,6 +601,11 @@ if __name__ == "__main__":
                         help="query points per chunk in the fused variants (default: unchunked)")
     parser.add_argument("--pallas-tile", type=int, default=None,
                         help="query points per program in the pallas variants (default 64)")
+    parser.add_argument("--pallas-stages", type=int, default=None,
+                        help="Triton pipeline stages of the pallas kernels' loops (default 1)")
+    parser.add_argument("--pallas-slice-bytes", type=int, default=None,
+                        help="most bytes of a decoder weight a pallas product loads at a time "
+                             "(default 32768)")
     parser.add_argument("--starts", default=None, help="comma-separated unpruned M values")
     parser.add_argument("--no-pruned", action="store_true", help="skip the pruned rows")
     parser.add_argument("--n-iters", type=int, default=None, help="Adam iterations per solve")
@@ -615,6 +637,7 @@ if __name__ == "__main__":
         if getattr(a, flag):
             over[field] = getattr(a, flag)
     over.update(point_chunk=a.point_chunk, pallas_tile=a.pallas_tile,
+                pallas_stages=a.pallas_stages, pallas_slice_bytes=a.pallas_slice_bytes,
                 time_budget_s=a.time_budget_s, profile_dir=a.profile_dir,
                 cost_analysis=not a.no_cost_analysis)
     main(dataclasses.replace(config, **over), a.json, a.md, a.reference_json)

@@ -69,12 +69,19 @@ class EnergyConfig:
         "pallas": query points per kernel program (None: 64).
       remat: "fused" only: recompute each chunk's activations in the backward pass
         (`jax.checkpoint`) instead of storing them; only used with point_chunk.
+      pallas_stages: "pallas" only: Triton's software-pipelining depth of the kernels' loops
+        (`num_stages`; 1: none). Each stage holds another copy of every weight slice a loop
+        iteration loads in shared memory (`pallas_energy`).
+      pallas_slice_bytes: "pallas" only: the most bytes of one decoder weight a product
+        loads at a time (`pallas_energy.WEIGHT_SLICE_BYTES`).
     """
 
     impl: str = "reference"
     precision: str = "float32"
     point_chunk: int | None = None
     remat: bool = True
+    pallas_stages: int = 1
+    pallas_slice_bytes: int = 32768
 
     def __post_init__(self):
         if self.impl not in IMPLS:
@@ -86,6 +93,11 @@ class EnergyConfig:
         if self.point_chunk is not None and self.point_chunk < 1:
             raise ValueError(
                 f"EnergyConfig.point_chunk must be >= 1 or None, got {self.point_chunk}."
+            )
+        if self.pallas_stages < 1 or self.pallas_slice_bytes < 1:
+            raise ValueError(
+                "EnergyConfig.pallas_stages and pallas_slice_bytes must be >= 1, got "
+                f"{self.pallas_stages} and {self.pallas_slice_bytes}."
             )
         if self.impl == "reference" and (self.precision != "float32" or self.point_chunk):
             raise ValueError(
@@ -366,7 +378,8 @@ def _pallas(params, cfg, latent, T_batch, query_pts_q, target, metric, layers, e
     return pallas_energy.pallas_pose_energies(
         params, cfg, latent, T_batch, query_pts_q, target, metric, layers, energy.precision,
         energy.point_chunk or pallas_energy.DEFAULT_TILE,
-        interpret=jax.default_backend() == "cpu")
+        interpret=jax.default_backend() == "cpu", num_stages=energy.pallas_stages,
+        weight_slice_bytes=energy.pallas_slice_bytes)
 
 
 def flops_per_point(cfg: OccNetConfig, impl: str = "reference", layers: str = "all") -> int:

@@ -24,8 +24,14 @@ session 12): in float32 each d x d weight, staged whole, exceeded the shared mem
 in bf16 the energy kernel ran 4.6 times slower than `fused_energy`'s. Since then the weights
 enter in the precision's dtype and each product loads its weight in slices of at most
 WEIGHT_SLICE_BYTES; with every block unrolled that kernel did not finish compiling in 136 s on
-an H100 (session 18), so the decoder blocks are now a `fori_loop` over stacked weights (one
-block's code in the program, not five; not yet measured on a GPU).
+an H100 (session 18), so the decoder blocks are a `fori_loop` over stacked weights (one
+block's code in the program, not five). That form compiled in seconds on an H200 (session 19)
+but asked for more shared memory than the 232,448 bytes available: in bf16 542,720 bytes at
+tiles 16 and 32, 854,016 at 64, 804,864 at 128; in float32 1,116,160. That is 8-12 buffers of
+one 64-KB weight slice plus 18-66 KB, as if Triton's software pipelining (three stages by
+default) kept several copies of each loop iteration's weight loads in flight. So the loops
+now run unpipelined by default (`num_stages` 1, `EnergyConfig.pallas_stages`) and load
+32-KB slices; not yet measured on a GPU.
 Metric "l1" or "l2", layers "all" only (the paper's and the default).
 """
 
@@ -37,6 +43,7 @@ import math
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 from ndfjax import fields, fused_energy
 from ndfjax.occnet import Latent, OccNetConfig
@@ -45,8 +52,10 @@ DEFAULT_TILE = 64  # query points per program
 # The most bytes of one decoder weight a matmul loads at a time: each d x d product is split
 # along its inner dimension into power-of-two slices of at most this size (`_k_parts`). Session
 # 12 (H200, BENCHMARKS.md): a whole 256 x 256 float32 weight (262,144 bytes) exceeded the
-# 232,448 bytes of shared memory Triton may use, at every tile size.
-WEIGHT_SLICE_BYTES = 65536
+# 232,448 bytes of shared memory Triton may use, at every tile size; session 19: 64-KB slices
+# in a pipelined loop did too (8-12 slices' worth). One definition: EnergyConfig's.
+WEIGHT_SLICE_BYTES = fused_energy.EnergyConfig.pallas_slice_bytes
+NUM_STAGES = fused_energy.EnergyConfig.pallas_stages  # Triton pipelining depth (1: none)
 
 
 def _unpack(refs):
@@ -220,9 +229,10 @@ def _targets(target: jax.Array, cfg: OccNetConfig, q_pad: int) -> list:
 
 
 def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, metric,
-            precision, tile, interpret, slice_bytes):
+            precision, tile, interpret, slice_bytes, num_stages):
     """Runs `kernel` over (pose, tile) programs; returns its n_out (B, Q) per-point outputs.
-    The decoder weights enter in the precision's dtype (bf16: cast here, not in the kernel)."""
+    The decoder weights enter in the precision's dtype (bf16: cast here, not in the kernel);
+    num_stages is Triton's pipelining depth (ignored when interpreted)."""
     folded = fused_energy._fold(params, cfg, latent, precision)
     d = cfg.decoder_hidden
     w_dtype = jnp.bfloat16 if precision == "bf16" else folded.w_p2.dtype
@@ -259,6 +269,7 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
         in_specs=[point_spec] * 3 + [whole(a) for a in consts] + [per_point(a) for a in targets],
         out_specs=[point_spec] * n_out,
         interpret=interpret,
+        compiler_params=None if interpret else pl_triton.CompilerParams(num_stages=num_stages),
     )(*coords, *consts, *targets)
     return [o[:, :n_q, 0] for o in out]
 
@@ -266,29 +277,30 @@ def _launch(kernel, n_out, params, cfg, latent, T_batch, query_pts_q, target, me
 def point_sums(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
                query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
                precision: str = "float32", tile: int = DEFAULT_TILE,
-               interpret: bool = False,
-               weight_slice_bytes: int = WEIGHT_SLICE_BYTES) -> jax.Array:
+               interpret: bool = False, weight_slice_bytes: int = WEIGHT_SLICE_BYTES,
+               num_stages: int = NUM_STAGES) -> jax.Array:
     """(B, Q) per-point sums of the distance terms of B poses (the energy before its mean)."""
     return _launch(_kernel, 1, params, cfg, latent, T_batch, query_pts_q, target, metric,
-                   precision, tile, interpret, weight_slice_bytes)[0]
+                   precision, tile, interpret, weight_slice_bytes, num_stages)[0]
 
 
 def point_sums_and_grads(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
                          query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
                          precision: str = "float32", tile: int = DEFAULT_TILE,
-                         interpret: bool = False, weight_slice_bytes: int = WEIGHT_SLICE_BYTES
-                         ) -> tuple[jax.Array, jax.Array]:
+                         interpret: bool = False, weight_slice_bytes: int = WEIGHT_SLICE_BYTES,
+                         num_stages: int = NUM_STAGES) -> tuple[jax.Array, jax.Array]:
     """(B, Q) per-point sums, and (B, Q, 3) their gradients with respect to the points in the
     network's frame (`fused_energy.network_points`), from one launch of `_grad_kernel`."""
     s, gx, gy, gz = _launch(_grad_kernel, 4, params, cfg, latent, T_batch, query_pts_q, target,
-                            metric, precision, tile, interpret, weight_slice_bytes)
+                            metric, precision, tile, interpret, weight_slice_bytes, num_stages)
     return s, jnp.stack([gx, gy, gz], axis=-1)
 
 
 def pallas_pose_energies(params: dict, cfg: OccNetConfig, latent: Latent, T_batch: jax.Array,
                          query_pts_q: jax.Array, target: jax.Array, metric: str = "l1",
                          layers: str = "all", precision: str = "float32", tile: int = DEFAULT_TILE,
-                         interpret: bool = False) -> jax.Array:
+                         interpret: bool = False, num_stages: int = NUM_STAGES,
+                         weight_slice_bytes: int = WEIGHT_SLICE_BYTES) -> jax.Array:
     """Energies (B,) of B poses (B, 4, 4), as `fields.batched_pose_energy` (layers "all").
 
     Differentiable: where only the poses are differentiated (the pose optimiser: the network
@@ -312,7 +324,8 @@ def pallas_pose_energies(params: dict, cfg: OccNetConfig, latent: Latent, T_batc
     fields.check_energy_args(cfg, T_batch[0], query_pts_q, target, layers)
     n_q, dim = target.shape
     scale = 1.0 / (n_q * dim) if metric == "l1" else 1.0 / n_q
-    args = (query_pts_q, target, metric, precision, tile, interpret)
+    args = (query_pts_q, target, metric, precision, tile, interpret, weight_slice_bytes,
+            num_stages)
 
     @jax.custom_vjp
     def energies(params, latent, T_batch):

@@ -4,17 +4,19 @@
 # cannot take the other rows with it:
 #   1. the original PyTorch loop, 10 starts fp32 (the reference beside the JAX rows);
 #   2. fused and fused-bf16: energy, 10 and 1000 full starts; 3. their pruned rows;
-#   4. pallas-bf16 (ndfjax/pallas_energy.py): energy and 10 starts, then its tile sweep
-#      (16, 32, 128 query points per program; 64 is the default);
-#   5. pallas in float32 last: in session 18 (H100) its energy compiled for over 136 s
-#      ("Very slow compile") and took the box that bf16 shared with it.
+#   4. pallas-bf16 (ndfjax/pallas_energy.py): energy and 10 starts at the defaults (tile 64,
+#      one pipeline stage, 32-KB weight slices), then a sweep of one change at a time: two
+#      stages, 16-KB slices, tile 32, tile 128 (session 19, H200: the loop form compiled in
+#      seconds but asked for 2.3-3.7 x the shared memory with Triton's default pipelining);
+#   5. pallas in float32 last: in session 18 (H100) its unrolled energy compiled for over
+#      136 s ("Very slow compile") and took the box that bf16 shared with it.
 # Usage (repo root on the GPU machine; carry [".anchor"], made here with
 #   mkdir -p .anchor && cp -r ../shared/anchor/. .anchor/ ):
 #   bash scripts/gpu_bench_kernels.sh BUDGET_S
 # Each part gets a fixed share of BUDGET_S (<= 560 for one 600-s call). Files under $OUT:
-# reference_pytorch.jsonl, fused.json, pruned.json, pallas.json, tiles.json (the tile runs,
-# merged), pallas_f32.json, fused.md, log.txt. GPU_BENCH_QUICK=1 runs the tiny CPU configs
-# (a test of this script, not a measurement).
+# reference_pytorch.jsonl, fused.json, pruned.json, pallas.json, sweep.json (the sweep's
+# runs, merged), pallas_f32.json, fused.md, log.txt. GPU_BENCH_QUICK=1 runs the tiny CPU configs
+# (a test of this script, not a measurement); GPU_BENCH_SKIP_FUSED=1 leaves out parts 2-3.
 set -uo pipefail
 t0=$(date +%s)
 budget=${1:?usage: bash scripts/gpu_bench_kernels.sh BUDGET_S}
@@ -48,23 +50,28 @@ else
 fi
 cat "$ref"
 
-bench 22 fused --variants fused,fused-bf16 --starts 10,1000 --no-pruned --md "$OUT/fused.md"
-bench 12 pruned --variants fused,fused-bf16 --starts 10 --no-cost-analysis
+if [ "${GPU_BENCH_SKIP_FUSED:-0}" = 1 ]; then  # measured in sessions 8, 18 and 19
+  echo "fused and pruned rows skipped (GPU_BENCH_SKIP_FUSED=1)" | tee -a "$log"
+else
+  bench 20 fused --variants fused,fused-bf16 --starts 10,1000 --no-pruned --md "$OUT/fused.md"
+  bench 10 pruned --variants fused,fused-bf16 --starts 10 --no-cost-analysis
+fi
 bench 22 pallas --variants pallas-bf16 --starts 10 --no-pruned
-tiles=(16 32 128)
-for t in "${tiles[@]}"; do
-  bench 7 "tile_$t" --variants pallas-bf16 --pallas-tile "$t" --starts 10 --no-pruned \
-    --no-cost-analysis
+sweep=("stages_2:--pallas-stages 2" "slice_16k:--pallas-slice-bytes 16384"
+       "tile_32:--pallas-tile 32" "tile_128:--pallas-tile 128")
+for s in "${sweep[@]}"; do
+  # shellcheck disable=SC2086  # the flags split into words on purpose
+  bench 6 "${s%%:*}" --variants pallas-bf16 ${s#*:} --starts 10 --no-pruned --no-cost-analysis
 done
 bench 12 pallas_f32 --variants pallas --starts 10 --no-pruned
-python - "$OUT" "${tiles[@]}" <<'EOF' >> "$log" 2>&1
+python - "$OUT" "${sweep[@]%%:*}" <<'EOF' >> "$log" 2>&1
 import json, pathlib, sys
 out, rows = pathlib.Path(sys.argv[1]), {}
-for t in sys.argv[2:]:  # one file per tile merged into one: at most 8 files come back
-    p = out / f"tile_{t}.json"
-    rows[t] = json.loads(p.read_text()) if p.exists() else None
+for name in sys.argv[2:]:  # one file per sweep run merged into one: at most 8 files come back
+    p = out / f"{name}.json"
+    rows[name] = json.loads(p.read_text()) if p.exists() else None
     p.unlink(missing_ok=True)
-(out / "tiles.json").write_text(json.dumps(rows, indent=1))
+(out / "sweep.json").write_text(json.dumps(rows, indent=1))
 EOF
 cat "$OUT/fused.md" 2>/dev/null
 grep -v "^ *$" "$log" | tail -n 30

@@ -76,6 +76,13 @@ def test_flop_formula_and_roofline_fractions():
     assert bench.energy_config("fused", 8, 32).point_chunk == 8
     assert bench.energy_config("pallas-bf16", 8, 32).point_chunk == 32
     assert bench.energy_config("reference", 8, 32).point_chunk is None
+    # --pallas-stages and --pallas-slice-bytes reach the pallas variants only; unset, the
+    # EnergyConfig defaults stay.
+    pal = bench.energy_config("pallas-bf16", None, None, 2, 16384)
+    assert (pal.pallas_stages, pal.pallas_slice_bytes) == (2, 16384)
+    assert bench.energy_config("pallas", None, None) == bench.VARIANTS["pallas"]
+    fused = bench.energy_config("fused", None, None, 2, 16384)
+    assert fused == bench.VARIANTS["fused"]
 
 
 def test_reference_rows_and_table(tmp_path):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ndfjax import fields, occnet, pallas_energy
+from ndfjax import fields, fused_energy, occnet, pallas_energy
 from tests.test_fused_energy import _CFG, _TOL_BF16_REL, _TOL_F64, _make_T, _problem, _rot
 
 _N_QUERY = 37  # not a multiple of the tile: the padded points must not count
@@ -101,8 +101,6 @@ def test_pallas_refuses_other_layers():
 def test_pallas_through_energy_config_in_the_optimiser_path(monkeypatch):
     """EnergyConfig(impl="pallas") under vmap and grad, as pose_opt calls it (one pose each):
     the gradient comes from the gradient kernel."""
-    from ndfjax import fused_energy
-
     grads_calls = _calls_of(monkeypatch, "point_sums_and_grads")
 
     energy = fused_energy.EnergyConfig(impl="pallas", point_chunk=_TILE)
@@ -168,11 +166,15 @@ def test_gradient_kernel_bf16_close_to_float32():
 
 
 def test_weight_slices_are_powers_of_two_within_the_byte_budget():
-    """A 256 x 256 float32 weight (262,144 bytes, over the H200's shared memory) loads in 4
-    slices of 64 KiB, bf16 in 2; a weight within the budget whole; a d_in that cannot be halved
-    any more stops the halving (a slice keeps at least one row)."""
-    assert pallas_energy._k_parts(256, 256, 4, pallas_energy.WEIGHT_SLICE_BYTES) == 4
-    assert pallas_energy._k_parts(256, 256, 2, pallas_energy.WEIGHT_SLICE_BYTES) == 2
+    """A 256 x 256 float32 weight (262,144 bytes, over the H200's shared memory) loads in 8
+    slices of 32 KiB (the default budget), bf16 in 4, in 4 and 2 of 64 KiB; a weight within the
+    budget whole; a d_in that cannot be halved any more stops the halving (a slice keeps at
+    least one row)."""
+    assert pallas_energy.WEIGHT_SLICE_BYTES == 32768
+    assert pallas_energy._k_parts(256, 256, 4, pallas_energy.WEIGHT_SLICE_BYTES) == 8
+    assert pallas_energy._k_parts(256, 256, 2, pallas_energy.WEIGHT_SLICE_BYTES) == 4
+    assert pallas_energy._k_parts(256, 256, 4, 65536) == 4
+    assert pallas_energy._k_parts(256, 256, 2, 65536) == 2
     assert pallas_energy._k_parts(16, 16, 8, 10**6) == 1
     assert pallas_energy._k_parts(6, 1000, 4, 1) == 2  # 6 -> 3 rows, odd: no further halving
 
@@ -200,3 +202,38 @@ def test_split_weight_matmuls_give_the_unsplit_sums_and_gradients(metric):
         ref = fields.batched_pose_energy(params, _CFG, latent, T, query_q, target, metric, "all")
         scale = 1.0 / target.size if metric == "l1" else 1.0 / target.shape[0]
         np.testing.assert_allclose(np.sum(whole, axis=1) * scale, ref, rtol=_TOL_F64)
+
+
+def test_compiled_kernels_get_the_pipeline_depth_and_interpreted_ones_none(monkeypatch):
+    """Off the interpreter the launch hands Triton `num_stages` (session 19: with the default
+    pipelining the kernels asked for 2.3-4.8 x the H200's shared memory); EnergyConfig's
+    field reaches it. The
+    launch is stopped at pallas_call (no GPU here), so this checks the arguments only."""
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_pallas_call(kernel, **kw):
+        seen.append(dict(kw, k_parts=kernel.keywords["k_parts"]))
+        raise Stop
+
+    monkeypatch.setattr(pallas_energy.pl, "pallas_call", fake_pallas_call)
+    params, latent, query_q, target, _ = _problem(jnp.float32, "all", n_query=_N_QUERY)
+    T = _poses(jnp.float32, n=2, seed=3)
+    for interpret, stages in ((False, 2), (True, 2)):
+        with pytest.raises(Stop):
+            pallas_energy.point_sums(params, _CFG, latent, T, query_q, target, tile=_TILE,
+                                     interpret=interpret, num_stages=stages)
+    assert seen[0]["compiler_params"].num_stages == 2 and not seen[0]["interpret"]
+    assert seen[0]["k_parts"] == 1  # 1,024 bytes: within the default 32 KiB
+    assert seen[1]["compiler_params"] is None and seen[1]["interpret"]
+    # Through EnergyConfig as on a GPU: the tiny net's 16 x 16 float32 weights (1,024 bytes)
+    # in 256-byte slices are 4 of 4 rows.
+    monkeypatch.setattr(fused_energy.jax, "default_backend", lambda: "gpu")
+    energy = fused_energy.EnergyConfig(impl="pallas", pallas_stages=3, pallas_slice_bytes=256)
+    with pytest.raises(Stop):
+        fused_energy._pallas(params, _CFG, latent, T, query_q, target, "l1", "all", energy)
+    assert seen[2]["compiler_params"].num_stages == 3 and seen[2]["k_parts"] == 4
+    with pytest.raises(ValueError, match="pallas_stages"):
+        fused_energy.EnergyConfig(impl="pallas", pallas_stages=0)
