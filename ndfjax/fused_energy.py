@@ -70,8 +70,8 @@ class EnergyConfig:
       remat: "fused" only: recompute each chunk's activations in the backward pass
         (`jax.checkpoint`) instead of storing them; only used with point_chunk.
       pallas_stages: "pallas" only: Triton's software-pipelining depth of the kernels' loops
-        (`num_stages`; 1: none). Each stage holds another copy of every weight slice a loop
-        iteration loads in shared memory (`pallas_energy`).
+        (`num_stages`; 1: none). With Triton's default the kernels asked for 2.3-4.8 x the
+        H200's shared memory (session 19, `pallas_energy`).
       pallas_slice_bytes: "pallas" only: the most bytes of one decoder weight a product
         loads at a time (`pallas_energy.WEIGHT_SLICE_BYTES`).
     """
