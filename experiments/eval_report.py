@@ -21,6 +21,7 @@ import argparse
 import os
 import pathlib
 import re
+import textwrap
 from collections.abc import Sequence
 
 from envs import evaluation
@@ -151,6 +152,23 @@ def _per_object_lines(groups: Sequence[Group]) -> list[str]:
     return out
 
 
+def objects_phrase(groups: Sequence[Group]) -> str:
+    """What the runs' objects are, for a figure's title: procedural test instances, external
+    meshes (runs with `--mesh`), or both."""
+    meshes = [bool(g.config.get("meshes")) for g in groups]
+    if all(meshes):
+        return "external meshes"
+    return "procedural test instances and external meshes" if any(meshes) else \
+        "procedural test instances"
+
+
+def tick_label(g: Group, width: int = 18) -> str:
+    """A bar's label: the cell, the run's settings wrapped to `width` characters a line (long
+    labels overlapped their neighbours), and n."""
+    settings = textwrap.fill(g.label.split(" ", 2)[2], width)
+    return f"{g.cell}\n{settings}\nn={len(g.records)}"
+
+
 def _plot_summary(groups: Sequence[Group], path: pathlib.Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -170,13 +188,13 @@ def _plot_summary(groups: Sequence[Group], path: pathlib.Path) -> None:
             lo.append((r["rate"] or 0.0) - r["ci95"][0])
             hi.append(r["ci95"][1] - (r["rate"] or 0.0))
         ax.bar(x + (j - 1) * w, rates, w, yerr=[lo, hi], capsize=2, label=name)
-    ax.set_xticks(x, [f"{g.cell}\n{g.label.split(' ', 2)[2]}\nn={len(g.records)}"
-                      for g in groups], fontsize=7)
-    ax.set_ylim(0, 1.05)
+    ax.set_xticks(x, [tick_label(g) for g in groups], fontsize=7)
+    ax.set_ylim(0, 1.2)  # the legend's row above 1, clear of every bar and interval
+    ax.set_yticks(np.linspace(0, 1, 6))
     ax.set_ylabel("success rate (95% Wilson)")
     seeds = sorted({s for g in groups for s in g.seeds})
-    ax.set_title(f"NDF policy, procedural test instances, seeds {seeds}", fontsize=10)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(f"NDF policy, {objects_phrase(groups)}, seeds {seeds}", fontsize=10)
+    ax.legend(fontsize=8, loc="upper center", ncol=3)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     save_figure(fig, path)
@@ -200,7 +218,7 @@ def _plot_failures(groups: Sequence[Group], path: pathlib.Path) -> None:
                   fontsize=7)
     ax.invert_yaxis()
     ax.set_xlabel("failed trials, by first failing stage (physical pipeline)")
-    ax.legend(fontsize=7, ncol=4, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside, not on, bars
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -209,7 +227,7 @@ def save_figure(fig, path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
 
     tmp = path.with_name(f".{path.stem}.partial.png")
-    fig.savefig(tmp, dpi=130)
+    fig.savefig(tmp, dpi=130, bbox_inches="tight")  # legends placed outside the axes stay
     plt.close(fig)
     os.replace(tmp, path)
 

@@ -206,6 +206,16 @@ def test_results_per_seed_and_the_pooled_report(tmp_path):
     text = (tmp_path / "RESULTS_TABLE.md").read_text()
     assert "| a.obj | 2 | 2/2 | 1/2 | 1/2 | place_miss 1 |" in text
     assert "| b.stl | 1 | 0/1 | 0/1 | 0/1 | grasp_miss 1 |" in text
+    # The figure's title says which objects the bars are for; long settings wrap.
+    groups = eval_report.group_runs(eval_report.load_runs(tmp_path))
+    meshes = [g for g in groups if g.config.get("meshes")]
+    procedural = [g for g in groups if not g.config.get("meshes")]
+    assert eval_report.objects_phrase(meshes) == "external meshes"
+    assert eval_report.objects_phrase(procedural) == "procedural test instances"
+    assert eval_report.objects_phrase(groups) == "procedural test instances and external meshes"
+    label = eval_report.tick_label(meshes[0], width=10)
+    assert label.startswith("mug upright\n") and label.endswith("\nn=3")
+    assert all(len(line) <= 10 for line in label.splitlines()[1:-1])
     # The same run twice is an error, not a silent double count.
     dup = json.loads((tmp_path / "eval_bowl_upright_s1.json").read_text())
     (tmp_path / "eval_bowl_upright_copy_s1.json").write_text(json.dumps(dup))
