@@ -116,13 +116,8 @@ def _int_at_least(lo: int):
     return parse
 
 
-def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation.EvalConfig]:
-    """The cells of a command line (argparse exits with status 2 on a bad flag). With
-    `use_compile_cache` (the program's own call) `--compile-cache` is applied to JAX."""
-    from experiments import compile_cache
-    from ndfjax import policy
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def _add_cell_args(p: argparse.ArgumentParser) -> None:
+    """Which cells, trials and objects; where the results go."""
     p.add_argument("--task", default="mug", choices=(*tasks_lib.TASKS, tasks_lib.ALL),
                    help="a registered task, or all = the reference's three (mug bowl bottle)")
     p.add_argument("--pose", default="upright", choices=(*evaluation.POSE_MODES, "all"))
@@ -133,54 +128,38 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     p.add_argument("--seed", type=_int_at_least(0), default=None,
                    help="one seed (same as --seeds N)")
     p.add_argument("--workers", type=_int_at_least(1), default=1)
-    p.add_argument("--preset", default="gpu", choices=(*policy.PRESETS, policy.AUTO),
-                   help="default gpu (the tables'); auto: this machine's (policy.auto_preset)")
-    p.add_argument("--no-select", action="store_true", help="lowest energy, no selection")
-    p.add_argument("--grasp-refine", action="store_true", help="grasp post-process on")
-    p.add_argument("--teleport-only", action="store_true", help="skip the physical execution")
-    p.add_argument("--log-mcap", default="", help="folder for one MCAP log per trial")
     p.add_argument("--mesh", nargs="*", default=[],
                    help="external test meshes: files (OBJ/STL/PLY/OFF/GLB), folders, globs")
     p.add_argument("--up-axis", default="z", choices=("x", "y", "z", "-x", "-y", "-z"),
                    help="which axis of the mesh files points up")
-    p.add_argument("--demos", default="", help="demo folder (default demos/<task>)")
-    p.add_argument("--weights", default="",
-                   help="weights folder, or a shipped network's name: shipped (the default, "
-                        "v1 family) or rich (the rich family; ndfjax.pretrained.NAMED)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--tag", default="", help="suffix of the result files")
     p.add_argument("--force", action="store_true",
                    help="replace existing result files of the same runs")
+    p.add_argument("--log-mcap", default="", help="folder for one MCAP log per trial")
     p.add_argument("--render-backend", default="gl", choices=("gl", "raycast"))
+
+
+def _add_policy_args(p: argparse.ArgumentParser) -> None:
+    """What proposes the poses: network, demos, preset and its overrides, method."""
+    from ndfjax import policy
+
+    p.add_argument("--preset", default="gpu", choices=(*policy.PRESETS, policy.AUTO),
+                   help="default gpu (the tables'); auto: this machine's (policy.auto_preset)")
+    p.add_argument("--grasp-refine", action="store_true", help="grasp post-process on")
+    p.add_argument("--demos", default="", help="demo folder (default demos/<task>)")
+    p.add_argument("--weights", default="",
+                   help="weights folder, or a shipped network's name: shipped (the default, "
+                        "v1 family) or rich (the rich family; ndfjax.pretrained.NAMED)")
     p.add_argument("--solve-chunk", type=_int_at_least(1), default=None,
                    help="trials per jitted call")
-    p.add_argument("--max-ik-checks", type=_int_at_least(1), default=24,
-                   help="per episode, in the selection")
     p.add_argument("--place-frame", default=None, choices=("object", "query"),
                    help="origin of the place query frame (default: the policy's, object)")
-    p.add_argument("--sim-check", default="off", choices=("on", "off"),
-                   help="order place starts by a simulated place check on the reconstructed "
-                        "shape (envs/sim_check.py; default off)")
-    p.add_argument("--approach-search", default="off", choices=("on", "off"),
-                   help="with --sim-check on: also simulate each place start with the task's "
-                        "approach variants and execute the confirmed one "
-                        "(envs/approach_search.py; default off)")
     p.add_argument("--method", default="ndf", choices=evaluation.METHODS,
                    help="who supplies the candidates: NDF, or the Dense Object Nets baseline")
     p.add_argument("--don-weights", default="",
                    help="DON networks: a train_don run, or a folder of one run per category "
                         "(default: the shipped ndfjax/weights/don/)")
-    p.add_argument("--reobserve", default="off", choices=("on", "off"),
-                   help="after the lift, re-observe the object in the hand and correct the "
-                        "place (envs/reobserve.py; default off)")
-    p.add_argument("--place-retry", default="on", choices=("on", "off"),
-                   help="when the place line is blocked, back out and come in again from the "
-                        "task's retry approaches (the mug's; envs.motions.place; default on; "
-                        "off: release where it stopped, as the runs before session 12)")
-    p.add_argument("--grasp-tilt", default="on", choices=("on", "off"),
-                   help="when no grasp start passes the selection, try their copies tilted "
-                        "about the closing line (envs.selection.GRASP_TILTS_DEG; default on; "
-                        "off: the fallback, as the runs before session 13)")
     p.add_argument("--energy", default=None, choices=("reference", "fused", "fused-bf16"),
                    help="how the solve computes pose energies (default: the preset's, the "
                         "reference; give other runs their own --tag; BENCHMARKS.md)")
@@ -196,8 +175,36 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     p.add_argument("--policy-set", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="PolicyConfig overrides, e.g. grasp_opt.n_starts=16 n_query_points=100 "
                         "(tuning a preset on the development seed; give the run a --tag)")
-    compile_cache.add_argument(p)
-    a = p.parse_args(argv)
+
+
+def _add_execution_args(p: argparse.ArgumentParser) -> None:
+    """How the chosen poses are selected, checked and executed."""
+    p.add_argument("--no-select", action="store_true", help="lowest energy, no selection")
+    p.add_argument("--teleport-only", action="store_true", help="skip the physical execution")
+    p.add_argument("--max-ik-checks", type=_int_at_least(1), default=24,
+                   help="per episode, in the selection")
+    p.add_argument("--sim-check", default="off", choices=("on", "off"),
+                   help="order place starts by a simulated place check on the reconstructed "
+                        "shape (envs/sim_check.py; default off)")
+    p.add_argument("--approach-search", default="off", choices=("on", "off"),
+                   help="with --sim-check on: also simulate each place start with the task's "
+                        "approach variants and execute the confirmed one "
+                        "(envs/approach_search.py; default off)")
+    p.add_argument("--reobserve", default="off", choices=("on", "off"),
+                   help="after the lift, re-observe the object in the hand and correct the "
+                        "place (envs/reobserve.py; default off)")
+    p.add_argument("--place-retry", default="on", choices=("on", "off"),
+                   help="when the place line is blocked, back out and come in again from the "
+                        "task's retry approaches (the mug's; envs.motions.place; default on; "
+                        "off: release where it stopped, as the runs before session 12)")
+    p.add_argument("--grasp-tilt", default="on", choices=("on", "off"),
+                   help="when no grasp start passes the selection, try their copies tilted "
+                        "about the closing line (envs.selection.GRASP_TILTS_DEG; default on; "
+                        "off: the fallback, as the runs before session 13)")
+
+
+def _checked_meshes(p: argparse.ArgumentParser, a: argparse.Namespace) -> tuple[str, ...]:
+    """Refuses inconsistent flags (p.error: status 2); returns the expanded --mesh files."""
     if a.query_scale is not None and not a.query_scale > 0:
         p.error(f"--query-scale must be > 0, got {a.query_scale}")
     if a.method == "don" and not a.don_weights:
@@ -212,20 +219,30 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
     if a.mesh and len(tasks_lib.selected(a.task)) > 1:
         p.error("--mesh needs one --task (the category of the meshes)")
     try:
-        meshes = evaluation.expand_meshes(a.mesh)
+        return evaluation.expand_meshes(a.mesh)
     except ValueError as err:
         p.error(f"--mesh: {err}")
-    seeds = [a.seed] if a.seed is not None else a.seeds
-    preset, why = policy.resolve_preset(a.preset)
-    if a.preset == policy.AUTO:
+
+
+def _resolved_preset(name: str, solve_chunk: int | None) -> str:
+    """The preset a run uses, saying what `auto` chose, or that `gpu` on a CPU is slow."""
+    from ndfjax import policy
+
+    preset, why = policy.resolve_preset(name)
+    if name == policy.AUTO:
         print(f"preset {preset!r} ({why})")
-    elif preset == "gpu" and a.solve_chunk is None and (here := policy.auto_preset()[0]) != "gpu":
+    elif preset == "gpu" and solve_chunk is None and (here := policy.auto_preset()[0]) != "gpu":
         print(f"note: preset 'gpu' (the default, the tables') on a CPU: slow, and its batched "
               f"solve may need tens of GB; --preset auto picks {here!r} here, "
               "--solve-chunk N bounds the memory", file=sys.stderr)
-    cfg = evaluation.EvalConfig(
+    return preset
+
+
+def _config(a: argparse.Namespace, meshes, seed: int, preset: str) -> evaluation.EvalConfig:
+    """The EvalConfig of the flags (task and pose: placeholders that `expand` replaces)."""
+    return evaluation.EvalConfig(
         task=tasks_lib.PAPER_TASKS[0], pose=evaluation.POSE_MODES[0], trials=a.trials,
-        seed=seeds[0], workers=a.workers,
+        seed=seed, workers=a.workers,
         preset=preset, select=not a.no_select, grasp_refine=True if a.grasp_refine else None,
         physical=not a.teleport_only, meshes=meshes, demos=a.demos, weights=a.weights,
         log_mcap=a.log_mcap, out_dir=a.out_dir, tag=a.tag, render_backend=a.render_backend,
@@ -235,7 +252,21 @@ def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation
         policy_set=tuple(a.policy_set), reobserve=a.reobserve == "on", energy=a.energy,
         sim_check=a.sim_check == "on", approach_search=a.approach_search == "on",
         place_retry=a.place_retry == "on", grasp_tilt=a.grasp_tilt == "on")
-    cfgs = expand(cfg, a.task, a.pose, seeds)
+
+
+def parse_args(argv=None, *, use_compile_cache: bool = False) -> list[evaluation.EvalConfig]:
+    """The cells of a command line (argparse exits with status 2 on a bad flag). With
+    `use_compile_cache` (the program's own call) `--compile-cache` is applied to JAX."""
+    from experiments import compile_cache
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for add in (_add_cell_args, _add_policy_args, _add_execution_args, compile_cache.add_argument):
+        add(p)
+    a = p.parse_args(argv)
+    meshes = _checked_meshes(p, a)
+    seeds = [a.seed] if a.seed is not None else a.seeds
+    preset = _resolved_preset(a.preset, a.solve_chunk)
+    cfgs = expand(_config(a, meshes, seeds[0], preset), a.task, a.pose, seeds)
     for c in cfgs:
         try:
             evaluation.check_writable(c, overwrite=a.force)
