@@ -53,9 +53,7 @@ def variant_record(rec: dict, v) -> dict:
     return out
 
 
-def main(argv=None) -> dict:
-    import ndfjax
-
+def _parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("results")
     p.add_argument("--first", type=int, default=0, help="skip this many eligible trials")
@@ -75,7 +73,13 @@ def main(argv=None) -> dict:
     p.add_argument("--all-variants", action="store_true",
                    help="also replay every variant physically (diagnostic)")
     p.add_argument("--out", default="")
-    a = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    import ndfjax
+
+    a = _parse(argv)
     cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results))
     if a.reobserve:
         cfg = dataclasses.replace(cfg, reobserve=True)

@@ -184,7 +184,7 @@ def summarise(rows: list[dict], names: list[str], variants: list[str]) -> dict:
     return out
 
 
-def main(argv=None) -> dict:
+def _parse(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("results")
     p.add_argument("--phys", nargs="+", required=True,
@@ -207,7 +207,11 @@ def main(argv=None) -> dict:
     p.add_argument("--first", type=int, default=0)
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--out", default="")
-    a = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    a = _parse(argv)
     cfg, recs = sim_check_agreement._trials(pathlib.Path(a.results))
     phys = {r["trial"]: r["physical_by_variant"]
             for f in a.phys for r in json.loads(pathlib.Path(f).read_text())["rows"]

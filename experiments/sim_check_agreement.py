@@ -25,10 +25,14 @@ import numpy as np
 from envs import evaluation, policy_env, sim_check
 
 
-def _trials(path: pathlib.Path, dev_only: bool = True):
+def _trials(path: str | pathlib.Path, dev_only: bool = True):
     """(EvalConfig, the records whose grasp held and whose place was executed and physically
     checked) of a results file; dev_only: refuse a file of another seed than the development
     seed (what tunes or chooses; a report of a fixed setting may pass False)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise SystemExit(f"{path} does not exist: give a results file of "
+                         "python -m experiments.evaluate (results/eval_<task>_<pose>_s0.json)")
     payload = evaluation.read_results(path)
     cfg = evaluation.config_of(payload)
     if dev_only and cfg.seed != evaluation.DEV_SEED:

@@ -272,6 +272,18 @@ def test_pick_place_lists_the_valid_tasks(capsys):
         pick_place.PickPlaceConfig(tasks=("spoon",))
 
 
+def test_replay_tools_name_a_missing_results_file(tmp_path):
+    """The sim-check replay programs (approach_replay, carry_agreement, bench_sim_check,
+    place_retry_replay) read their trials through one function: a missing file is named, with
+    what to give instead, not a traceback."""
+    from experiments import sim_check_agreement
+
+    missing = tmp_path / "eval_mug_upright_s0.json"
+    with pytest.raises(SystemExit, match=r"eval_mug_upright_s0.json does not exist: give a "
+                                         r"results file of python -m experiments.evaluate"):
+        sim_check_agreement._trials(str(missing))
+
+
 # ----------------------------------------------------------------------------------------------
 # Weights
 
