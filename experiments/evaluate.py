@@ -177,30 +177,32 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
                         "(tuning a preset on the development seed; give the run a --tag)")
 
 
+# The execution's on/off switches: (flag, default, help).
+_SWITCHES = (
+    ("--sim-check", "off", "order place starts by a simulated place check on the reconstructed "
+                           "shape (envs/sim_check.py; default off)"),
+    ("--approach-search", "off", "with --sim-check on: also simulate each place start with the "
+                                 "task's approach variants and execute the confirmed one "
+                                 "(envs/approach_search.py; default off)"),
+    ("--reobserve", "off", "after the lift, re-observe the object in the hand and correct the "
+                           "place (envs/reobserve.py; default off)"),
+    ("--place-retry", "on", "when the place line is blocked, back out and come in again from "
+                            "the task's retry approaches (the mug's; envs.motions.place; default "
+                            "on; off: release where it stopped, as the runs before session 12)"),
+    ("--grasp-tilt", "on", "when no grasp start passes the selection, try their copies tilted "
+                           "about the closing line (envs.selection.GRASP_TILTS_DEG; default on; "
+                           "off: the fallback, as the runs before session 13)"),
+)
+
+
 def _add_execution_args(p: argparse.ArgumentParser) -> None:
     """How the chosen poses are selected, checked and executed."""
     p.add_argument("--no-select", action="store_true", help="lowest energy, no selection")
     p.add_argument("--teleport-only", action="store_true", help="skip the physical execution")
     p.add_argument("--max-ik-checks", type=_int_at_least(1), default=24,
                    help="per episode, in the selection")
-    p.add_argument("--sim-check", default="off", choices=("on", "off"),
-                   help="order place starts by a simulated place check on the reconstructed "
-                        "shape (envs/sim_check.py; default off)")
-    p.add_argument("--approach-search", default="off", choices=("on", "off"),
-                   help="with --sim-check on: also simulate each place start with the task's "
-                        "approach variants and execute the confirmed one "
-                        "(envs/approach_search.py; default off)")
-    p.add_argument("--reobserve", default="off", choices=("on", "off"),
-                   help="after the lift, re-observe the object in the hand and correct the "
-                        "place (envs/reobserve.py; default off)")
-    p.add_argument("--place-retry", default="on", choices=("on", "off"),
-                   help="when the place line is blocked, back out and come in again from the "
-                        "task's retry approaches (the mug's; envs.motions.place; default on; "
-                        "off: release where it stopped, as the runs before session 12)")
-    p.add_argument("--grasp-tilt", default="on", choices=("on", "off"),
-                   help="when no grasp start passes the selection, try their copies tilted "
-                        "about the closing line (envs.selection.GRASP_TILTS_DEG; default on; "
-                        "off: the fallback, as the runs before session 13)")
+    for flag, default, text in _SWITCHES:
+        p.add_argument(flag, default=default, choices=("on", "off"), help=text)
 
 
 def _checked_meshes(p: argparse.ArgumentParser, a: argparse.Namespace) -> tuple[str, ...]:
