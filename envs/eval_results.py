@@ -119,11 +119,16 @@ def read_results(path: str | pathlib.Path) -> dict:
     (`.json.gz`).
 
     Raises:
+      FileNotFoundError: there is no such file, naming it and what writes one.
       ValueError: the file is not valid JSON (or not valid gzip), naming it.
     """
     import gzip
 
     path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: give a results file written by "
+                                "python -m experiments.evaluate "
+                                "(results/eval_<task>_<pose>[_<tag>]_s<seed>.json[.gz])")
     try:
         raw = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
         return json.loads(raw)

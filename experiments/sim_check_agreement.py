@@ -29,11 +29,10 @@ def _trials(path: str | pathlib.Path, dev_only: bool = True):
     """(EvalConfig, the records whose grasp held and whose place was executed and physically
     checked) of a results file; dev_only: refuse a file of another seed than the development
     seed (what tunes or chooses; a report of a fixed setting may pass False)."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise SystemExit(f"{path} does not exist: give a results file of "
-                         "python -m experiments.evaluate (results/eval_<task>_<pose>_s0.json)")
-    payload = evaluation.read_results(path)
+    try:
+        payload = evaluation.read_results(path)
+    except (FileNotFoundError, ValueError) as err:  # what is wrong, without a traceback
+        raise SystemExit(str(err)) from None
     cfg = evaluation.config_of(payload)
     if dev_only and cfg.seed != evaluation.DEV_SEED:
         raise SystemExit(f"{path} is seed {cfg.seed}: measure on the development seed "

@@ -273,15 +273,22 @@ def test_pick_place_lists_the_valid_tasks(capsys):
 
 
 def test_replay_tools_name_a_missing_results_file(tmp_path):
-    """The sim-check replay programs (approach_replay, carry_agreement, bench_sim_check,
-    place_retry_replay) read their trials through one function: a missing file is named, with
-    what to give instead, not a traceback."""
+    """Results files are read through one function (envs.eval_results.read_results): a missing
+    one is named with what writes one; the sim-check replay programs (approach_replay,
+    carry_agreement, bench_sim_check, place_retry_replay) say so, or that the file is not
+    valid, without a traceback."""
+    from envs import evaluation
     from experiments import sim_check_agreement
 
     missing = tmp_path / "eval_mug_upright_s0.json"
-    with pytest.raises(SystemExit, match=r"eval_mug_upright_s0.json does not exist: give a "
-                                         r"results file of python -m experiments.evaluate"):
+    expected = r"eval_mug_upright_s0.json does not exist: give a results file written by python"
+    with pytest.raises(FileNotFoundError, match=expected):
+        evaluation.read_results(missing)
+    with pytest.raises(SystemExit, match=expected):
         sim_check_agreement._trials(str(missing))
+    missing.write_text("{not json")
+    with pytest.raises(SystemExit, match="is not a valid results file"):
+        sim_check_agreement._trials(missing)
 
 
 # ----------------------------------------------------------------------------------------------
