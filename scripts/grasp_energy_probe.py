@@ -168,15 +168,24 @@ def main(argv=None) -> None:
     args = _parse(argv)
     from envs import evaluation
 
-    payloads = {pathlib.Path(p).name: evaluation.read_results(p) for p in (args.a, args.b)}
+    try:
+        payloads = {pathlib.Path(p).name: evaluation.read_results(p) for p in (args.a, args.b)}
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(str(err)) from None
+    if len(payloads) < 2:
+        raise SystemExit("A and B have the same file name: give two runs' results files")
     cfgs = [evaluation.config_of(p) for p in payloads.values()]
     cell = [(c.task, c.pose, c.seed, c.trials, tuple(c.meshes)) for c in cfgs]
     if cell[0] != cell[1]:
         raise SystemExit(f"A and B are not one cell (task, pose, seed, trials, meshes): {cell}")
     cfg = dataclasses.replace(cfgs[0], weights="")
     by_trial = [{r["trial"]: r for r in p["records"]} for p in payloads.values()]
-    specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
-                                   cfg.up_axis)
+    try:
+        specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
+                                       cfg.up_axis)
+    except ValueError as err:  # e.g. the run's mesh files are not on this machine
+        raise SystemExit(f"{args.a}: {err} (real development meshes: python -m "
+                         "experiments.real_meshes writes them)") from None
     chosen = [i for i in (args.trials if args.trials is not None else range(cfg.trials))
               if all("T_world_tcp_grasp" in t.get(i, {}).get("poses", {}) for t in by_trial)]
     if args.flipped_only:
