@@ -2,7 +2,7 @@
 
     MUJOCO_GL=egl python scripts/grasp_energy_probe.py A.json.gz B.json.gz \
         [--weights v1 rich] [--trials 1 8 ...] [--flipped-only] [--refine-iters 150] \
-        [--refine-lr 1e-3] [--full-cloud] \
+        [--refine-lr 1e-3] [--full-cloud] [--layers all|first|last] \
         [--out results/probe.json]
 
 A and B are evaluation results files of one cell (same task, pose, seed and trials, e.g. one
@@ -158,6 +158,9 @@ def _parse(argv):
     p.add_argument("--refine-iters", type=int, default=150)
     p.add_argument("--refine-lr", type=float, default=1e-3,
                    help="Adam step of the local refinement (radians and metres)")
+    p.add_argument("--layers", default=None, choices=("all", "first", "last"),
+                   help="descriptor layers of the energies and their targets (default: A's, "
+                        "as the evaluation's --layers ablation)")
     p.add_argument("--full-cloud", action="store_true",
                    help="diagnostic: points on the true mesh surface instead of the observed cloud")
     p.add_argument("--out", default="", help="write the rows as JSON here")
@@ -179,6 +182,8 @@ def main(argv=None) -> None:
     if cell[0] != cell[1]:
         raise SystemExit(f"A and B are not one cell (task, pose, seed, trials, meshes): {cell}")
     cfg = dataclasses.replace(cfgs[0], weights="")
+    if args.layers is not None:
+        cfg = dataclasses.replace(cfg, layers=args.layers)
     by_trial = [{r["trial"]: r for r in p["records"]} for p in payloads.values()]
     try:
         specs = evaluation.make_trials(cfg.task, cfg.pose, cfg.trials, cfg.seed, cfg.meshes,
@@ -206,7 +211,8 @@ def main(argv=None) -> None:
         tmp = out.with_suffix(out.suffix + ".partial")
         tmp.write_text(json.dumps({"files": list(payloads), "weights": args.weights,
                                    "refine_iters": args.refine_iters, "refine_lr": args.refine_lr,
-                                   "full_cloud": args.full_cloud, "rows": rows}, indent=1))
+                                   "full_cloud": args.full_cloud,
+                                   "layers": cfg.layers, "rows": rows}, indent=1))
         tmp.replace(out)
         print(f"wrote {out}")
 
