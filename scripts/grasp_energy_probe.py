@@ -196,6 +196,10 @@ def main(argv=None) -> None:
     if args.flipped_only:
         chosen = [i for i in chosen
                   if grasp_in_object_frame(by_trial[0][i])[1] > FLIP_APPROACH_Z]
+    if not chosen:
+        raise SystemExit("no trial to probe: none of those asked for has a chosen grasp in both "
+                         "files" + (f" approaching from below (> {FLIP_APPROACH_Z})"
+                                    if args.flipped_only else ""))
     nets = {w: _network(cfg, w) for w in args.weights}
     _, _, pcfg, targets = next(iter(nets.values()))
     wcfg = evaluation.worker_config(cfg, pcfg, targets)

@@ -1,9 +1,11 @@
 """scripts/grasp_energy_probe.py: where a recorded grasp lies in the object's frame."""
 
 import importlib.util
+import json
 import pathlib
 
 import numpy as np
+import pytest
 
 from ndfjax import se3
 
@@ -29,3 +31,23 @@ def test_grasp_in_object_frame_matches_the_composed_pose():
         got_h, got_z = probe.grasp_in_object_frame(rec)
         assert abs(got_h - height) < 1e-9 and abs(got_z - approach_z) < 1e-9
         assert (got_z > probe.FLIP_APPROACH_Z) == (approach_z > 0)
+
+
+def _results(path: pathlib.Path, task: str, records: list) -> str:
+    cfg = {"task": task, "pose": "arbitrary", "trials": 2, "seed": 0}
+    path.write_text(json.dumps({"config": cfg, "records": records}))
+    return str(path)
+
+
+def test_probe_refuses_files_of_two_cells_and_files_without_grasps(tmp_path):
+    """What the probe refuses before it loads a network: two cells, or no trial to probe."""
+    mug = _results(tmp_path / "eval_mug_arbitrary_a_s0.json", "mug", [])
+    bowl = _results(tmp_path / "eval_bowl_arbitrary_b_s0.json", "bowl", [])
+    with pytest.raises(SystemExit, match="not one cell"):
+        probe.main([mug, bowl])
+    no_poses = [{"trial": 0, "poses": {}}, {"trial": 1, "poses": {}}]
+    other = _results(tmp_path / "eval_mug_arbitrary_b_s0.json", "mug", no_poses)
+    with pytest.raises(SystemExit, match="no trial to probe"):
+        probe.main([mug, other, "--flipped-only"])
+    with pytest.raises(SystemExit, match="does not exist"):
+        probe.main([str(tmp_path / "missing.json"), mug])
