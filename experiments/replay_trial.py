@@ -30,10 +30,10 @@ from ndfjax import se3
 def load_trial(path: str | pathlib.Path, trial: int) -> tuple[evaluation.EvalConfig, dict]:
     """(EvalConfig, record) of trial `trial` in an evaluation results file; the record carries
     the file's "environment" (`envs.provenance`; None in files written before it was kept)."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise SystemExit(f"{path} does not exist; run python -m experiments.evaluate first")
-    payload = evaluation.read_results(path)
+    try:
+        payload = evaluation.read_results(path)  # names a missing file and what writes one
+    except FileNotFoundError as err:
+        raise SystemExit(str(err)) from None
     cfg = evaluation.config_of(payload)  # options the file predates: as it ran
     recs = {r["trial"]: r for r in payload["records"]}
     if trial not in recs:

@@ -55,7 +55,8 @@ def grasp_in_object_frame(record: dict) -> tuple[float, float]:
 
 
 def _network(cfg, weights: str):
-    """(energy(T, cloud), refine(T, cloud)) jitted for one network under cfg's policy."""
+    """(encode(cloud) -> latent, energy(latent, T), refine(latent, T0, n_iters, lr) -> (T,
+    energy), policy config, targets), jitted, for one network under cfg's policy."""
     import jax
     import jax.numpy as jnp
 
@@ -65,33 +66,31 @@ def _network(cfg, weights: str):
     params, net_cfg, pcfg = evaluation.load_policy(dataclasses.replace(cfg, weights=weights))
     targets, _ = evaluation.task_targets(cfg.task, cfg.demos, params, net_cfg, pcfg)
 
-    def energy_of(latent, T):
+    def encode(cloud):
+        return occnet.encode_unchecked(params, net_cfg, cloud)
+
+    def energy(latent, T):
         return fused_energy.pose_energy(params, net_cfg, latent, T, targets.grasp_query_pts,
                                         targets.grasp_target, pcfg.metric, pcfg.layers,
                                         pcfg.energy)
 
-    def energy(T, cloud):
-        return energy_of(occnet.encode_unchecked(params, net_cfg, cloud), T)
-
-    def refine(T0, cloud, n_iters, lr):
-        latent = occnet.encode_unchecked(params, net_cfg, cloud)
-
+    def refine(latent, T0, n_iters, lr):
         def moved(x):
             return se3.pose_from_tangent(x[:3], x[3:]) @ T0
 
-        grad = jax.value_and_grad(lambda x: energy_of(latent, moved(x)))
+        grad = jax.grad(lambda x: energy(latent, moved(x)))
 
         def step(carry, _):
             x, state = carry
-            _, g = grad(x)
-            update, state = adam.update(g, state, lr)
+            update, state = adam.update(grad(x), state, lr)
             return (x + update, state), None
 
         x0 = jnp.zeros(6, jnp.float32)
         (x, _), _ = jax.lax.scan(step, (x0, adam.init(x0)), None, length=n_iters)
-        return moved(x), energy_of(latent, moved(x))
+        return moved(x), energy(latent, moved(x))
 
-    return jax.jit(energy), jax.jit(refine, static_argnames=("n_iters", "lr")), pcfg, targets
+    return (jax.jit(encode), jax.jit(energy), jax.jit(refine, static_argnames=("n_iters", "lr")),
+            pcfg, targets)
 
 
 def full_cloud(spec, T_world_obj: np.ndarray, n: int) -> np.ndarray:
@@ -116,11 +115,11 @@ def probe_trial(spec, wcfg, recs: dict, nets: dict, n_iters: int, lr: float,
     from envs import evaluation
     from envs.episode_record import array_digest
 
+    rec_a = next(iter(recs.values()))
     obs = evaluation.observe_trial((spec, wcfg))
     if use_full_cloud:
-        T_w_o = np.asarray(next(iter(recs.values()))["poses"]["T_world_obj_start"], float)
+        T_w_o = np.asarray(rec_a["poses"]["T_world_obj_start"], float)
         obs = {**obs, "cloud": full_cloud(spec, T_w_o, wcfg.n_cloud_points)}
-    rec_a = next(iter(recs.values()))
     row = {"trial": spec.index, "object": obs["object_name"]}
     for tag, rec in recs.items():
         row[f"{tag}_height_m"], row[f"{tag}_approach_z"] = grasp_in_object_frame(rec)
@@ -132,11 +131,12 @@ def probe_trial(spec, wcfg, recs: dict, nets: dict, n_iters: int, lr: float,
     cloud = jnp.asarray(obs["cloud"])
     row["cloud"] = "true surface" if use_full_cloud else "observed"
     row["cloud_digest_matches"] = array_digest(obs["cloud"]) == rec_a["digests"]["cloud"]
-    for net, (energy, refine, _, _) in nets.items():
+    for net, (encode, energy, refine, _, _) in nets.items():
+        latent = encode(cloud)  # once per network: both grasps are scored on it
         for tag, rec in recs.items():
             T = jnp.asarray(rec["poses"]["T_world_tcp_grasp"], jnp.float32)
-            T_ref, e_ref = refine(T, cloud, n_iters, lr)
-            row[f"E_{net}@{tag}"] = float(energy(T, cloud))
+            T_ref, e_ref = refine(latent, T, n_iters, lr)
+            row[f"E_{net}@{tag}"] = float(energy(latent, T))
             row[f"E_{net}@{tag}_refined"] = float(e_ref)
             row[f"moved_mm_{net}@{tag}"] = float(1000 * jnp.linalg.norm(T_ref[:3, 3] - T[:3, 3]))
             moved = {"poses": {**rec["poses"], "T_world_tcp_grasp": np.asarray(T_ref).tolist()}}
@@ -201,7 +201,7 @@ def main(argv=None) -> None:
                          "files" + (f" approaching from below (> {FLIP_APPROACH_Z})"
                                     if args.flipped_only else ""))
     nets = {w: _network(cfg, w) for w in args.weights}
-    _, _, pcfg, targets = next(iter(nets.values()))
+    *_, pcfg, targets = next(iter(nets.values()))
     wcfg = evaluation.worker_config(cfg, pcfg, targets)
     tags = ("A", "B")
     rows = []
@@ -211,14 +211,11 @@ def main(argv=None) -> None:
                                 args.refine_lr, args.full_cloud))
         print(json.dumps(rows[-1]), flush=True)
     if args.out:
-        out = pathlib.Path(args.out)
-        tmp = out.with_suffix(out.suffix + ".partial")
-        tmp.write_text(json.dumps({"files": list(payloads), "weights": args.weights,
-                                   "refine_iters": args.refine_iters, "refine_lr": args.refine_lr,
-                                   "full_cloud": args.full_cloud,
-                                   "layers": cfg.layers, "rows": rows}, indent=1))
-        tmp.replace(out)
-        print(f"wrote {out}")
+        evaluation.write_atomic(pathlib.Path(args.out), json.dumps(
+            {"files": list(payloads), "weights": args.weights, "refine_iters": args.refine_iters,
+             "refine_lr": args.refine_lr, "full_cloud": args.full_cloud, "layers": pcfg.layers,
+             "rows": rows}, indent=1))
+        print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
